@@ -1,0 +1,1 @@
+"""Data layers: the procedural driving world, KITTI raw/odometry and TuSimple lane labels."""

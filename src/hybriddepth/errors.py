@@ -1,0 +1,17 @@
+"""Exceptions raised for problems a user can cause and fix.
+
+Every message names the thing at fault (a file, a line, a key, a value) and says what to do; the
+command-line entry point prints these without a traceback.
+"""
+
+
+class HybridDepthError(Exception):
+    """Base class of the errors this package raises for user-fixable problems."""
+
+
+class DataError(HybridDepthError, ValueError):
+    """A data file is missing, unreadable or malformed."""
+
+
+class ConfigError(HybridDepthError, ValueError):
+    """A configuration value or command-line option is invalid."""
