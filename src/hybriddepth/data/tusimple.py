@@ -1,0 +1,311 @@
+"""TuSimple lane labels and a dataset of images with their lanes, for stage-1 patch ranking.
+
+A TuSimple label file is JSON lines. Each line is one object with ``raw_file`` (the image path
+relative to the dataset root), ``h_samples`` (image rows y) and ``lanes`` (per lane, one x per
+row, negative where the lane is absent; TuSimple writes -2). Other keys, such as ``run_time``, are
+ignored.
+
+Lane coordinates follow the pixel-centre convention: pixel (i, j) covers [j, j+1) x [i, i+1) and
+its centre is (j + 0.5, i + 0.5) in continuous terms, written (j, i) in pixel coordinates. Resizing
+by a factor s maps x to (x + 0.5) * s - 0.5, which is the geometry of PIL's ``resize`` (and of
+``torch.nn.functional.interpolate`` with ``align_corners=False``), so a lane point stays on the
+same image content after resizing.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import numbers
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from PIL import Image
+from torch.utils.data import Dataset
+
+from hybriddepth.data.io import read_rgb
+from hybriddepth.errors import ConfigError, DataError
+
+REQUIRED_KEYS = ("raw_file", "h_samples", "lanes")
+MAX_LISTED_MISSING = 20
+
+
+@dataclass(frozen=True)
+class TuSimpleLabel:
+    """One line of a TuSimple label file.
+
+    Attributes:
+        raw_file: image path relative to the dataset root, e.g. ``"clips/0313-1/6040/20.jpg"``.
+        h_samples: image rows y at which each lane gives an x, length R.
+        lanes: per lane, R x values; a negative x means the lane is absent at that row.
+        source: the label file this line came from (for messages).
+        line: the 1-based line number in ``source``.
+    """
+
+    raw_file: str
+    h_samples: tuple[int, ...]
+    lanes: tuple[tuple[float, ...], ...]
+    source: str
+    line: int
+
+    @property
+    def where(self) -> str:
+        """``"file:line"`` of this label, the prefix of every message about it."""
+        return f"{self.source}:{self.line}"
+
+    def lane_points(self, i: int) -> np.ndarray:
+        """Returns the visible points of lane ``i``, top to bottom.
+
+        Returns:
+            float32 (n, 2) array of (x, y) in original image pixels, ordered by increasing y
+            (farthest first); rows where the lane is absent (negative x) are left out.
+        """
+        xs = np.asarray(self.lanes[i], dtype=np.float32)
+        ys = np.asarray(self.h_samples, dtype=np.float32)
+        points = np.stack([xs, ys], axis=1)[xs >= 0]
+        return points[np.argsort(points[:, 1], kind="stable")]
+
+
+def read_tusimple_labels(path: str | Path) -> list[TuSimpleLabel]:
+    """Reads a TuSimple JSON-lines label file; blank lines are skipped.
+
+    Raises:
+        DataError: the file is missing or unreadable, or a line is not valid JSON, lacks a key, or
+            holds a malformed value; the message names the file and line.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: label file not found; check the path or the dataset root")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise DataError(
+            f"{path}: cannot read label file ({err}); expected UTF-8 JSON lines"
+        ) from err
+    labels = []
+    for line_number, line in enumerate(text.splitlines(), start=1):
+        if line.strip():
+            labels.append(
+                _label_from_object(_decode_line(line, path, line_number), path, line_number)
+            )
+    return labels
+
+
+def write_tusimple_labels(path: str | Path, labels: Iterable[Mapping[str, Any]]) -> None:
+    """Writes labels as TuSimple JSON lines, one compact object per line.
+
+    Each label is a mapping with ``raw_file``, ``h_samples`` and ``lanes`` (lists or numpy arrays;
+    -2 where a lane is absent); extra keys are written as given. Every label is checked as
+    ``read_tusimple_labels`` would check it before anything is written, so a written file always
+    reads back. Parent folders are created.
+
+    Raises:
+        DataError: a label is malformed; the message names ``path`` and the line it would take.
+    """
+    path = Path(path)
+    lines = []
+    for line_number, label in enumerate(labels, start=1):
+        obj = json.loads(json.dumps(dict(label), default=_numpy_to_json))
+        _label_from_object(obj, path, line_number)
+        lines.append(json.dumps(obj, separators=(",", ":")) + "\n")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(lines), encoding="utf-8")
+
+
+class TuSimpleDataset(Dataset):
+    """TuSimple images resized to (height, width), with their lanes in resized pixel coordinates.
+
+    Images are resized with PIL ``BILINEAR``, which widens its kernel when downscaling and so
+    antialiases. Every label line is one sample, in file order; a sample whose lanes were all
+    dropped (fewer than ``min_points`` visible points each) is kept, with an empty lane list.
+
+    Args:
+        root: dataset root; ``raw_file`` paths and relative label paths are resolved under it.
+        label_files: one label file or a list of them, relative to ``root`` or absolute.
+        height: output image height in pixels.
+        width: output image width in pixels.
+        min_points: lanes with fewer visible points than this are dropped.
+
+    Raises:
+        ConfigError: ``height``, ``width`` or ``min_points`` is not a positive integer.
+        DataError: a label file is malformed, or image files named by the labels are missing (all
+            of them are counted in one error).
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        label_files: str | Path | Sequence[str | Path],
+        height: int,
+        width: int,
+        min_points: int = 2,
+    ) -> None:
+        for name, value in (("height", height), ("width", width), ("min_points", min_points)):
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+                raise ConfigError(
+                    f"TuSimpleDataset: {name} must be a positive integer, got {value!r}"
+                )
+        self.root = Path(root)
+        self.height = height
+        self.width = width
+        if isinstance(label_files, (str, Path)):
+            label_files = [label_files]
+        self.labels = [
+            label for file in label_files for label in read_tusimple_labels(self.root / file)
+        ]
+        _check_images_exist(self.root, self.labels)
+        self._lanes = [_visible_lanes(label, min_points) for label in self.labels]
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        """Returns one sample.
+
+        Returns:
+            ``"image"``: float32 (3, height, width) in [0, 1]; ``"lanes"``: list of float32
+            (n_i, 2) tensors of (x, y) in resized pixels, top to bottom; ``"raw_file"``: str;
+            ``"index"``: int.
+
+        Raises:
+            DataError: the image is corrupt or truncated; the message names the file.
+        """
+        label = self.labels[index]
+        image = read_rgb(self.root / label.raw_file)
+        scale_x = self.width / image.width
+        scale_y = self.height / image.height
+        if image.size != (self.width, self.height):
+            image = image.resize((self.width, self.height), Image.Resampling.BILINEAR)
+        pixels = torch.from_numpy(np.asarray(image, dtype=np.float32) / 255.0)
+        return {
+            "image": pixels.permute(2, 0, 1).contiguous(),
+            "lanes": [
+                torch.from_numpy(_scale_points(points, scale_x, scale_y))
+                for points in self._lanes[index]
+            ],
+            "raw_file": label.raw_file,
+            "index": index,
+        }
+
+
+def collate_lanes(batch: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Collates ``TuSimpleDataset`` samples; lanes stay ragged.
+
+    Returns:
+        ``"image"``: float32 (B, 3, H, W); ``"lanes"``: per sample, its list of (n_i, 2) tensors;
+        ``"raw_file"``: list of B str; ``"index"``: int64 (B,).
+    """
+    return {
+        "image": torch.stack([sample["image"] for sample in batch]),
+        "lanes": [list(sample["lanes"]) for sample in batch],
+        "raw_file": [sample["raw_file"] for sample in batch],
+        "index": torch.tensor([sample["index"] for sample in batch], dtype=torch.int64),
+    }
+
+
+def _decode_line(line: str, path: Path, line_number: int) -> Any:
+    try:
+        return json.loads(line)
+    except json.JSONDecodeError as err:
+        raise DataError(
+            f"{path}:{line_number}: not valid JSON ({err.msg} at column {err.colno}); "
+            "each line must be one JSON object"
+        ) from err
+
+
+def _label_from_object(obj: Any, path: Path, line_number: int) -> TuSimpleLabel:
+    where = f"{path}:{line_number}"
+    if not isinstance(obj, dict):
+        raise DataError(f"{where}: expected a JSON object, got {type(obj).__name__}")
+    for key in REQUIRED_KEYS:
+        if key not in obj:
+            raise DataError(
+                f"{where}: missing key '{key}'; every line needs {', '.join(REQUIRED_KEYS)}"
+            )
+    raw_file, h_samples, lanes = (obj[key] for key in REQUIRED_KEYS)
+    if not isinstance(raw_file, str) or not raw_file:
+        raise DataError(f"{where}: raw_file must be a non-empty path string, got {raw_file!r}")
+    rows = _rows(h_samples, f"{where}: h_samples")
+    return TuSimpleLabel(
+        raw_file=raw_file,
+        h_samples=rows,
+        lanes=tuple(
+            _lane(lane, len(rows), f"{where}: lane {i}")
+            for i, lane in enumerate(_list(lanes, f"{where}: lanes"))
+        ),
+        source=str(path),
+        line=line_number,
+    )
+
+
+def _rows(value: Any, where: str) -> tuple[int, ...]:
+    return tuple(_integer(y, f"{where}[{j}]") for j, y in enumerate(_list(value, where)))
+
+
+def _lane(value: Any, num_rows: int, where: str) -> tuple[float, ...]:
+    xs = _list(value, where)
+    if len(xs) != num_rows:
+        raise DataError(
+            f"{where} has {len(xs)} x values but h_samples has {num_rows}; "
+            "give one x per row (-2 where the lane is absent)"
+        )
+    return tuple(_number(x, f"{where}, x[{j}]") for j, x in enumerate(xs))
+
+
+def _list(value: Any, where: str) -> list:
+    if not isinstance(value, list):
+        raise DataError(f"{where} must be a JSON list, got {type(value).__name__}")
+    return value
+
+
+def _number(value: Any, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+        raise DataError(f"{where} is {value!r}; expected a finite number (-2 where absent)")
+    return float(value)
+
+
+def _integer(value: Any, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise DataError(f"{where} is {value!r}; expected an integer image row")
+    return int(value)
+
+
+def _numpy_to_json(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+
+
+def _visible_lanes(label: TuSimpleLabel, min_points: int) -> list[np.ndarray]:
+    lanes = (label.lane_points(i) for i in range(len(label.lanes)))
+    return [points for points in lanes if len(points) >= min_points]
+
+
+def _scale_points(points: np.ndarray, scale_x: float, scale_y: float) -> np.ndarray:
+    """Maps (n, 2) pixel coordinates through a resize by (scale_x, scale_y), pixel centres aligned."""
+    scale = np.array([scale_x, scale_y], dtype=np.float32)
+    return (points + 0.5) * scale - 0.5
+
+
+def _check_images_exist(root: Path, labels: Sequence[TuSimpleLabel]) -> None:
+    missing = [label for label in labels if not (root / label.raw_file).is_file()]
+    if not missing:
+        return
+    listed = "\n".join(
+        f"  {label.where}: {root / label.raw_file}" for label in missing[:MAX_LISTED_MISSING]
+    )
+    more = (
+        f"\n  ... and {len(missing) - MAX_LISTED_MISSING} more"
+        if len(missing) > MAX_LISTED_MISSING
+        else ""
+    )
+    raise DataError(
+        f"{len(missing)} of {len(labels)} image files named by the TuSimple labels are missing "
+        f"under {root}; check the dataset root or re-extract the clips:\n{listed}{more}"
+    )
