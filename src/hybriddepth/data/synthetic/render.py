@@ -1,0 +1,248 @@
+"""Vectorised ray casting of the procedural world: camera images with exact z-depth, LiDAR scans.
+
+Rays are laid out on a 2-D grid (image rows x columns, or LiDAR beams x azimuth steps). Each box
+is tested only against the block of the grid its silhouette can cover, which makes a full
+KITTI-size frame affordable in NumPy.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from hybriddepth.data.synthetic import scene as S
+from hybriddepth.data.synthetic import textures
+
+GROUND, NO_HIT = -1, -2  # hit ids that are not boxes
+_EPS = 1e-6
+
+Block = tuple[int, int, int, int]  # rows [r0, r1), columns [c0, c1)
+
+
+def _box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(M, 3) x 2 -> (M, 8, 3) corners."""
+    sel = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)], bool)
+    return np.where(sel[None], hi[:, None], lo[:, None])
+
+
+def cast(
+    origin: np.ndarray,
+    directions: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    ground_y: float,
+    blocks: list[Block | None],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nearest hit of each ray with the ground plane Y = ``ground_y`` and the boxes.
+
+    Args:
+        origin: (3,) ray origin.
+        directions: (R, C, 3) ray directions (any length; distances are in units of it).
+        lo, hi: (M, 3) box corners.
+        blocks: per box, the grid block its silhouette can cover, or None to skip the box.
+
+    Returns:
+        t (R, C) ray parameter of the hit (inf where nothing is hit), hit id (R, C) (box index,
+        ``GROUND`` or ``NO_HIT``), normal (R, C, 3) unit outward normal.
+    """
+    dy = directions[..., 1]
+    with np.errstate(divide="ignore"):
+        t = np.where(dy > _EPS, (ground_y - origin[1]) / np.where(dy > _EPS, dy, 1.0), np.inf)
+    hit = np.where(np.isfinite(t), GROUND, NO_HIT)
+    axis = np.full(t.shape, 1)
+    safe = np.where(np.abs(directions) < 1e-12, 1e-12, directions)
+    inv = 1.0 / safe
+    for m, block in enumerate(blocks):
+        if block is None:
+            continue
+        r0, r1, c0, c1 = block
+        inv_b = inv[r0:r1, c0:c1]
+        t1 = (lo[m] - origin) * inv_b
+        t2 = (hi[m] - origin) * inv_b
+        near_axes = np.minimum(t1, t2)
+        t_near = near_axes.max(-1)
+        t_far = np.maximum(t1, t2).min(-1)
+        t_b = t[r0:r1, c0:c1]
+        better = (t_near <= t_far) & (t_near > _EPS) & (t_near < t_b)
+        if better.any():
+            t_b[better] = t_near[better]
+            hit[r0:r1, c0:c1][better] = m
+            axis[r0:r1, c0:c1][better] = near_axes.argmax(-1)[better]
+    normal = np.zeros((*t.shape, 3))
+    rows, cols = np.indices(t.shape)
+    sign = -np.sign(np.take_along_axis(directions, axis[..., None], -1)[..., 0])
+    normal[rows, cols, axis] = np.where(hit == GROUND, -1.0, sign)
+    return t, hit, normal
+
+
+def camera_blocks(
+    corners: np.ndarray, pose: np.ndarray, K: np.ndarray, height: int, width: int, max_depth: float
+) -> list[Block | None]:
+    """Image-space bounding block of each box (perspective keeps convexity, so corners bound it)."""
+    R, c = pose[:3, :3], pose[:3, 3]
+    cam = (corners - c) @ R  # (M, 8, 3) in camera coordinates
+    blocks: list[Block | None] = []
+    for pts in cam:
+        z = pts[:, 2]
+        if (z <= 0.05).all() or z.min() > max_depth:
+            blocks.append(None)
+            continue
+        if (z <= 0.05).any():
+            blocks.append((0, height, 0, width))
+            continue
+        u = K[0, 0] * pts[:, 0] / z + K[0, 2]
+        v = K[1, 1] * pts[:, 1] / z + K[1, 2]
+        c0, c1 = max(int(np.floor(u.min())) - 1, 0), min(int(np.ceil(u.max())) + 2, width)
+        r0, r1 = max(int(np.floor(v.min())) - 1, 0), min(int(np.ceil(v.max())) + 2, height)
+        blocks.append((r0, r1, c0, c1) if r0 < r1 and c0 < c1 else None)
+    return blocks
+
+
+def lidar_blocks(
+    corners: np.ndarray, pose: np.ndarray, n_beams: int, n_azimuth: int, max_range: float
+) -> list[Block | None]:
+    """Azimuth block of each box in the sensor frame (x forward, y left); all beams are tested."""
+    local = (corners - pose[:3, 3]) @ pose[:3, :3]
+    blocks: list[Block | None] = []
+    for pts in local:
+        lo, hi = pts.min(0), pts.max(0)
+        nearest = np.linalg.norm(np.maximum(np.maximum(lo, -hi), 0.0))
+        if nearest > max_range:
+            blocks.append(None)
+            continue
+        az = np.arctan2(pts[:, 1], pts[:, 0])
+        around = np.linalg.norm(np.maximum(np.maximum(lo[:2], -hi[:2]), 0.0)) < 0.5
+        if around or az.max() - az.min() > np.pi:
+            blocks.append((0, n_beams, 0, n_azimuth))
+            continue
+        cols = (az + np.pi) / (2 * np.pi) * n_azimuth - 0.5
+        c0, c1 = max(int(np.floor(cols.min())) - 1, 0), min(int(np.ceil(cols.max())) + 2, n_azimuth)
+        blocks.append((0, n_beams, c0, c1))
+    return blocks
+
+
+def surface_albedo(
+    scene: S.Scene,
+    frame: int,
+    points: np.ndarray,
+    normals: np.ndarray,
+    hit: np.ndarray,
+    footprint: np.ndarray,
+) -> np.ndarray:
+    """Unlit colour (N, 3) of surface points (N, 3) with hit ids (N,)."""
+    boxes = scene.boxes
+    out = np.zeros((len(points), 3))
+    ground = hit == GROUND
+    if ground.any():
+        out[ground] = textures.road(points[ground], footprint[ground], scene)
+    material = np.where(hit >= 0, boxes.material[np.maximum(hit, 0)], S.ROAD)
+    local = points - boxes.velocity[np.maximum(hit, 0)] * frame * (hit >= 0)[:, None]
+    seed, ground_y = scene.noise_seed, scene.camera_height
+    shaders: dict[int, Callable[[np.ndarray], np.ndarray]] = {
+        S.SIDEWALK: lambda m: textures.sidewalk(local[m], normals[m], footprint[m], seed),
+        S.BUILDING: lambda m: textures.building(
+            local[m], normals[m], footprint[m], boxes.albedo[hit[m]], ground_y, seed
+        ),
+        S.CAR: lambda m: textures.car(
+            local[m],
+            normals[m],
+            footprint[m],
+            boxes.albedo[hit[m]],
+            boxes.lo[hit[m], 1],
+            boxes.hi[hit[m], 1],
+            seed,
+        ),
+        S.POLE: lambda m: textures.pole(local[m], footprint[m], boxes.albedo[hit[m]], seed),
+    }
+    for material_id, shade in shaders.items():
+        mask = (hit >= 0) & (material == material_id)
+        if mask.any():
+            out[mask] = shade(mask)
+    return out
+
+
+def render_view(
+    scene: S.Scene,
+    frame: int,
+    pose: np.ndarray,
+    K: np.ndarray,
+    height: int,
+    width: int,
+    max_depth: float = 400.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Renders one pinhole view.
+
+    Args:
+        pose: 4x4 camera -> road frame (x right, y down, z forward camera axes).
+        K: 3x3 intrinsics in pixels; pixel (row v, column u) has its centre at (u, v).
+
+    Returns:
+        image (H, W, 3) float in [0, 1]; depth (H, W) camera z in metres, inf where sky.
+    """
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    rays_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    directions = rays_cam @ pose[:3, :3].T  # camera z component stays 1, so t is z-depth
+    origin = pose[:3, 3]
+    lo, hi = scene.boxes.at(frame)
+    blocks = camera_blocks(_box_corners(lo, hi), pose, K, height, width, max_depth)
+    t, hit, normal = cast(origin, directions, lo, hi, scene.camera_height, blocks)
+    t = np.where(t > max_depth, np.inf, t)
+    hit = np.where(np.isfinite(t), hit, NO_HIT)
+
+    image = np.zeros((height, width, 3))
+    solid = hit != NO_HIT
+    d_solid = directions[solid]
+    n_solid = normal[solid]
+    points = origin + t[solid, None] * d_solid
+    length = np.linalg.norm(d_solid, axis=-1)
+    cos = np.abs((n_solid * d_solid).sum(-1)) / length
+    footprint = t[solid] / K[0, 0] * length / np.maximum(cos, 0.15)
+    albedo = surface_albedo(scene, frame, points, n_solid, hit[solid], footprint)
+    light = 0.55 + 0.45 * np.clip(-(n_solid @ scene.sun), 0.0, 1.0)
+    image[solid] = albedo * light[:, None]
+    unit = directions[~solid] / np.linalg.norm(directions[~solid], axis=-1, keepdims=True)
+    image[~solid] = textures.sky(unit, scene.noise_seed)
+    return np.clip(image, 0.0, 1.0), np.where(solid, t, np.inf)
+
+
+def lidar_directions(elevations_deg: np.ndarray, n_azimuth: int) -> np.ndarray:
+    """Unit beam directions (E, A, 3) in the sensor frame (x forward, y left, z up)."""
+    el = np.deg2rad(elevations_deg)[:, None]
+    az = -np.pi + 2 * np.pi * (np.arange(n_azimuth) + 0.5) / n_azimuth
+    az = az[None, :]
+    return np.stack(
+        np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el) + 0 * az),
+        -1,
+    )
+
+
+def scan_lidar(
+    scene: S.Scene,
+    frame: int,
+    pose: np.ndarray,
+    elevations_deg: np.ndarray,
+    n_azimuth: int,
+    max_range: float = 120.0,
+) -> np.ndarray:
+    """Simulated spinning LiDAR scan.
+
+    Args:
+        pose: 4x4 sensor -> road frame.
+
+    Returns:
+        (N, 4) float32 points in the sensor frame: x, y, z in metres and reflectance in [0, 1],
+        ordered beam by beam (bottom beam first), azimuth increasing within a beam.
+    """
+    beams = lidar_directions(elevations_deg, n_azimuth)
+    directions = beams @ pose[:3, :3].T
+    origin = pose[:3, 3]
+    lo, hi = scene.boxes.at(frame)
+    blocks = lidar_blocks(_box_corners(lo, hi), pose, len(elevations_deg), n_azimuth, max_range)
+    t, hit, normal = cast(origin, directions, lo, hi, scene.camera_height, blocks)
+    keep = (hit != NO_HIT) & (t > 0.9) & (t < max_range)
+    points_road = origin + t[keep, None] * directions[keep]
+    albedo = surface_albedo(scene, frame, points_road, normal[keep], hit[keep], t[keep] * 0.003)
+    xyz = t[keep, None] * beams[keep]
+    reflectance = np.clip(albedo.mean(-1), 0.0, 1.0)
+    return np.concatenate([xyz, reflectance[:, None]], axis=1).astype(np.float32)

@@ -1,0 +1,241 @@
+"""Scene layout of the procedural driving world: road, lanes, kerbs, buildings, cars, poles, ego path.
+
+Coordinates are in the *road frame*: X right, Y down, Z forward along the road, metres; the road
+surface is the plane Y = ``camera_height`` and rectified camera 0 travels at Y = 0. Everything
+solid is an axis-aligned box, which keeps ray casting exact and vectorised.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# Material ids shared by the renderer and the LiDAR.
+SKY, ROAD, SIDEWALK, BUILDING, CAR, POLE = range(6)
+
+LANE_WIDTH = 3.5  # m
+PARKING_WIDTH = 2.2  # m, asphalt strip between the edge line and the kerb
+KERB_HEIGHT = 0.15  # m
+MARKING_WIDTH = 0.15  # m
+DASH_PERIOD, DASH_LENGTH = 12.0, 4.0  # m, dashed lane dividers
+FRAME_DT = 0.1  # s, KITTI's 10 Hz
+
+
+@dataclass(frozen=True)
+class Boxes:
+    """Axis-aligned boxes; a box moves by ``velocity`` metres per frame (zero for static ones)."""
+
+    lo: np.ndarray  # (M, 3) min corner at frame 0
+    hi: np.ndarray  # (M, 3) max corner at frame 0
+    material: np.ndarray  # (M,) int material id
+    albedo: np.ndarray  # (M, 3) float base colour in [0, 1]
+    velocity: np.ndarray  # (M, 3) m/frame
+
+    def at(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """Corners (lo, hi), each (M, 3), at ``frame``."""
+        offset = self.velocity * frame
+        return self.lo + offset, self.hi + offset
+
+
+@dataclass(frozen=True)
+class Scene:
+    """One drive's world and ego trajectory."""
+
+    camera_height: float  # m, height of rectified camera 0 above the road
+    n_lanes: int
+    markings: np.ndarray  # (L,) X of every lane line, left to right
+    dashed: np.ndarray  # (L,) bool, True for dividers between lanes
+    road_half_width: float  # m, centre to kerb
+    boxes: Boxes
+    positions: np.ndarray  # (F, 3) camera-0 centre per frame
+    yaws: np.ndarray  # (F,) heading, radians, positive turns right (towards +X)
+    sun: np.ndarray  # (3,) unit vector the light travels along
+    noise_seed: int  # seed of the world-space texture hash
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.yaws)
+
+
+def rotation_y(angle: float) -> np.ndarray:
+    """Rotation about the (downward) Y axis: maps camera forward (0,0,1) to (sin a, 0, cos a)."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def camera_to_road(scene: Scene, frame: int) -> np.ndarray:
+    """4x4 pose of rectified camera 0 (camera -> road frame) at ``frame``."""
+    pose = np.eye(4)
+    pose[:3, :3] = rotation_y(scene.yaws[frame])
+    pose[:3, 3] = scene.positions[frame]
+    return pose
+
+
+def _ego_path(rng: np.random.Generator, n_frames: int, x0: float):
+    """Smooth ego-motion: ~0.8-1.2 m/frame and a small sinusoidal yaw that keeps it in lane."""
+    t = np.arange(n_frames, dtype=np.float64)
+    speed = rng.uniform(0.9, 1.1) + 0.1 * np.sin(
+        2 * np.pi * t / rng.uniform(30, 60) + rng.uniform(0, 6.3)
+    )
+    yaw_amp = np.deg2rad(rng.uniform(0.5, 2.5))
+    yaws = yaw_amp * np.sin(2 * np.pi * t / rng.uniform(40, 80) + rng.uniform(0, 6.3))
+    step = np.stack([np.sin(yaws), np.zeros(n_frames), np.cos(yaws)], axis=1) * speed[:, None]
+    positions = np.concatenate([np.zeros((1, 3)), np.cumsum(step[:-1], axis=0)])
+    positions[:, 0] += x0 - positions[:, 0].mean()  # centre the lateral wobble on the lane
+    return positions, yaws
+
+
+class _BoxList:
+    def __init__(self) -> None:
+        self.rows: list[tuple] = []
+
+    def add(self, lo, hi, material, albedo, velocity=(0.0, 0.0, 0.0)) -> None:
+        self.rows.append((lo, hi, material, albedo, velocity))
+
+    def build(self) -> Boxes:
+        lo, hi, material, albedo, velocity = zip(*self.rows, strict=True)
+        return Boxes(
+            np.asarray(lo, np.float64),
+            np.asarray(hi, np.float64),
+            np.asarray(material, np.int64),
+            np.asarray(albedo, np.float64),
+            np.asarray(velocity, np.float64),
+        )
+
+
+def _building_colour(rng: np.random.Generator) -> np.ndarray:
+    base = rng.choice(
+        [
+            [0.72, 0.62, 0.50],
+            [0.60, 0.35, 0.28],
+            [0.78, 0.76, 0.70],
+            [0.55, 0.58, 0.62],
+            [0.80, 0.70, 0.55],
+        ]
+    )
+    return np.clip(np.asarray(base) * rng.uniform(0.8, 1.15) + rng.normal(0, 0.03, 3), 0.05, 0.95)
+
+
+def _car_colour(rng: np.random.Generator) -> np.ndarray:
+    base = rng.choice(
+        [
+            [0.75, 0.1, 0.1],
+            [0.1, 0.2, 0.6],
+            [0.85, 0.85, 0.85],
+            [0.1, 0.1, 0.1],
+            [0.5, 0.5, 0.52],
+            [0.2, 0.45, 0.25],
+        ]
+    )
+    return np.clip(np.asarray(base) + rng.normal(0, 0.04, 3), 0.03, 0.95)
+
+
+def make_scene(rng: np.random.Generator, n_frames: int, moving_objects: int = 0) -> Scene:
+    """Draws one drive: road cross-section, roadside objects along the whole path, ego trajectory."""
+    camera_height = rng.uniform(1.60, 1.70)
+    ground = camera_height
+    n_lanes = int(rng.integers(2, 4))
+    lanes_half = n_lanes * LANE_WIDTH / 2
+    road_half = lanes_half + PARKING_WIDTH
+    markings = np.linspace(-lanes_half, lanes_half, n_lanes + 1)
+    dashed = np.zeros(n_lanes + 1, bool)
+    dashed[1:-1] = True
+    ego_lane = int(rng.integers(0, n_lanes))
+    positions, yaws = _ego_path(rng, n_frames, -lanes_half + (ego_lane + 0.5) * LANE_WIDTH)
+
+    z_start, z_end = positions[0, 2] - 40.0, positions[-1, 2] + 160.0
+    boxes = _BoxList()
+    sidewalk_width = rng.uniform(2.5, 4.5)
+    for side in (-1, 1):
+        inner, outer = side * road_half, side * (road_half + sidewalk_width)
+        boxes.add(
+            (min(inner, outer), ground - KERB_HEIGHT, z_start),
+            (max(inner, outer), ground, z_end),
+            SIDEWALK,
+            (0.62, 0.60, 0.56),
+        )
+        _add_buildings(rng, boxes, side, road_half + sidewalk_width, ground, z_start, z_end)
+        _add_parked_cars(rng, boxes, side, lanes_half, ground, z_start, z_end)
+        _add_poles(rng, boxes, side, road_half, ground, z_start, z_end)
+    for _ in range(moving_objects):
+        lane = int(rng.choice([i for i in range(n_lanes) if i != ego_lane]))
+        x = -lanes_half + (lane + 0.5) * LANE_WIDTH
+        z = positions[0, 2] + rng.uniform(8.0, 40.0)
+        speed = rng.uniform(0.3, 1.5) * rng.choice([-1.0, 1.0])  # m/frame
+        _add_car(boxes, rng, x, z, ground, velocity=(0.0, 0.0, speed))
+
+    sun = np.array([rng.uniform(-0.6, 0.6), 1.0, rng.uniform(-0.2, 0.8)])
+    return Scene(
+        camera_height=camera_height,
+        n_lanes=n_lanes,
+        markings=markings,
+        dashed=dashed,
+        road_half_width=road_half,
+        boxes=boxes.build(),
+        positions=positions,
+        yaws=yaws,
+        sun=sun / np.linalg.norm(sun),
+        noise_seed=int(rng.integers(0, 2**31)),
+    )
+
+
+def _add_buildings(
+    rng, boxes: _BoxList, side: int, frontage: float, ground: float, z0: float, z1: float
+) -> None:
+    z = z0
+    while z < z1:
+        length = rng.uniform(8.0, 25.0)
+        if rng.random() < 0.15:  # a gap between buildings shows what lies behind
+            z += rng.uniform(4.0, 12.0)
+            continue
+        near = frontage + rng.uniform(0.0, 6.0)
+        depth, height = rng.uniform(8.0, 15.0), rng.uniform(6.0, 22.0)
+        x_near, x_far = side * near, side * (near + depth)
+        boxes.add(
+            (min(x_near, x_far), ground - height, z),
+            (max(x_near, x_far), ground, z + length),
+            BUILDING,
+            _building_colour(rng),
+        )
+        z += length + rng.uniform(0.0, 1.5)
+
+
+def _add_car(
+    boxes: _BoxList, rng, x: float, z: float, ground: float, velocity=(0.0, 0.0, 0.0)
+) -> None:
+    width, length, height = rng.uniform(1.6, 1.9), rng.uniform(3.8, 4.8), rng.uniform(1.4, 1.7)
+    boxes.add(
+        (x - width / 2, ground - height, z),
+        (x + width / 2, ground - 0.05, z + length),  # 5 cm ground clearance keeps the road visible
+        CAR,
+        _car_colour(rng),
+        velocity,
+    )
+
+
+def _add_parked_cars(
+    rng, boxes: _BoxList, side: int, lanes_half: float, ground: float, z0: float, z1: float
+) -> None:
+    x = side * (lanes_half + PARKING_WIDTH / 2 + rng.uniform(-0.1, 0.1))
+    z = z0 + rng.uniform(0.0, 10.0)
+    while z < z1:
+        if rng.random() < 0.55:
+            _add_car(boxes, rng, x, z, ground)
+        z += rng.uniform(5.5, 14.0)
+
+
+def _add_poles(
+    rng, boxes: _BoxList, side: int, road_half: float, ground: float, z0: float, z1: float
+) -> None:
+    x = side * (road_half + 0.5)
+    z = z0 + rng.uniform(0.0, 20.0)
+    while z < z1:
+        height = rng.uniform(4.0, 7.0)
+        boxes.add(
+            (x - 0.09, ground - height, z),
+            (x + 0.09, ground - KERB_HEIGHT, z + 0.18),
+            POLE,
+            (0.45, 0.46, 0.48),
+        )
+        z += rng.uniform(15.0, 35.0)

@@ -1,0 +1,176 @@
+"""World-space procedural textures.
+
+Every texture is a function of the 3-D hit point (in the object's own frame), never of the pixel,
+so a surface looks the same from every frame: photometric self-supervision relies on that.
+Detail finer than a pixel's footprint is faded out (an analytic level of detail), which keeps
+distant surfaces from shimmering between frames.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hybriddepth.data.synthetic import scene as S
+
+_M32 = np.uint64(0xFFFFFFFF)
+
+
+def _hash(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, seed: int) -> np.ndarray:
+    """Integer lattice point -> pseudo-random float in [0, 1); arrays of int64 in, float64 out."""
+    h = (ix.astype(np.uint64) * np.uint64(73856093)) ^ (iy.astype(np.uint64) * np.uint64(19349663))
+    h ^= iz.astype(np.uint64) * np.uint64(83492791)
+    h = (h ^ np.uint64(seed)) & _M32
+    h ^= h >> np.uint64(16)
+    h = (h * np.uint64(0x45D9F3B)) & _M32
+    h ^= h >> np.uint64(16)
+    h = (h * np.uint64(0x45D9F3B)) & _M32
+    h ^= h >> np.uint64(16)
+    return (h & np.uint64(0xFFFFFF)).astype(np.float64) / float(1 << 24)
+
+
+def value_noise(points: np.ndarray, frequency: float, seed: int) -> np.ndarray:
+    """Smooth 3-D value noise in [0, 1) at ``frequency`` cycles per metre; points (N, 3) -> (N,)."""
+    q = points * frequency
+    base = np.floor(q)
+    f = q - base
+    w = f * f * (3.0 - 2.0 * f)
+    i = base.astype(np.int64)
+    out = np.zeros(len(points))
+    for dx in (0, 1):
+        wx = w[:, 0] if dx else 1.0 - w[:, 0]
+        for dy in (0, 1):
+            wy = w[:, 1] if dy else 1.0 - w[:, 1]
+            for dz in (0, 1):
+                wz = w[:, 2] if dz else 1.0 - w[:, 2]
+                out += wx * wy * wz * _hash(i[:, 0] + dx, i[:, 1] + dy, i[:, 2] + dz, seed)
+    return out
+
+
+def fbm(
+    points: np.ndarray, footprint: np.ndarray, seed: int, octaves: tuple[tuple[float, float], ...]
+) -> np.ndarray:
+    """Sum of zero-mean noise octaves ``(frequency, amplitude)``, each faded out above Nyquist.
+
+    ``footprint`` (N,) is the size of the pixel on the surface in metres.
+    """
+    out = np.zeros(len(points))
+    for k, (frequency, amplitude) in enumerate(octaves):
+        keep = np.clip(2.0 - 4.0 * footprint * frequency, 0.0, 1.0)
+        active = keep > 0
+        if active.any():
+            noise = value_noise(points[active], frequency, seed + 7919 * k) - 0.5
+            out[active] += amplitude * keep[active] * noise
+    return out
+
+
+def _band(x: np.ndarray, lo: float, hi: float, blur: np.ndarray) -> np.ndarray:
+    """Anti-aliased indicator of lo <= x <= hi, edges smoothed over ``blur`` (N,) metres."""
+    b = np.maximum(blur, 1e-4)
+    return np.clip((x - lo) / b + 0.5, 0, 1) * np.clip((hi - x) / b + 0.5, 0, 1)
+
+
+def _grid_cells(a: np.ndarray, period: float, lo: float, hi: float, blur: np.ndarray) -> np.ndarray:
+    """Anti-aliased indicator of ``lo <= a mod period <= hi`` (a repeating band)."""
+    return _band(np.mod(a, period), lo, hi, blur)
+
+
+_FINE = ((0.7, 0.35), (3.0, 0.25), (11.0, 0.22), (37.0, 0.2))
+
+
+def road(points: np.ndarray, footprint: np.ndarray, scene: S.Scene) -> np.ndarray:
+    """Asphalt with lane markings (solid edge lines, dashed dividers) and grass beyond the kerbs."""
+    x, z = points[:, 0], points[:, 2]
+    seed = scene.noise_seed
+    grain = fbm(points, footprint, seed, _FINE)
+    colour = np.array([0.30, 0.30, 0.31]) * (1.0 + grain)[:, None]
+    paint = np.zeros(len(points))
+    half = S.MARKING_WIDTH / 2
+    for xm, dashed in zip(scene.markings, scene.dashed, strict=True):
+        line = _band(x, xm - half, xm + half, footprint)
+        if dashed:
+            line = line * _grid_cells(z, S.DASH_PERIOD, 0.0, S.DASH_LENGTH, footprint)
+        paint = np.maximum(paint, line)
+    paint *= 0.85 + 0.15 * value_noise(points, 5.0, seed + 3)  # worn paint
+    colour = colour * (1 - paint[:, None]) + np.array([0.92, 0.92, 0.88]) * paint[:, None]
+    off_road = np.abs(x) > scene.road_half_width + 0.05
+    if off_road.any():
+        grass = 1.0 + 1.5 * fbm(points[off_road], footprint[off_road], seed + 11, _FINE)
+        colour[off_road] = np.array([0.28, 0.42, 0.18]) * grass[:, None]
+    return colour
+
+
+def sidewalk(
+    points: np.ndarray, normals: np.ndarray, footprint: np.ndarray, seed: int
+) -> np.ndarray:
+    """Paving slabs with grout lines on top, plain concrete kerb faces."""
+    grain = fbm(points, footprint, seed + 17, _FINE)
+    colour = np.array([0.62, 0.60, 0.56]) * (1.0 + grain)[:, None]
+    top = normals[:, 1] < -0.5
+    grout = np.maximum(
+        1 - _grid_cells(points[:, 0], 0.6, 0.02, 0.58, footprint),
+        1 - _grid_cells(points[:, 2], 0.6, 0.02, 0.58, footprint),
+    )
+    colour[top] *= (1.0 - 0.45 * grout[top])[:, None]
+    return colour
+
+
+def building(
+    points: np.ndarray,
+    normals: np.ndarray,
+    footprint: np.ndarray,
+    albedo: np.ndarray,
+    ground: float,
+    seed: int,
+) -> np.ndarray:
+    """Facade colour with a grid of windows on every vertical face; plain roofs."""
+    grain = fbm(points, footprint, seed + 29, _FINE)
+    colour = albedo * (1.0 + 0.8 * grain)[:, None]
+    vertical = np.abs(normals[:, 1]) < 0.5
+    along = np.where(np.abs(normals[:, 0]) > 0.5, points[:, 2], points[:, 0])
+    height = ground - points[:, 1]
+    window = _grid_cells(along, 3.2, 0.8, 2.4, footprint) * _grid_cells(
+        height, 3.0, 0.9, 2.3, footprint
+    )
+    window *= vertical * (height > 1.0)
+    glass = (
+        np.array([0.16, 0.21, 0.29])
+        * (1.0 + 0.6 * fbm(points, footprint, seed + 31, _FINE[:2]))[:, None]
+    )
+    return colour * (1 - window[:, None]) + glass * window[:, None]
+
+
+def car(
+    points: np.ndarray,
+    normals: np.ndarray,
+    footprint: np.ndarray,
+    albedo: np.ndarray,
+    top: np.ndarray,
+    bottom: np.ndarray,
+    seed: int,
+) -> np.ndarray:
+    """Body colour, a dark window band in the upper part of the sides, dark sills; ``top``/``bottom`` (N,) box Y extent."""
+    grain = fbm(points, footprint, seed + 37, _FINE[1:])
+    colour = albedo * (1.0 + 0.3 * grain)[:, None]
+    rel = (points[:, 1] - top) / np.maximum(bottom - top, 1e-6)  # 0 at the roof, 1 at the sill
+    side = np.abs(normals[:, 1]) < 0.5
+    glass = _band(rel, 0.08, 0.42, footprint) * side
+    sill = _band(rel, 0.85, 1.01, footprint) * side
+    colour = colour * (1 - glass[:, None]) + np.array([0.08, 0.10, 0.13]) * glass[:, None]
+    return colour * (1 - 0.7 * sill[:, None])
+
+
+def pole(points: np.ndarray, footprint: np.ndarray, albedo: np.ndarray, seed: int) -> np.ndarray:
+    """Painted metal with faint rust."""
+    return albedo * (1.0 + 0.5 * fbm(points, footprint, seed + 41, _FINE[1:]))[:, None]
+
+
+def sky(directions: np.ndarray, seed: int) -> np.ndarray:
+    """Sky at infinity: a function of the unit view direction only (consistent under translation)."""
+    up = np.clip(-directions[:, 1], -1.0, 1.0)
+    t = np.clip(up * 3.0, 0.0, 1.0)[:, None]
+    colour = np.array([0.78, 0.84, 0.90]) * (1 - t) + np.array([0.36, 0.56, 0.86]) * t
+    clouds = value_noise(directions * 3.0, 1.0, seed + 43) + 0.5 * value_noise(
+        directions * 9.0, 1.0, seed + 47
+    )
+    cover = np.clip((clouds - 0.8) * 2.0, 0.0, 0.7)[:, None]
+    return colour * (1 - cover) + np.array([0.93, 0.93, 0.95]) * cover

@@ -1,0 +1,316 @@
+"""The procedural world: determinism, formats that parse back, exact geometry, photometric consistency."""
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from hybriddepth.cli import main
+from hybriddepth.data import kitti, tusimple
+from hybriddepth.data.io import read_rgb, read_uint16_png
+from hybriddepth.data.synthetic import generate_world, render, resolve_config
+from hybriddepth.data.synthetic import scene as S
+from hybriddepth.errors import ConfigError
+
+DATE = "2030_01_01"
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("world")
+    generate_world(out, resolve_config("tiny", seed=3, stereo=True), progress=False)
+    return out
+
+
+def _digest(root: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+def test_same_seed_same_bytes_other_seed_other_images(tmp_path):
+    config = resolve_config("tiny", seed=11, frames=3)
+    generate_world(tmp_path / "a", config, progress=False)
+    generate_world(tmp_path / "b", config, progress=False)
+    generate_world(tmp_path / "c", resolve_config("tiny", seed=12, frames=3), progress=False)
+    a, b, c = (_digest(tmp_path / n) for n in "abc")
+    assert a == b
+    image = f"kitti/{DATE}/{DATE}_drive_0001_sync/image_02/data/0000000000.png"
+    assert a[image] != c[image]
+
+
+def test_adding_drives_keeps_existing_drives(tmp_path):
+    generate_world(tmp_path / "a", resolve_config("tiny", seed=5, frames=3), progress=False)
+    generate_world(
+        tmp_path / "b", resolve_config("tiny", seed=5, frames=3, drives=4), progress=False
+    )
+    drive = f"kitti/{DATE}/{DATE}_drive_0002_sync"
+    a = {k: v for k, v in _digest(tmp_path / "a").items() if k.startswith(drive)}
+    b = {k: v for k, v in _digest(tmp_path / "b").items() if k.startswith(drive)}
+    assert a and a == b
+
+
+def test_layout_and_calibration_parse(world):
+    date_dir = world / "kitti" / DATE
+    cam = kitti.read_calib_file(date_dir / "calib_cam_to_cam.txt")
+    velo = kitti.read_calib_file(date_dir / "calib_velo_to_cam.txt")
+    assert isinstance(cam["calib_time"], str)
+    np.testing.assert_array_equal(cam["S_rect_02"], [208, 64])
+    P2, P3 = cam["P_rect_02"].reshape(3, 4), cam["P_rect_03"].reshape(3, 4)
+    baseline = (P2[0, 3] - P3[0, 3]) / P2[0, 0]
+    assert baseline == pytest.approx(0.54, abs=1e-5)
+    R = velo["R"].reshape(3, 3)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-5)
+    assert not np.allclose(R, np.eye(3), atol=0.5), "velodyne axes must be swapped into camera axes"
+    assert R[2, 0] > 0.99 and R[0, 1] < -0.99  # velo x -> camera z, velo y -> camera -x
+    drive = date_dir / f"{DATE}_drive_0001_sync"
+    for sub in (
+        "image_02/data",
+        "image_03/data",
+        "velodyne_points/data",
+        "proj_depth/groundtruth/image_02",
+    ):
+        assert len(list((drive / sub).iterdir())) == 6, sub
+    assert len(kitti.read_poses_file(drive / "poses.txt")) == 6
+
+
+def test_velodyne_scan_is_a_64_beam_lidar_at_roof_height(world):
+    scan = kitti.load_velodyne_points(
+        world / f"kitti/{DATE}/{DATE}_drive_0001_sync/velodyne_points/data/0000000002.bin"
+    )
+    assert scan.dtype == np.float32 and scan.shape[1] == 4 and len(scan) > 10_000
+    rng = np.linalg.norm(scan[:, :3], axis=1)
+    elevation = np.degrees(np.arcsin(scan[:, 2] / rng))
+    assert elevation.min() == pytest.approx(-24.9, abs=0.05) and elevation.max() <= 2.05
+    assert len(np.unique(np.round(elevation, 2))) <= 64
+    # The road ahead: the sensor's height above it is the distance of its origin to the fitted plane
+    # (the mounting is slightly tilted, so the sensor's z alone is not the height).
+    road = scan[(np.abs(scan[:, 1]) < 1.5) & (scan[:, 0] > 4) & (scan[:, 0] < 10), :3].astype(
+        np.float64
+    )
+    centre = road.mean(0)
+    normal = np.linalg.svd(road - centre)[2][-1]
+    assert np.abs((road - centre) @ normal).max() < 0.01  # flat: these points all lie on the road
+    assert abs(centre @ normal) == pytest.approx(1.73, abs=0.06)  # mounted ~1.73 m above the road
+    assert (scan[:, 3] >= 0).all() and (scan[:, 3] <= 1).all()
+
+
+def test_ground_depth_matches_closed_form():
+    """For a level camera, road pixels have z = height * fy / (v - cy) exactly."""
+    scene = S.make_scene(np.random.default_rng(0), 3)
+    K = np.array([[120.0, 0, 104.0], [0, 120.0, 30.0], [0, 0, 1]])
+    _, depth = render.render_view(scene, 1, S.camera_to_road(scene, 1), K, 64, 208)
+    v = np.arange(40, 64)
+    expected = scene.camera_height * K[1, 1] / (v - K[1, 2])
+    np.testing.assert_allclose(depth[40:, 104], expected, rtol=1e-9)
+    assert np.isinf(depth[0, 104])  # sky straight up the middle
+
+
+def test_lidar_ground_truth_equals_rendered_depth(world):
+    """``generate_depth_map`` on the world's scan reproduces the renderer's z at the LiDAR pixels.
+
+    The reference puts a point at round(uv) - 1, hence the (+1, +1) offset; the LiDAR sees from
+    27 cm behind the camera and hits surfaces between pixel centres, so depth edges differ:
+    compare where the rendered depth is locally smooth.
+    """
+    drive = world / f"kitti/{DATE}/{DATE}_drive_0002_sync"
+    for side, cam in (("02", 2), ("03", 3)):
+        lidar = kitti.generate_depth_map(
+            world / "kitti" / DATE, drive / "velodyne_points/data/0000000003.bin", cam=cam
+        )
+        rendered = (
+            read_uint16_png(drive / f"proj_depth/groundtruth/image_{side}/0000000003.png") / 256.0
+        )
+        v, u = np.nonzero(lidar[1:-2, 1:-2] > 0)
+        v, u = v + 1, u + 1
+        window = np.stack(
+            [rendered[v + 1 + dv, u + 1 + du] for dv in (-1, 0, 1) for du in (-1, 0, 1)]
+        )
+        smooth = (window.min(0) > 0) & (window.max(0) / np.maximum(window.min(0), 1e-6) < 1.05)
+        assert smooth.sum() > 300
+        rel = np.abs(lidar[v, u] - rendered[v + 1, u + 1])[smooth] / rendered[v + 1, u + 1][smooth]
+        assert np.median(rel) < 0.01
+        assert np.mean(rel < 0.03) > 0.95
+
+
+def _cam2_pose(world: Path, frame: int) -> np.ndarray:
+    cam = kitti.read_calib_file(world / "kitti" / DATE / "calib_cam_to_cam.txt")
+    P2 = cam["P_rect_02"].reshape(3, 4)
+    offset = np.eye(4)
+    offset[:3, 3] = -np.linalg.solve(P2[:, :3], P2[:, 3])  # camera 2 centre in camera-0 coordinates
+    poses = kitti.read_poses_file(world / f"kitti/{DATE}/{DATE}_drive_0001_sync/poses.txt")
+    return poses[frame] @ offset
+
+
+def test_warping_with_true_depth_and_pose_reproduces_the_frame(world):
+    """Frame t+1 resampled into frame t with the exact depth and pose matches frame t far better
+    than frame t+1 itself: the world is photometrically consistent, as self-supervision needs."""
+    drive = world / f"kitti/{DATE}/{DATE}_drive_0001_sync"
+    target = np.asarray(read_rgb(drive / "image_02/data/0000000002.png"), np.float64) / 255
+    source = np.asarray(read_rgb(drive / "image_02/data/0000000003.png"), np.float64) / 255
+    depth = read_uint16_png(drive / "proj_depth/groundtruth/image_02/0000000002.png") / 256.0
+    K = kitti.read_calib_file(world / "kitti" / DATE / "calib_cam_to_cam.txt")["P_rect_02"].reshape(
+        3, 4
+    )[:, :3]
+    T = np.linalg.inv(_cam2_pose(world, 3)) @ _cam2_pose(world, 2)  # target camera -> source camera
+
+    h, w = depth.shape
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    points = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(h * w)]) * depth.ravel()
+    cam = T[:3, :3] @ points + T[:3, 3:]
+    pix = K @ cam
+    us, vs = pix[0] / pix[2], pix[1] / pix[2]
+    valid = (
+        (depth.ravel() > 0) & (cam[2] > 0.1) & (us >= 0) & (us <= w - 1) & (vs >= 0) & (vs <= h - 1)
+    )
+    u0, v0 = np.floor(us[valid]).astype(int), np.floor(vs[valid]).astype(int)
+    u1, v1 = np.minimum(u0 + 1, w - 1), np.minimum(v0 + 1, h - 1)
+    a, b = (us[valid] - u0)[:, None], (vs[valid] - v0)[:, None]
+    warped = (
+        source[v0, u0] * (1 - a) * (1 - b)
+        + source[v0, u1] * a * (1 - b)
+        + source[v1, u0] * (1 - a) * b
+        + source[v1, u1] * a * b
+    )
+    flat_target = target.reshape(-1, 3)[valid]
+    warp_error = np.abs(warped - flat_target).mean()
+    identity_error = np.abs(source.reshape(-1, 3)[valid] - flat_target).mean()
+    assert valid.mean() > 0.5
+    assert warp_error < 0.3 * identity_error, (warp_error, identity_error)
+
+
+def test_poses_are_smooth_forward_motion(world):
+    poses = kitti.read_poses_file(world / f"kitti/{DATE}/{DATE}_drive_0001_sync/poses.txt")
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-12)
+    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    assert ((steps > 0.75) & (steps < 1.25)).all()
+    forward = np.diff(poses[:, :3, 3], axis=0)[:, 2]
+    assert (forward > 0.7).all()
+    odom = kitti.read_poses_file(world / "kitti_odom/poses/00.txt")
+    np.testing.assert_allclose(odom, poses)
+
+
+def test_splits_are_disjoint_and_train_frames_have_neighbours(world):
+    splits = {
+        r: kitti.read_split_file(world / f"splits/synthetic/{r}_files.txt")
+        for r in ("train", "val", "test")
+    }
+    drives = {r: {e.folder for e in entries} for r, entries in splits.items()}
+    assert not (drives["train"] & drives["val"]) and not (drives["train"] & drives["test"])
+    assert not (drives["val"] & drives["test"])
+    assert {e.side for e in splits["train"]} == {"l", "r"}
+    # Constructing the training dataset validates every neighbour and stereo partner.
+    dataset = kitti.KittiRawDataset(
+        world / "kitti", splits["train"], 64, 192, frame_ids=(0, -1, 1, "s"), is_train=True
+    )
+    assert len(dataset) == len(splits["train"])
+
+
+def test_dataset_sample_from_world(world):
+    entries = kitti.read_split_file(world / "splits/synthetic/train_files.txt")
+    dataset = kitti.KittiRawDataset(
+        world / "kitti", entries, 64, 192, frame_ids=(0, -1, 1), is_train=False
+    )
+    sample = dataset[0]
+    assert sample["color"][0].shape == (3, 3, 64, 192) and sample["color"][3].shape == (3, 3, 8, 24)
+    assert sample["color"][0].dtype == torch.float32
+    cam = kitti.read_calib_file(world / "kitti" / DATE / "calib_cam_to_cam.txt")
+    P2 = cam["P_rect_02"].reshape(3, 4)
+    assert sample["K"][0, 0, 0].item() == pytest.approx(P2[0, 0] / 208 * 192, rel=1e-5)
+    assert sample["K"][0, 1, 2].item() == pytest.approx(P2[1, 2] / 64 * 64, rel=1e-5)
+    torch.testing.assert_close(sample["inv_K"][0] @ sample["K"][0], torch.eye(4), atol=1e-5, rtol=0)
+
+
+def test_odometry_layout_loads(world):
+    entries = kitti.read_split_file(world / "splits/synthetic_odom/test_files_02.txt")
+    dataset = kitti.KittiOdomDataset(
+        world / "kitti_odom", entries, 64, 192, frame_ids=(0, 1), is_train=False
+    )
+    sample = dataset[0]
+    assert sample["color"][0].shape == (2, 3, 64, 192)
+    raw = kitti.KittiRawDataset(
+        world / "kitti",
+        [kitti.SplitEntry(f"{DATE}/{DATE}_drive_0003_sync", 0, "l")],
+        64,
+        192,
+        frame_ids=(0,),
+    )
+    torch.testing.assert_close(sample["color"][0][0], raw[0]["color"][0][0])
+    torch.testing.assert_close(sample["K"], raw[0]["K"])
+
+
+def test_tusimple_labels_follow_the_painted_lines(world):
+    labels = tusimple.read_tusimple_labels(world / "tusimple/label_data_train.json")
+    assert len(labels) == 6  # the one training drive's frames
+    dataset = tusimple.TuSimpleDataset(world / "tusimple", "label_data_train.json", 64, 208)
+    assert len(dataset[0]["lanes"]) >= 2
+    for label in labels[:3]:
+        drive, frame = label.raw_file.split("/")[1:3]
+        depth = (
+            read_uint16_png(
+                world / f"kitti/{DATE}/{drive}/proj_depth/groundtruth/image_02/{frame}.png"
+            )
+            / 256.0
+        )
+        import json
+
+        record = json.loads(
+            (world / "tusimple/label_data_train.json").read_text().splitlines()[labels.index(label)]
+        )
+        for lane, lane_depth in zip(record["lanes"], record["depths"], strict=True):
+            for x, y, z in zip(lane, record["h_samples"], lane_depth, strict=True):
+                if x >= 0:
+                    assert depth[y, round(x)] == pytest.approx(z, rel=0.05)
+
+
+def test_cli_synth_then_export_gt(tmp_path, capsys):
+    out = tmp_path / "w"
+    assert main(["synth", "--preset", "tiny", "--out", str(out), "--frames", "3"]) == 0
+    split = out / "splits/synthetic/test_files.txt"
+    assert (
+        main(
+            [
+                "export-gt",
+                "--data-path",
+                str(out / "kitti"),
+                "--split-file",
+                str(split),
+                "--out",
+                str(tmp_path / "gt.npz"),
+            ]
+        )
+        == 0
+    )
+    gt = kitti.load_ground_truth(tmp_path / "gt.npz")
+    assert len(gt) == 3 and gt[0].shape == (64, 208) and (gt[0] > 0).mean() > 0.05
+    assert (
+        main(
+            [
+                "export-gt",
+                "--data-path",
+                str(out / "kitti"),
+                "--split-file",
+                str(split),
+                "--out",
+                str(tmp_path / "a.npz"),
+                "--source",
+                "annotated",
+            ]
+        )
+        == 0
+    )
+    dense = kitti.load_ground_truth(tmp_path / "a.npz")
+    assert (dense[0] > 0).mean() > 0.5
+
+
+def test_bad_world_config_is_refused(capsys):
+    with pytest.raises(ConfigError, match="drives=2"):
+        resolve_config("tiny", drives=2)
+    with pytest.raises(ConfigError, match="unknown world preset 'huge'"):
+        resolve_config("huge")
+    assert main(["synth", "--preset", "huge", "--out", "x"]) == 2
+    assert "unknown world preset" in capsys.readouterr().err
