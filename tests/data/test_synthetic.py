@@ -1,6 +1,7 @@
 """The procedural world: determinism, formats that parse back, exact geometry, photometric consistency."""
 
 import hashlib
+import json
 from pathlib import Path
 
 import numpy as np
@@ -256,8 +257,6 @@ def test_tusimple_labels_follow_the_painted_lines(world):
             )
             / 256.0
         )
-        import json
-
         record = json.loads(
             (world / "tusimple/label_data_train.json").read_text().splitlines()[labels.index(label)]
         )
@@ -267,42 +266,15 @@ def test_tusimple_labels_follow_the_painted_lines(world):
                     assert depth[y, round(x)] == pytest.approx(z, rel=0.05)
 
 
-def test_cli_synth_then_export_gt(tmp_path, capsys):
+def test_cli_synth_then_export_gt(tmp_path):
     out = tmp_path / "w"
     assert main(["synth", "--preset", "tiny", "--out", str(out), "--frames", "3"]) == 0
-    split = out / "splits/synthetic/test_files.txt"
-    assert (
-        main(
-            [
-                "export-gt",
-                "--data-path",
-                str(out / "kitti"),
-                "--split-file",
-                str(split),
-                "--out",
-                str(tmp_path / "gt.npz"),
-            ]
-        )
-        == 0
-    )
+    export = ["export-gt", "--data-path", str(out / "kitti")]
+    export += ["--split-file", str(out / "splits/synthetic/test_files.txt")]
+    assert main([*export, "--out", str(tmp_path / "gt.npz")]) == 0
     gt = kitti.load_ground_truth(tmp_path / "gt.npz")
     assert len(gt) == 3 and gt[0].shape == (64, 208) and (gt[0] > 0).mean() > 0.05
-    assert (
-        main(
-            [
-                "export-gt",
-                "--data-path",
-                str(out / "kitti"),
-                "--split-file",
-                str(split),
-                "--out",
-                str(tmp_path / "a.npz"),
-                "--source",
-                "annotated",
-            ]
-        )
-        == 0
-    )
+    assert main([*export, "--out", str(tmp_path / "a.npz"), "--source", "annotated"]) == 0
     dense = kitti.load_ground_truth(tmp_path / "a.npz")
     assert (dense[0] > 0).mean() > 0.5
 
