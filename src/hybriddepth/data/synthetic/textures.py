@@ -75,14 +75,19 @@ def _grid_cells(a: np.ndarray, period: float, lo: float, hi: float, blur: np.nda
 
 
 _FINE = ((0.7, 0.35), (3.0, 0.25), (11.0, 0.22), (37.0, 0.2))
+# Asphalt and plaster carry strong mid-frequency detail (decimetre blotches, aggregate): at
+# training resolutions (a road pixel covers 2-10 cm) the photometric loss needs texture there.
+_ASPHALT = ((0.4, 0.5), (1.5, 0.6), (4.0, 0.6), (12.0, 0.5), (40.0, 0.4))
+_PLASTER = ((0.5, 0.4), (2.0, 0.5), (6.0, 0.5), (20.0, 0.4))
 
 
 def road(points: np.ndarray, footprint: np.ndarray, scene: S.Scene) -> np.ndarray:
     """Asphalt with lane markings (solid edge lines, dashed dividers) and grass beyond the kerbs."""
     x, z = points[:, 0], points[:, 2]
     seed = scene.noise_seed
-    grain = fbm(points, footprint, seed, _FINE)
-    colour = np.array([0.30, 0.30, 0.31]) * (1.0 + grain)[:, None]
+    grain = fbm(points, footprint, seed, _ASPHALT)
+    patches = _band(value_noise(points, 0.15, seed + 5), 0.72, 2.0, footprint * 0.15)  # repairs
+    colour = np.array([0.30, 0.30, 0.31]) * ((1.0 + grain) * (1.0 - 0.35 * patches))[:, None]
     paint = np.zeros(len(points))
     half = S.MARKING_WIDTH / 2
     for xm, dashed in zip(scene.markings, scene.dashed, strict=True):
@@ -123,8 +128,8 @@ def building(
     seed: int,
 ) -> np.ndarray:
     """Facade colour with a grid of windows on every vertical face; plain roofs."""
-    grain = fbm(points, footprint, seed + 29, _FINE)
-    colour = albedo * (1.0 + 0.8 * grain)[:, None]
+    grain = fbm(points, footprint, seed + 29, _PLASTER)
+    colour = albedo * (1.0 + grain)[:, None]
     vertical = np.abs(normals[:, 1]) < 0.5
     along = np.where(np.abs(normals[:, 0]) > 0.5, points[:, 2], points[:, 0])
     height = ground - points[:, 1]
