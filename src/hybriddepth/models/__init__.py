@@ -1,0 +1,17 @@
+"""Networks, built by name.
+
+Depth-net contract: [0, 1] RGB images (B, 3, H, W) -> {scale s: sigmoid disparity
+(B, 1, H/2^s, W/2^s)} for s in 0..3; each net applies its own input normalisation and exposes
+``input_multiple`` (H and W must be multiples of it). Training, evaluation and inference never
+know which net they run.
+"""
+
+from hybriddepth.models import monodepth2, pose  # noqa: F401  (registers the nets)
+from hybriddepth.models.registry import (
+    create_depth_net,
+    create_pose_net,
+    list_depth_nets,
+    list_pose_nets,
+)
+
+__all__ = ["create_depth_net", "create_pose_net", "list_depth_nets", "list_pose_nets"]

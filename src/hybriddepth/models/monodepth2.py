@@ -1,0 +1,125 @@
+"""Monodepth2's depth network: a ResNet encoder and its multi-scale disparity decoder."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from hybriddepth.errors import ConfigError
+from hybriddepth.models.registry import register_depth_net
+from hybriddepth.models.resnet import ResnetEncoder
+
+NUM_SCALES = 4
+
+
+class ConvBlock(nn.Module):
+    """3x3 reflection-padded convolution followed by ELU."""
+
+    def __init__(self, in_channels: int, out_channels: int):
+        super().__init__()
+        self.conv = nn.Conv2d(in_channels, out_channels, 3, padding=1, padding_mode="reflect")
+        self.act = nn.ELU(inplace=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.act(self.conv(x))
+
+
+class DepthDecoder(nn.Module):
+    """Monodepth2's decoder: 5 features (strides 2..32) -> {s: sigmoid disparity at stride 2^s}.
+
+    For i = 4..0: conv, nearest x2 upsampling, concatenation with skip i-1, conv; scales 0-3
+    emit a 3x3 convolution to one channel and a sigmoid.
+    """
+
+    def __init__(
+        self, encoder_channels: Sequence[int], channels: Sequence[int] = (16, 32, 64, 128, 256)
+    ):
+        super().__init__()
+        enc, dec = list(encoder_channels), list(channels)
+        self.up_in = nn.ModuleList()
+        self.up_out = nn.ModuleList()
+        for i in range(5):
+            self.up_in.append(ConvBlock(enc[-1] if i == 4 else dec[i + 1], dec[i]))
+            self.up_out.append(ConvBlock(dec[i] + (enc[i - 1] if i > 0 else 0), dec[i]))
+        self.heads = nn.ModuleList(
+            nn.Conv2d(dec[s], 1, 3, padding=1, padding_mode="reflect") for s in range(NUM_SCALES)
+        )
+
+    def forward(self, features: Sequence[torch.Tensor]) -> dict[int, torch.Tensor]:
+        disps: dict[int, torch.Tensor] = {}
+        x = features[-1]
+        for i in range(4, -1, -1):
+            x = F.interpolate(self.up_in[i](x), scale_factor=2, mode="nearest")
+            if i > 0:
+                x = torch.cat([x, features[i - 1]], dim=1)
+            x = self.up_out[i](x)
+            if i < NUM_SCALES:
+                disps[i] = torch.sigmoid(self.heads[i](x))
+        return dict(sorted(disps.items()))
+
+
+class EncoderDecoderDepthNet(nn.Module):
+    """Any encoder + decoder under the depth-net contract.
+
+    Input: [0, 1] RGB (B, 3, H, W) with H and W multiples of ``input_multiple``.
+    Output: {scale s: sigmoid disparity (B, 1, H/2^s, W/2^s)} for s in 0..3 (see
+    ``hybriddepth.geometry.disp_to_depth`` for the depth it stands for).
+    """
+
+    input_multiple = 32
+    num_scales = NUM_SCALES
+
+    def __init__(self, encoder: nn.Module, decoder: nn.Module):
+        super().__init__()
+        self.encoder = encoder
+        self.decoder = decoder
+
+    def forward(self, images: torch.Tensor) -> dict[int, torch.Tensor]:
+        check_input_size(images, self.input_multiple, type(self).__name__)
+        return self.decoder(self.encoder(images))
+
+
+def check_input_size(images: torch.Tensor, multiple: int, what: str) -> None:
+    if images.ndim != 4 or images.shape[1] != 3:
+        raise ConfigError(f"{what} takes (B, 3, H, W) images, got shape {tuple(images.shape)}")
+    height, width = images.shape[-2:]
+    if height % multiple or width % multiple:
+        raise ConfigError(
+            f"{what} needs an image height and width that are multiples of {multiple}, "
+            f"got {height}x{width}; resize to e.g. {max(multiple, round(height / multiple) * multiple)}x"
+            f"{max(multiple, round(width / multiple) * multiple)}"
+        )
+
+
+def _monodepth2(
+    arch: str, pretrained: bool | str, decoder_channels=(16, 32, 64, 128, 256), **arch_kwargs
+):
+    encoder = ResnetEncoder(arch, pretrained, **arch_kwargs)
+    return EncoderDecoderDepthNet(encoder, DepthDecoder(encoder.channels, decoder_channels))
+
+
+@register_depth_net
+def monodepth2_r18(pretrained: bool | str = False) -> nn.Module:
+    """Monodepth2 with a ResNet-18 encoder (14.3M parameters)."""
+    return _monodepth2("resnet18", pretrained)
+
+
+@register_depth_net
+def monodepth2_r50(pretrained: bool | str = False) -> nn.Module:
+    """Monodepth2 with a ResNet-50 encoder."""
+    return _monodepth2("resnet50", pretrained)
+
+
+@register_depth_net
+def monodepth2_tiny() -> nn.Module:
+    """A ~0.1M-parameter Monodepth2 (one block per stage, narrow) for tests and quick demos."""
+    return _monodepth2(
+        "resnet18",
+        False,
+        decoder_channels=(8, 8, 16, 16, 32),
+        layers=(1, 1, 1, 1),
+        channels=(8, 16, 32, 64),
+    )

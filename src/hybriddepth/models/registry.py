@@ -1,0 +1,65 @@
+"""Build networks by name: one factory for depth nets, one for pose nets.
+
+A registered builder is a plain function returning an ``nn.Module``; its keyword arguments are
+the network's configuration, so presets and checkpoints can store ``(name, kwargs)`` and rebuild
+the exact architecture.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable
+from typing import Any
+
+from torch import nn
+
+from hybriddepth.errors import ConfigError
+
+_REGISTRIES: dict[str, dict[str, Callable[..., nn.Module]]] = {"depth": {}, "pose": {}}
+
+
+def _register(kind: str) -> Callable[[Callable[..., nn.Module]], Callable[..., nn.Module]]:
+    def decorator(builder: Callable[..., nn.Module]) -> Callable[..., nn.Module]:
+        name = builder.__name__
+        if name in _REGISTRIES[kind]:
+            raise ValueError(f"{kind} net {name!r} is registered twice")
+        _REGISTRIES[kind][name] = builder
+        return builder
+
+    return decorator
+
+
+register_depth_net = _register("depth")
+register_pose_net = _register("pose")
+
+
+def _create(kind: str, name: str, kwargs: dict[str, Any]) -> nn.Module:
+    registry = _REGISTRIES[kind]
+    if name not in registry:
+        raise ConfigError(f"unknown {kind} net {name!r}; registered: {', '.join(sorted(registry))}")
+    builder = registry[name]
+    accepted = inspect.signature(builder).parameters
+    unknown = sorted(set(kwargs) - set(accepted))
+    if unknown:
+        raise ConfigError(
+            f"{kind} net {name!r} has no option(s) {unknown}; it accepts {sorted(accepted)}"
+        )
+    return builder(**kwargs)
+
+
+def create_depth_net(name: str, **kwargs: Any) -> nn.Module:
+    """A registered depth net: [0, 1] images (B, 3, H, W) -> {scale s: disparity (B, 1, H/2^s, W/2^s)}."""
+    return _create("depth", name, kwargs)
+
+
+def create_pose_net(name: str, **kwargs: Any) -> nn.Module:
+    """A registered pose net: two [0, 1] frames (B, 6, H, W) in temporal order -> (axisangle, translation)."""
+    return _create("pose", name, kwargs)
+
+
+def list_depth_nets() -> list[str]:
+    return sorted(_REGISTRIES["depth"])
+
+
+def list_pose_nets() -> list[str]:
+    return sorted(_REGISTRIES["pose"])

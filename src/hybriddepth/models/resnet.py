@@ -1,0 +1,107 @@
+"""ResNet feature encoders on timm, with Monodepth2's input normalisation."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import timm
+import torch
+from torch import nn
+
+from hybriddepth.errors import ConfigError
+
+# Monodepth2 normalises every input this way (not with the ImageNet mean/std).
+MONODEPTH2_MEAN, MONODEPTH2_STD = 0.45, 0.225
+
+# The torchvision ImageNet weights Monodepth2 started from, by their timm names.
+IMAGENET_TAGS = {"resnet18": "resnet18.tv_in1k", "resnet50": "resnet50.tv_in1k"}
+
+
+def create_timm_features(
+    arch: str, pretrained: bool | str = False, in_chans: int = 3, **arch_kwargs
+) -> nn.Module:
+    """A timm ``features_only`` model returning its 5 stages (strides 2..32).
+
+    Args:
+        arch: timm architecture, e.g. ``"resnet18"``.
+        pretrained: False (random init), True (the ImageNet weights Monodepth2 used, fetched by
+            timm from its hub), or a local weights file (.safetensors or .pth/.bin state dict),
+            loaded by timm, which also adapts the first convolution to ``in_chans``.
+        in_chans: input channels (6 for a pose net on two stacked frames).
+        arch_kwargs: passed to the timm constructor (e.g. ``layers``, ``channels`` for tiny nets).
+    """
+    name = IMAGENET_TAGS.get(arch, arch)
+    # zero_init_last=False: torchvision's (and so Monodepth2's) initialisation; timm's default
+    # zeroes every block's last BatchNorm scale, which starts training from scratch with all
+    # residual branches switched off.
+    options = dict(
+        features_only=True,
+        out_indices=(0, 1, 2, 3, 4),
+        in_chans=in_chans,
+        zero_init_last=False,
+        **arch_kwargs,
+    )
+    if isinstance(pretrained, (str, Path)):
+        path = Path(pretrained)
+        if not path.is_file():
+            raise ConfigError(f"pretrained weights file {path} not found")
+        _check_weights_file(path, timm.create_model(name, pretrained=False, **options))
+        return timm.create_model(
+            name, pretrained=True, pretrained_cfg_overlay={"file": str(path)}, **options
+        )
+    if not pretrained:
+        return timm.create_model(name, pretrained=False, **options)
+    try:
+        return timm.create_model(name, pretrained=True, **options)
+    except Exception as err:  # timm raises hub/network errors of many types
+        raise ConfigError(
+            f"could not fetch the ImageNet weights of {name} ({type(err).__name__}: {err}). "
+            "Offline? Download them where you have a connection (timm.create_model"
+            f"('{name}', pretrained=True) caches them) or pass pretrained=<local .safetensors file>; "
+            "pretrained=false trains from scratch."
+        ) from err
+
+
+def _check_weights_file(path: Path, model: nn.Module) -> None:
+    """Refuses a weights file that would not fill ``model`` (timm loads non-strictly and only
+    warns, which would leave the encoder silently random). The classifier (``fc.*``) may be there;
+    the first convolution may have 3 channels where the model has more (timm adapts it)."""
+    if path.suffix == ".safetensors":
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="pt") as f:
+            shapes = {key: tuple(f.get_slice(key).get_shape()) for key in f.keys()}
+    else:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        shapes = {key: tuple(value.shape) for key, value in state.items() if torch.is_tensor(value)}
+    expected = {key: tuple(value.shape) for key, value in model.state_dict().items()}
+    missing = sorted(set(expected) - set(shapes))
+    first_conv = next(iter(expected))
+    wrong = [k for k in expected if k in shapes and k != first_conv and shapes[k] != expected[k]]
+    if missing or wrong:
+        detail = f"{len(missing)} tensors missing (e.g. {missing[0]})" if missing else ""
+        if wrong:
+            k = wrong[0]
+            detail += f"{'; ' if detail else ''}{len(wrong)} of the wrong shape (e.g. {k}: expected {expected[k]}, found {shapes[k]})"
+        raise ConfigError(
+            f"pretrained weights file {path} does not fit a {type(model).__name__} encoder: {detail}; "
+            "give the ImageNet state dict of the same timm architecture"
+        )
+
+
+class ResnetEncoder(nn.Module):
+    """ResNet trunk: [0, 1] images (B, C, H, W) -> 5 feature maps at strides 2, 4, 8, 16, 32."""
+
+    def __init__(
+        self,
+        arch: str = "resnet18",
+        pretrained: bool | str = False,
+        in_chans: int = 3,
+        **arch_kwargs,
+    ):
+        super().__init__()
+        self.body = create_timm_features(arch, pretrained, in_chans, **arch_kwargs)
+        self.channels: list[int] = self.body.feature_info.channels()
+
+    def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
+        return self.body((images - MONODEPTH2_MEAN) / MONODEPTH2_STD)

@@ -1,0 +1,206 @@
+"""Every registered net, forward and backward at a small size; the factory's errors; weight files.
+
+Tier 1 of the test plan: shapes, value ranges, finiteness, a gradient for every trainable
+parameter. One full-size test checks the 640x192 shapes and Monodepth2's parameter count.
+"""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+import timm
+import torch
+from safetensors.torch import save_file
+
+from hybriddepth.errors import ConfigError
+from hybriddepth.models import (
+    create_depth_net,
+    create_pose_net,
+    list_depth_nets,
+    list_pose_nets,
+)
+
+HEIGHT, WIDTH = 64, 96  # the deepest (stride-32) map is 2x3
+
+
+def _batch(name: str) -> int:
+    return 2 if name.endswith("_tiny") else 1  # two samples where it is cheap, to mix up none
+
+
+def _undo_zero_init(net: torch.nn.Module) -> None:
+    """timm zero-initialises the last BatchNorm scale of every residual block, which makes the
+    first-step gradient of the block's other layers exactly zero; set those scales to one so that
+    a zero gradient can only mean a broken path."""
+    for module in net.modules():
+        if isinstance(module, torch.nn.BatchNorm2d) and not module.weight.any():
+            torch.nn.init.ones_(module.weight)
+
+
+def _assert_every_parameter_has_a_gradient(net: torch.nn.Module) -> None:
+    trainable = [(n, p) for n, p in net.named_parameters() if p.requires_grad]
+    assert trainable, "the net has no trainable parameters"
+    missing = [n for n, p in trainable if p.grad is None]
+    assert not missing, f"{len(missing)} parameters received no gradient: {missing}"
+    not_finite = [n for n, p in trainable if not torch.isfinite(p.grad).all()]
+    assert not not_finite, f"non-finite gradients: {not_finite}"
+    zero = [n for n, p in trainable if not p.grad.abs().sum() > 0]
+    assert not zero, f"all-zero gradients: {zero}"
+
+
+def test_the_registries_hold_the_documented_nets():
+    assert {"monodepth2_r18", "monodepth2_r50", "monodepth2_tiny"} <= set(list_depth_nets())
+    assert {"posenet_r18", "posenet_tiny"} <= set(list_pose_nets())
+
+
+@pytest.mark.parametrize("name", list_depth_nets())
+def test_depth_net_forward_backward(name):
+    torch.manual_seed(0)
+    batch, height, width = _batch(name), HEIGHT, WIDTH
+    net = create_depth_net(name).train()
+    _undo_zero_init(net)
+    assert net.input_multiple == 32
+    images = torch.rand(batch, 3, height, width)
+
+    disps = net(images)
+
+    assert sorted(disps) == [0, 1, 2, 3]
+    for scale, disp in disps.items():
+        assert disp.shape == (batch, 1, height // 2**scale, width // 2**scale), scale
+        assert torch.isfinite(disp).all(), scale
+        assert disp.min() > 0 and disp.max() < 1, f"scale {scale}: not a sigmoid disparity"
+    loss = sum(disp.mean() for disp in disps.values())
+    loss.backward()
+    _assert_every_parameter_has_a_gradient(net)
+
+
+@pytest.mark.parametrize("name", list_pose_nets())
+def test_pose_net_forward_backward(name):
+    torch.manual_seed(0)
+    batch, height, width = _batch(name), HEIGHT, WIDTH
+    net = create_pose_net(name).train()
+    _undo_zero_init(net)
+    pair = torch.rand(batch, 6, height, width)
+
+    axisangle, translation = net(pair)
+
+    assert axisangle.shape == (batch, 1, 3)
+    assert translation.shape == (batch, 1, 3)
+    assert torch.isfinite(axisangle).all() and torch.isfinite(translation).all()
+    (axisangle.square().sum() + translation.square().sum()).backward()
+    _assert_every_parameter_has_a_gradient(net)
+
+
+@pytest.mark.parametrize(("height", "width"), [(64, 100), (70, 96)])
+def test_depth_net_rejects_a_size_that_is_not_a_multiple_of_32(height, width):
+    net = create_depth_net("monodepth2_tiny")
+    with pytest.raises(ConfigError, match=rf"multiples of 32.*got {height}x{width}"):
+        net(torch.rand(1, 3, height, width))
+
+
+def _re_shape(shape: tuple[int, ...]) -> str:
+    return r"\(" + r", ".join(map(str, shape)) + r"\)"
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 64, 96), (1, 4, 64, 96), (3, 64, 96)])
+def test_depth_net_rejects_a_wrong_channel_count(shape):
+    net = create_depth_net("monodepth2_tiny")
+    with pytest.raises(ConfigError, match=r"\(B, 3, H, W\).*" + _re_shape(shape)):
+        net(torch.rand(*shape))
+
+
+def test_unknown_net_name_lists_the_registered_ones():
+    with pytest.raises(ConfigError, match=r"unknown depth net 'monodepth3'") as err:
+        create_depth_net("monodepth3")
+    for name in list_depth_nets():
+        assert name in str(err.value)
+    with pytest.raises(ConfigError, match=r"unknown pose net 'posenet_r34'") as err:
+        create_pose_net("posenet_r34")
+    for name in list_pose_nets():
+        assert name in str(err.value)
+
+
+def test_unknown_option_is_named():
+    with pytest.raises(ConfigError, match=r"no option\(s\) \['width'\].*accepts \['pretrained'\]"):
+        create_depth_net("monodepth2_r18", width=8)
+    with pytest.raises(ConfigError, match=r"posenet_tiny.*no option\(s\) \['pretrained'\]"):
+        create_pose_net("posenet_tiny", pretrained=False)
+
+
+@pytest.mark.parametrize(
+    ("create", "name"), [(create_depth_net, "monodepth2_r18"), (create_pose_net, "posenet_r18")]
+)
+def test_pretrained_true_offline_says_what_to_do(create, name, tmp_path, monkeypatch):
+    # An empty hub cache, so weights cached on this machine cannot make the fetch succeed.
+    import huggingface_hub.constants
+
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(tmp_path))
+    with pytest.raises(ConfigError, match=r"ImageNet weights of resnet18.*Offline\?") as err:
+        create(name, pretrained=True)
+    assert "pretrained=<local .safetensors file>" in str(err.value)
+    assert "pretrained=false" in str(err.value)
+
+
+@pytest.fixture(scope="module")
+def resnet18_weights(tmp_path_factory):
+    """A random timm ResNet-18 (with its classifier) saved as a .safetensors state dict."""
+    torch.manual_seed(1)
+    state = timm.create_model("resnet18", num_classes=1000).state_dict()
+    path = tmp_path_factory.mktemp("weights") / "resnet18.safetensors"
+    save_file(state, str(path))
+    return path, state
+
+
+def test_depth_net_loads_a_local_weights_file(resnet18_weights):
+    path, state = resnet18_weights
+    net = create_depth_net("monodepth2_r18", pretrained=str(path))
+    body = net.encoder.body.state_dict()
+    for key in ("conv1.weight", "bn1.running_var", "layer1.0.conv1.weight", "layer4.1.bn2.bias"):
+        torch.testing.assert_close(body[key], state[key], rtol=0, atol=0, msg=key)
+
+
+def test_pose_net_adapts_the_local_conv1_to_six_channels(resnet18_weights):
+    path, state = resnet18_weights
+    net = create_pose_net("posenet_r18", pretrained=path)  # a Path works as well as a str
+    conv1 = net.encoder.body.conv1.weight.detach()
+    original = state["conv1.weight"]
+    assert conv1.shape == (64, 6, 7, 7)
+    # timm repeats the RGB filters over both frames and scales them by 3 / in_chans, so the
+    # response to two identical frames equals the original response to one.
+    torch.testing.assert_close(conv1[:, :3], conv1[:, 3:], rtol=0, atol=0)
+    torch.testing.assert_close(conv1[:, :3], original * 0.5)
+    torch.testing.assert_close(
+        net.encoder.body.state_dict()["layer1.0.conv1.weight"], state["layer1.0.conv1.weight"]
+    )
+
+
+def test_missing_weights_file_is_a_config_error(tmp_path):
+    missing = tmp_path / "no_such.safetensors"
+    with pytest.raises(
+        ConfigError, match=re.escape(f"pretrained weights file {missing} not found")
+    ):
+        create_depth_net("monodepth2_r18", pretrained=str(missing))
+
+
+def test_weights_file_with_foreign_keys_is_refused(resnet18_weights, tmp_path):
+    _, state = resnet18_weights
+    prefixed = tmp_path / "prefixed.safetensors"
+    save_file({f"encoder.body.{k}": v for k, v in state.items()}, str(prefixed))
+    with pytest.raises(ConfigError, match=r"prefixed\.safetensors"):
+        create_depth_net("monodepth2_r18", pretrained=str(prefixed))
+
+
+@pytest.mark.slow
+def test_monodepth2_r18_at_full_size():
+    net = create_depth_net("monodepth2_r18").eval()
+    assert sum(p.numel() for p in net.parameters()) == 14_329_236
+    with torch.no_grad():
+        disps = net(torch.rand(1, 3, 192, 640))
+    assert {s: tuple(d.shape) for s, d in disps.items()} == {
+        0: (1, 1, 192, 640),
+        1: (1, 1, 96, 320),
+        2: (1, 1, 48, 160),
+        3: (1, 1, 24, 80),
+    }
+    assert all(torch.isfinite(d).all() for d in disps.values())
