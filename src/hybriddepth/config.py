@@ -1,0 +1,281 @@
+"""Typed run configuration: defaults here, YAML presets over them, ``key.sub=value`` overrides last.
+
+A preset may start from another with ``base: <preset name or file>``. Unknown keys and values of
+the wrong type stop with a message naming the key; the merged result is written into every run
+directory, with the code revision, so a run can be repeated exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import types
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from hybriddepth.errors import ConfigError
+
+
+@dataclass
+class DataConfig:
+    data_path: str = "kitti_data"  # KITTI raw root, holding the <date> folders
+    train_split: str = "eigen_zhou/train"  # a shipped split ("name/which") or a split file
+    val_split: str = "eigen_zhou/val"  # likewise; "" skips validation
+    height: int = 192  # network input height (multiple of the net's input_multiple)
+    width: int = 640  # network input width
+    frame_ids: list[int] = field(
+        default_factory=lambda: [0, -1, 1]
+    )  # target first, then temporal sources
+    stereo: bool = False  # add the stereo partner as a source (M+S; S alone with frame_ids [0])
+    batch_size: int = 12  # per device
+    num_workers: int = 4  # data-loading processes per device
+    img_ext: str | None = None  # png | jpg | None to detect what is on disk
+    val_depth: bool = True  # load LiDAR depth in validation for depth metrics
+    depth_shape: list[int] = field(
+        default_factory=lambda: [375, 1242]
+    )  # validation depth size (H, W)
+
+
+@dataclass
+class ModelConfig:
+    depth_net: str = (
+        "monodepth2_r18"  # a registered depth net (hybriddepth.models.list_depth_nets())
+    )
+    depth_args: dict[str, Any] = field(default_factory=lambda: {"pretrained": True})  # its options
+    pose_net: str = "posenet_r18"  # a registered pose net
+    pose_args: dict[str, Any] = field(default_factory=lambda: {"pretrained": True})
+    min_depth: float = 0.1  # m, disparity 1
+    max_depth: float = 100.0  # m, disparity 0
+
+
+@dataclass
+class LossConfig:
+    automask: bool = True  # Monodepth2's auto-masking of static pixels
+    smoothness_weight: float = 1e-3  # edge-aware smoothness weight (divided by 2^scale)
+
+
+@dataclass
+class OptimConfig:
+    optimizer: str = "adam"  # adam | adamw
+    lr: float = 1e-4
+    weight_decay: float = 0.0
+    epochs: int = 20
+    lr_step_epochs: int = 15  # StepLR step size in epochs
+    lr_gamma: float = 0.1  # StepLR decay factor
+
+
+@dataclass
+class TrainerConfig:
+    accelerator: str = "auto"  # cpu | gpu | auto
+    devices: int | str = "auto"  # devices per node
+    num_nodes: int = 1
+    strategy: str = "auto"  # auto | ddp | ...
+    precision: str = "32-true"  # 32-true | 16-mixed | bf16-mixed
+    max_steps: int = -1  # stop after this many optimiser steps (-1: run all epochs)
+    limit_train_batches: float | int = 1.0  # fraction (float) or number (int) of batches per epoch
+    limit_val_batches: float | int = 1.0
+    log_every_n_steps: int = 50
+    image_log_every_n_steps: int = 250  # TensorBoard image panels
+    progress_bar: bool = True
+
+
+@dataclass
+class RunConfig:
+    name: str = "monodepth2_r18"  # run name; the run directory defaults to runs/<name>
+    run_dir: str | None = None  # where config, logs and checkpoints go
+    seed: int = 0
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+
+    @property
+    def directory(self) -> Path:
+        return Path(self.run_dir) if self.run_dir else Path("runs") / self.name
+
+
+def list_presets() -> list[str]:
+    return sorted(
+        p.name.removesuffix(".yaml")
+        for p in resources.files("hybriddepth.configs").iterdir()
+        if p.name.endswith(".yaml")
+    )
+
+
+def _preset_path(name_or_path: str) -> Path:
+    path = Path(name_or_path)
+    if path.suffix in (".yaml", ".yml"):
+        if not path.is_file():
+            raise ConfigError(f"config file {path} not found")
+        return path
+    packaged = Path(str(resources.files("hybriddepth.configs") / f"{name_or_path}.yaml"))
+    if not packaged.is_file():
+        raise ConfigError(
+            f"unknown preset {name_or_path!r}; presets: {', '.join(list_presets())} (or a .yaml file)"
+        )
+    return packaged
+
+
+def _read_yaml(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """A preset file as a dict, with its ``base`` chain merged under it."""
+    if path.resolve() in seen:
+        raise ConfigError(f"{path}: 'base' presets form a cycle: {' -> '.join(map(str, seen))}")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML ({err})") from err
+    if not isinstance(data, dict):
+        raise ConfigError(
+            f"{path}: a config file must be a mapping of keys, got {type(data).__name__}"
+        )
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    base_path = Path(str(base))
+    if base_path.suffix in (".yaml", ".yml") and not base_path.is_absolute():
+        base_path = path.parent / base_path  # relative to the preset that names it
+    return _merge(_read_yaml(_preset_path(str(base_path)), (*seen, path.resolve())), data)
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict) and key not in _OPAQUE:
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+_OPAQUE = {"depth_args", "pose_args"}  # net options replace each other whole (they differ per net)
+
+
+def parse_override(text: str) -> dict[str, Any]:
+    """``"optim.lr=2e-4"`` -> ``{"optim": {"lr": 0.0002}}`` (the value is parsed as YAML)."""
+    key, eq, value = text.partition("=")
+    if not eq or not key.strip():
+        raise ConfigError(f"override {text!r} must look like key.sub=value, e.g. optim.lr=2e-4")
+    nested: Any = yaml.safe_load(value) if value.strip() else ""  # "key=" means the empty string
+    for part in reversed(key.strip().split(".")):
+        nested = {part: nested}
+    return nested
+
+
+def _check_type(value: Any, hint: Any, key: str) -> Any:
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        options = typing.get_args(hint)
+        # An exact type first: for ``float | int``, 1 must stay the int 1 (one batch), not 1.0.
+        exact = [o for o in options if isinstance(o, type) and type(value) is o]
+        for option in exact + [o for o in options if o not in exact]:
+            try:
+                return _check_type(value, option, key)
+            except ConfigError:
+                continue
+        raise ConfigError(f"config key {key!r}: {value!r} is not of type {_describe(hint)}")
+    if hint is type(None):
+        if value is None:
+            return None
+    elif hint is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if isinstance(value, str):  # YAML 1.1 reads "3e-4" (no dot) as a string
+            try:
+                return float(value)
+            except ValueError:
+                pass
+    elif hint is Any:
+        return value
+    elif origin is list:
+        (item,) = typing.get_args(hint)
+        if isinstance(value, list):
+            return [_check_type(v, item, f"{key}[{i}]") for i, v in enumerate(value)]
+    elif origin is dict:
+        if isinstance(value, dict):
+            return dict(value)
+    elif isinstance(value, hint) and not (hint is int and isinstance(value, bool)):
+        return value
+    raise ConfigError(f"config key {key!r}: {value!r} is not of type {_describe(hint)}")
+
+
+def _describe(hint: Any) -> str:
+    return (
+        str(hint).replace("typing.", "")
+        if typing.get_origin(hint)
+        else getattr(hint, "__name__", str(hint))
+    )
+
+
+def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    hints = typing.get_type_hints(cls)
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        where = f"under {prefix.rstrip('.')!r}" if prefix else "at the top level"
+        raise ConfigError(
+            f"unknown config key(s) {[prefix + k for k in unknown]}; valid keys {where}: {sorted(fields)}"
+        )
+    values = {}
+    for name, value in data.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            if not isinstance(value, dict):
+                raise ConfigError(f"config key {prefix + name!r} must be a mapping")
+            values[name] = _build(hint, value, f"{prefix}{name}.")
+        else:
+            values[name] = _check_type(value, hint, prefix + name)
+    return cls(**values)
+
+
+def load_config(preset: str | None = None, overrides: list[str] = ()) -> RunConfig:
+    """Defaults, then the preset (name or .yaml path), then ``key=value`` overrides."""
+    data = _read_yaml(_preset_path(preset)) if preset else {}
+    for text in overrides:
+        data = _merge(data, parse_override(text))
+    return _build(RunConfig, data, "")
+
+
+def config_to_dict(config: RunConfig) -> dict[str, Any]:
+    return dataclasses.asdict(config)
+
+
+def config_from_dict(data: dict[str, Any]) -> RunConfig:
+    return _build(RunConfig, data, "")
+
+
+def code_revision() -> str:
+    """The git revision of the package source (with '+dirty' for local changes), else its version."""
+    from hybriddepth import __version__
+
+    root = Path(__file__).resolve().parents[2]
+    try:
+        rev = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=10,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=10,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return __version__
+    return rev + ("+dirty" if dirty else "")
+
+
+def save_config(config: RunConfig, path: Path) -> None:
+    """Writes the merged config as YAML, headed by the code revision."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = yaml.safe_dump(config_to_dict(config), sort_keys=False)
+    path.write_text(f"# hybrid-depth {code_revision()}\n{text}")

@@ -1,0 +1,29 @@
+# The demo: Monodepth2-R18 from scratch on the procedural world (small preset, 320x96), trained
+# on stereo pairs (Monodepth2's "S" mode), a few minutes on a 2-core CPU. Stereo converges in
+# minutes from random weights; monocular training from scratch needs far longer (see the README).
+# Paths are set by `hybrid-depth demo`.
+base: monodepth2_r18
+name: demo
+data:
+  data_path: world/kitti
+  train_split: world/splits/synthetic/train_files.txt
+  val_split: world/splits/synthetic/val_files.txt
+  height: 96
+  width: 320
+  frame_ids: [0]
+  stereo: true
+  batch_size: 4
+  num_workers: 2
+  depth_shape: [192, 640]
+model:
+  depth_args: {pretrained: false}
+  pose_args: {pretrained: false}
+optim:
+  lr: 2.0e-4
+  epochs: 5
+  lr_step_epochs: 4
+trainer:
+  accelerator: cpu
+  devices: 1
+  log_every_n_steps: 5
+  image_log_every_n_steps: 25

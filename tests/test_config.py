@@ -1,0 +1,263 @@
+"""The typed run configuration: presets, ``base`` inheritance, overrides, errors, saving."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+import yaml
+
+from hybriddepth.config import (
+    RunConfig,
+    config_from_dict,
+    config_to_dict,
+    list_presets,
+    load_config,
+    parse_override,
+    save_config,
+)
+from hybriddepth.errors import ConfigError
+from hybriddepth.models import list_depth_nets, list_pose_nets
+
+
+def _write(path, text):
+    path.write_text(text)
+    return path
+
+
+def test_the_documented_presets_ship():
+    assert {"demo", "monodepth2_ms_r18", "monodepth2_r18", "monodepth2_r50", "tiny"} <= set(
+        list_presets()
+    )
+
+
+@pytest.mark.parametrize("preset", list_presets())
+def test_every_preset_loads_and_names_registered_nets(preset):
+    config = load_config(preset)
+    assert isinstance(config, RunConfig)
+    assert config.name == preset
+    assert config.model.depth_net in list_depth_nets()
+    assert config.model.pose_net in list_pose_nets()
+
+
+def test_no_preset_gives_the_defaults():
+    assert load_config() == RunConfig()
+    assert load_config(None, []) == RunConfig()
+
+
+def test_base_inheritance():
+    r18, r50 = load_config("monodepth2_r18"), load_config("monodepth2_r50")
+    assert r50.name == "monodepth2_r50"
+    assert r50.model.depth_net == "monodepth2_r50"
+    assert r50.model.pose_net == r18.model.pose_net == "posenet_r18"
+    assert r50.optim == r18.optim
+    assert r50.optim.lr == pytest.approx(1e-4)
+    assert r50.data == r18.data
+    # A preset overrides single nested keys and keeps its base's others.
+    ms = load_config("monodepth2_ms_r18")
+    assert ms.data.stereo is True and r18.data.stereo is False
+    assert ms.data.frame_ids == r18.data.frame_ids == [0, -1, 1]
+
+
+def test_net_options_replace_each_other_whole():
+    # tiny's nets take no "pretrained" option, so its {} must not inherit its base's
+    # {pretrained: true}.
+    assert load_config("monodepth2_r18").model.depth_args == {"pretrained": True}
+    assert load_config("tiny").model.depth_args == {}
+    assert load_config("tiny").model.pose_args == {}
+
+
+def test_overrides_of_nested_keys():
+    config = load_config(
+        "tiny",
+        [
+            "optim.lr=3e-4",  # YAML 1.1 reads this as a string; the float field converts it
+            "data.frame_ids=[0, -2, 2]",
+            "data.height=128",
+            "loss.automask=false",
+            "trainer.devices=2",
+            "data.val_split=",  # an empty value is the empty string (no validation)
+            "data.img_ext=jpg",
+            "model.depth_args={pretrained: false}",
+        ],
+    )
+    assert config.optim.lr == 3e-4 and type(config.optim.lr) is float
+    assert config.data.frame_ids == [0, -2, 2]
+    assert config.data.height == 128
+    assert config.loss.automask is False
+    assert config.trainer.devices == 2
+    assert config.data.val_split == ""
+    assert config.data.img_ext == "jpg"
+    assert config.model.depth_args == {"pretrained": False}
+    # The keys not overridden keep the preset's values; the later override wins.
+    assert config.data.width == 192
+    assert load_config("tiny", ["optim.lr=1", "optim.lr=2e-3"]).optim.lr == 2e-3
+    assert load_config("tiny", ["data.img_ext=png", "data.img_ext=null"]).data.img_ext is None
+
+
+def test_parse_override():
+    assert parse_override("optim.lr=2e-4") == {"optim": {"lr": "2e-4"}}
+    assert parse_override("data.frame_ids=[0, 1]") == {"data": {"frame_ids": [0, 1]}}
+    assert parse_override("name=a=b") == {"name": "a=b"}
+
+
+@pytest.mark.parametrize("text", ["optim.lr", "optim.lr 2e-4", "=3", " =3"])
+def test_malformed_override(text):
+    with pytest.raises(ConfigError, match=r"must look like key\.sub=value"):
+        load_config("tiny", [text])
+
+
+@pytest.mark.parametrize(
+    ("override", "key", "valid"),
+    [
+        ("optimiser.lr=1", "optimiser", ["data", "model", "optim", "trainer"]),
+        ("optim.lrr=1", "optim.lrr", ["lr", "lr_gamma", "optimizer", "weight_decay"]),
+        ("data.hieght=96", "data.hieght", ["height", "width", "frame_ids"]),
+    ],
+)
+def test_unknown_key_names_the_dotted_key_and_the_valid_ones(override, key, valid):
+    with pytest.raises(ConfigError, match=re.escape(f"unknown config key(s) [{key!r}]")) as err:
+        load_config("tiny", [override])
+    message = str(err.value)
+    where = f"under {key.rpartition('.')[0]!r}" if "." in key else "at the top level"
+    assert f"valid keys {where}" in message
+    for name in valid:
+        assert repr(name) in message
+
+
+def test_unknown_key_in_a_preset_file(tmp_path):
+    path = _write(tmp_path / "bad.yaml", "base: tiny\nloss:\n  smoothnes_weight: 1.0e-3\n")
+    with pytest.raises(ConfigError, match=r"\['loss\.smoothnes_weight'\].*'smoothness_weight'"):
+        load_config(str(path))
+
+
+@pytest.mark.parametrize(
+    ("override", "key"),
+    [
+        ("data.height=abc", "data.height"),  # str for int
+        ("data.height=true", "data.height"),  # bool for int
+        ("data.height=96.0", "data.height"),  # float for int
+        ("seed=1.5", "seed"),
+        ("optim.lr=fast", "optim.lr"),  # str for float
+        ("optim.lr=true", "optim.lr"),  # bool for float
+        ("loss.automask=1", "loss.automask"),  # int for bool
+        ("name=7", "name"),  # int for str
+        ("data.frame_ids=[0, x]", "data.frame_ids[1]"),  # the offending list item
+        ("data.frame_ids=0", "data.frame_ids"),  # a scalar for a list
+        ("model.depth_args=3", "model.depth_args"),
+        ("trainer.devices=[1]", "trainer.devices"),  # neither int nor str
+    ],
+)
+def test_wrong_type_names_the_key(override, key):
+    with pytest.raises(ConfigError, match=re.escape(f"config key {key!r}: ")):
+        load_config("tiny", [override])
+
+
+def test_a_section_must_be_a_mapping():
+    with pytest.raises(ConfigError, match=r"config key 'optim' must be a mapping"):
+        load_config("tiny", ["optim=3"])
+
+
+def test_unknown_preset_lists_the_presets():
+    with pytest.raises(ConfigError, match=r"unknown preset 'monodepth9'") as err:
+        load_config("monodepth9")
+    for name in list_presets():
+        assert name in str(err.value)
+    with pytest.raises(ConfigError, match=r"config file nowhere\.yaml not found"):
+        load_config("nowhere.yaml")
+
+
+def test_yaml_file_preset_with_a_shipped_base(tmp_path):
+    path = _write(
+        tmp_path / "mine.yaml",
+        "base: monodepth2_r18\nname: mine\ndata:\n  height: 96\n  width: 320\noptim:\n  lr: 2.0e-4\n",
+    )
+    config = load_config(str(path), ["optim.epochs=3"])
+    r18 = load_config("monodepth2_r18")
+    assert config.name == "mine"
+    assert (config.data.height, config.data.width) == (96, 320)
+    assert config.optim.lr == 2e-4 and config.optim.epochs == 3
+    assert config.data.frame_ids == r18.data.frame_ids
+    assert config.model == r18.model
+    assert config.optim.lr_step_epochs == r18.optim.lr_step_epochs
+
+
+def test_a_base_chain_through_files(tmp_path):
+    first = _write(tmp_path / "first.yaml", "base: tiny\nseed: 3\n")
+    second = _write(tmp_path / "second.yaml", f"base: {first}\nname: second\n")
+    config = load_config(str(second))
+    assert (config.name, config.seed, config.model.depth_net) == ("second", 3, "monodepth2_tiny")
+
+
+def test_a_relative_base_file_is_found_next_to_its_preset(tmp_path, monkeypatch):
+    presets = tmp_path / "presets"
+    presets.mkdir()
+    _write(presets / "parent.yaml", "base: tiny\nseed: 5\n")
+    child = _write(presets / "child.yaml", "base: parent.yaml\nname: child\n")
+    monkeypatch.chdir(tmp_path)
+    assert load_config(str(child)).seed == 5
+
+
+def test_a_base_cycle_is_refused(tmp_path):
+    a, b = tmp_path / "a.yaml", tmp_path / "b.yaml"
+    _write(a, f"base: {b}\nseed: 1\n")
+    _write(b, f"base: {a}\nseed: 2\n")
+    with pytest.raises(ConfigError, match=r"'base' presets form a cycle"):
+        load_config(str(a))
+    selfish = _write(tmp_path / "self.yaml", f"base: {tmp_path / 'self.yaml'}\n")
+    with pytest.raises(ConfigError, match=r"self\.yaml: 'base' presets form a cycle"):
+        load_config(str(selfish))
+
+
+def test_invalid_yaml_names_the_file(tmp_path):
+    path = _write(tmp_path / "broken.yaml", "data:\n  height: [96\n")
+    with pytest.raises(ConfigError, match=re.escape(f"{path}: not valid YAML")):
+        load_config(str(path))
+
+
+def test_a_yaml_that_is_not_a_mapping(tmp_path):
+    path = _write(tmp_path / "list.yaml", "- 1\n- 2\n")
+    with pytest.raises(ConfigError, match=re.escape(f"{path}: a config file must be a mapping")):
+        load_config(str(path))
+
+
+def test_an_empty_yaml_gives_the_defaults(tmp_path):
+    assert load_config(str(_write(tmp_path / "empty.yaml", ""))) == RunConfig()
+
+
+def test_a_fractional_batch_limit_stays_a_float():
+    # Lightning reads an int as a number of batches and a float as a fraction of the epoch.
+    config = load_config("tiny", ["trainer.limit_val_batches=0.25"])
+    assert config.trainer.limit_val_batches == 0.25
+
+
+def test_an_int_batch_limit_is_not_turned_into_a_fraction():
+    config = load_config("tiny", ["trainer.limit_train_batches=1", "trainer.limit_val_batches=5"])
+    assert type(config.trainer.limit_train_batches) is int
+    assert type(config.trainer.limit_val_batches) is int
+
+
+def test_save_config_round_trips(tmp_path):
+    config = load_config(
+        "tiny",
+        ["optim.lr=3e-4", "data.frame_ids=[0, -1, 1, 2]", "run_dir=somewhere", "seed=7"],
+    )
+    path = tmp_path / "run" / "config.yaml"  # the folder does not exist yet
+    save_config(config, path)
+
+    text = path.read_text()
+    first_line = text.splitlines()[0]
+    assert first_line.startswith("# hybrid-depth ")
+    assert len(first_line) > len("# hybrid-depth ")  # a revision or version follows
+    data = yaml.safe_load(text)
+    assert data == config_to_dict(config)
+    assert config_from_dict(data) == config
+    assert load_config(str(path)) == config  # the written file is itself a preset
+    assert config_from_dict(config_to_dict(RunConfig())) == RunConfig()
+
+
+def test_config_from_dict_checks_like_load_config():
+    with pytest.raises(ConfigError, match=r"\['data\.hight'\]"):
+        config_from_dict({"data": {"hight": 1}})
+    with pytest.raises(ConfigError, match=r"config key 'optim\.epochs'"):
+        config_from_dict({"optim": {"epochs": "many"}})
