@@ -1,0 +1,134 @@
+"""Our own weight files: safetensors with the architecture in the metadata, written atomically.
+
+A network file holds the state dict plus ``{"format", "kind", "name", "kwargs", ...}`` metadata,
+enough to rebuild the exact architecture by name. Nothing is ever unpickled: Lightning training
+checkpoints are resumed with ``weights_only=True``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, safe_open, save_file
+from torch import nn
+
+from hybriddepth.errors import ConfigError, DataError
+from hybriddepth.models import create_depth_net, create_pose_net
+
+FORMAT = "hybriddepth/1"
+DEPTH_FILE, POSE_FILE = "depth_net.safetensors", "pose_net.safetensors"
+
+
+def atomic_write(path: Path, write) -> None:
+    """Calls ``write(temporary_path)`` then renames it onto ``path``: readers never see half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(handle)
+    try:
+        write(temporary)
+        os.chmod(temporary, 0o644)
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+def save_network(
+    path: str | Path, net: nn.Module, kind: str, name: str, kwargs: dict[str, Any], **extra: Any
+) -> Path:
+    """Writes ``net``'s weights and how to rebuild it (``kind`` "depth" or "pose", registry ``name``,
+    builder ``kwargs``; ``extra`` e.g. the training resolution and depth range)."""
+    path = Path(path)
+    metadata = {"format": FORMAT, "kind": kind, "name": name, "kwargs": json.dumps(kwargs)}
+    metadata.update({key: json.dumps(value) for key, value in extra.items()})
+    state = {k: v.detach().contiguous().cpu() for k, v in net.state_dict().items()}
+    atomic_write(path, lambda tmp: save_file(state, tmp, metadata=metadata))
+    return path
+
+
+def read_metadata(path: str | Path) -> dict[str, Any]:
+    """The metadata of a network file, JSON values decoded."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: weights file not found")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            raw = f.metadata() or {}
+    except (SafetensorError, OSError, ValueError) as err:
+        raise DataError(f"{path}: not a safetensors file ({err})") from err
+    if raw.get("format") != FORMAT:
+        raise DataError(
+            f"{path}: not a hybrid-depth network file (metadata format {raw.get('format')!r}, expected {FORMAT!r}); "
+            "export one with hybrid-depth train (it writes depth_net.safetensors into the run directory)"
+        )
+    missing = [k for k in ("kind", "name", "kwargs") if k not in raw]
+    if missing:
+        raise DataError(
+            f"{path}: incomplete hybrid-depth metadata, missing {missing}; re-export the network"
+        )
+    try:
+        return {
+            k: (v if k in ("format", "kind", "name") else json.loads(v)) for k, v in raw.items()
+        }
+    except json.JSONDecodeError as err:
+        raise DataError(
+            f"{path}: corrupt hybrid-depth metadata ({err}); re-export the network"
+        ) from err
+
+
+def _load_state(
+    net: nn.Module, state: dict[str, torch.Tensor], source: str, description: str
+) -> None:
+    expected = net.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    wrong = [k for k in expected if k in state and state[k].shape != expected[k].shape]
+    if missing or unexpected or wrong:
+        details = []
+        if missing:
+            details.append(f"{len(missing)} missing (e.g. {missing[0]})")
+        if unexpected:
+            details.append(f"{len(unexpected)} unexpected (e.g. {unexpected[0]})")
+        if wrong:
+            k = wrong[0]
+            details.append(
+                f"{len(wrong)} of the wrong shape (e.g. {k}: expected {tuple(expected[k].shape)}, found {tuple(state[k].shape)})"
+            )
+        raise DataError(f"{source}: its weights do not fit {description}: {'; '.join(details)}")
+    net.load_state_dict(state)
+
+
+def load_network(path: str | Path, kind: str = "depth") -> tuple[nn.Module, dict[str, Any]]:
+    """Rebuilds the network stored in ``path`` and loads its weights; returns ``(net, metadata)``."""
+    path = Path(path)
+    meta = read_metadata(path)
+    if meta["kind"] != kind:
+        raise DataError(f"{path}: holds a {meta['kind']} net, expected a {kind} net")
+    create = create_depth_net if kind == "depth" else create_pose_net
+    net = create(meta["name"], **meta["kwargs"])
+    _load_state(net, load_file(str(path)), str(path), f"a {meta['name']} {meta['kwargs']}")
+    return net.eval(), meta
+
+
+def resolve_network_file(checkpoint: str | Path, kind: str = "depth") -> Path:
+    """A network file from a path that is one, or a run directory holding one."""
+    checkpoint = Path(checkpoint)
+    if checkpoint.is_dir():
+        candidate = checkpoint / (DEPTH_FILE if kind == "depth" else POSE_FILE)
+        if not candidate.is_file():
+            raise DataError(
+                f"{checkpoint}: run directory without {candidate.name}; has training finished?"
+            )
+        return candidate
+    if checkpoint.suffix == ".ckpt":
+        raise ConfigError(
+            f"{checkpoint}: a Lightning training checkpoint; pass the run directory or its "
+            f"{DEPTH_FILE} (exported from the checkpoint at every epoch end)"
+        )
+    return checkpoint
