@@ -1,0 +1,172 @@
+"""Running a trained network over a split and scoring it: depth (Eigen) and pose (ATE)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from hybriddepth.checkpoint import load_network, resolve_network_file
+from hybriddepth.data.kitti import (
+    KittiOdomDataset,
+    KittiRawDataset,
+    load_ground_truth,
+    load_ground_truth_lines,
+    read_poses_file,
+    read_split_file,
+)
+from hybriddepth.errors import DataError
+from hybriddepth.eval.pose import evaluate_pose_snippets
+from hybriddepth.eval.protocol import evaluate_depth_maps, get_protocol, post_process_disparity
+from hybriddepth.geometry import transformation_from_parameters
+
+
+def _device(device: str | None) -> torch.device:
+    return torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+
+
+@torch.no_grad()
+def predict_disparities(
+    net: torch.nn.Module,
+    dataset: KittiRawDataset,
+    batch_size: int = 8,
+    post_process: bool = False,
+    device: str | None = None,
+    num_workers: int = 0,
+    progress: bool = True,
+) -> list[np.ndarray]:
+    """Scale-0 sigmoid disparities (h, w) of every sample, optionally post-processed (the average
+    with the prediction of the mirrored image, blended at the borders)."""
+    device = _device(device)
+    net = net.to(device).eval()
+    out: list[np.ndarray] = []
+    loader = DataLoader(dataset, batch_size=batch_size, num_workers=num_workers)
+    for batch in tqdm(loader, desc="predicting", unit="batch", disable=not progress):
+        images = batch["color"][0][:, 0].to(device)
+        disp = net(images)[0][:, 0]
+        if post_process:
+            disp = post_process_disparity(disp, net(images.flip(-1))[0][:, 0].flip(-1))
+        out.extend(disp.float().cpu().numpy())
+    return out
+
+
+def _check_gt_matches(gt_path: Path, split_file: Path, entries: list) -> None:
+    lines = load_ground_truth_lines(gt_path)
+    expected = [str(e) for e in entries]
+    if lines != expected:
+        where = next(
+            (i for i, (a, b) in enumerate(zip(lines, expected, strict=False)) if a != b),
+            min(len(lines), len(expected)),
+        )
+        found = lines[where] if where < len(lines) else "<end of file>"
+        wanted = expected[where] if where < len(expected) else "<end of split>"
+        raise DataError(
+            f"{gt_path} does not match {split_file}: {len(lines)} vs {len(expected)} lines; line {where + 1} is "
+            f"{found!r} in the GT but {wanted!r} in the split. Export the GT for this split: "
+            f"hybrid-depth export-gt --split-file {split_file} ..."
+        )
+
+
+def evaluate_checkpoint(
+    checkpoint: str | Path,
+    data_path: str | Path,
+    split_file: str | Path,
+    gt_path: str | Path,
+    protocol: str = "eigen",
+    post_process: bool = False,
+    batch_size: int = 8,
+    device: str | None = None,
+    num_workers: int = 0,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Eigen-protocol evaluation of a depth-net file (or run directory) on a split.
+
+    Returns a results row: the metrics, the scale-ratio statistics and what the row is (model,
+    checkpoint, split, resolution, post-processing, protocol, seed).
+    """
+    path = resolve_network_file(checkpoint, "depth")
+    net, meta = load_network(path, "depth")
+    split_file = Path(split_file)
+    entries = read_split_file(split_file)
+    _check_gt_matches(Path(gt_path), split_file, entries)
+    dataset = KittiRawDataset(data_path, entries, meta["height"], meta["width"], frame_ids=(0,))
+    disps = predict_disparities(
+        net, dataset, batch_size, post_process, device, num_workers, progress
+    )
+    chosen = dataclasses.replace(
+        get_protocol(protocol), model_min_depth=meta["min_depth"], model_max_depth=meta["max_depth"]
+    )
+    result = evaluate_depth_maps(disps, load_ground_truth(gt_path), chosen)
+    return {
+        "model": meta["name"],
+        "checkpoint": str(path),
+        "split": str(split_file),
+        "resolution": f"{meta['width']}x{meta['height']}",
+        "post_process": post_process,
+        "seed": meta.get("seed"),
+        **result.to_dict(),
+    }
+
+
+@torch.no_grad()
+def evaluate_pose_checkpoint(
+    checkpoint: str | Path,
+    data_path: str | Path,
+    split_file: str | Path,
+    snippet_length: int = 5,
+    batch_size: int = 8,
+    device: str | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """ATE of a pose-net file (or run directory) on consecutive odometry frames.
+
+    The split must list consecutive frames of one sequence, each with its successor on disk; the
+    ground truth comes from ``<data_path>/poses/%02d.txt``.
+    """
+    path = resolve_network_file(checkpoint, "pose")
+    net, meta = load_network(path, "pose")
+    device = _device(device)
+    net = net.to(device).eval()
+    split_file = Path(split_file)
+    entries = read_split_file(split_file)
+    sequences = {e.folder for e in entries}
+    frames = [e.frame for e in entries]
+    if len(sequences) != 1 or frames != list(range(frames[0], frames[0] + len(frames))):
+        raise DataError(
+            f"{split_file}: pose evaluation needs consecutive frames of one sequence, got {sorted(sequences)}"
+        )
+    dataset = KittiOdomDataset(data_path, entries, meta["height"], meta["width"], frame_ids=(0, 1))
+    relative = []
+    for batch in tqdm(
+        DataLoader(dataset, batch_size=batch_size), desc="poses", unit="batch", disable=not progress
+    ):
+        pair = batch["color"][0].to(device)  # (B, 2, 3, H, W): frames t, t+1
+        axisangle, translation = net(torch.cat([pair[:, 0], pair[:, 1]], dim=1))
+        # The net maps camera-t points to camera t+1; the trajectory needs camera t+1's pose in t.
+        relative.append(
+            torch.linalg.inv(transformation_from_parameters(axisangle, translation))
+            .cpu()
+            .double()
+            .numpy()
+        )
+    sequence = int(next(iter(sequences)))
+    gt = read_poses_file(Path(data_path) / "poses" / f"{sequence:02d}.txt")
+    if len(gt) < frames[-1] + 2:
+        raise DataError(
+            f"{data_path}/poses/{sequence:02d}.txt has {len(gt)} poses; the split needs {frames[-1] + 2}"
+        )
+    ate = evaluate_pose_snippets(
+        np.concatenate(relative), gt[frames[0] : frames[-1] + 2], snippet_length
+    )
+    return {
+        "model": meta["name"],
+        "checkpoint": str(path),
+        "split": str(split_file),
+        "snippet_length": snippet_length,
+        "ate": ate,
+    }

@@ -1,0 +1,77 @@
+"""Lightning data module over the KITTI-format datasets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import lightning as L
+import torch
+from torch.utils.data import DataLoader
+
+from hybriddepth.config import DataConfig
+from hybriddepth.data.kitti import KittiRawDataset, read_split_file, standard_split_path
+from hybriddepth.errors import ConfigError
+
+
+def resolve_split(spec: str) -> Path:
+    """A split file from a path, or from a shipped split written ``name/which`` (``eigen_zhou/train``)."""
+    path = Path(spec)
+    if path.is_file():
+        return path
+    name, slash, which = spec.partition("/")
+    if slash and not path.suffix:
+        return standard_split_path(name, which)
+    raise ConfigError(
+        f"split {spec!r}: no such file, and not a shipped split like 'eigen_zhou/train'"
+    )
+
+
+def dataset_frame_ids(data: DataConfig) -> tuple[int | str, ...]:
+    """The frames each sample loads: the configured offsets, then 's' for the stereo partner."""
+    if not data.frame_ids or data.frame_ids[0] != 0:
+        raise ConfigError(
+            f"data.frame_ids must start with 0 (the target frame), got {data.frame_ids}"
+        )
+    return (*data.frame_ids, "s") if data.stereo else tuple(data.frame_ids)
+
+
+class KittiDataModule(L.LightningDataModule):
+    """Training and validation sets of KITTI raw drives (or the procedural world, which is one)."""
+
+    def __init__(self, data: DataConfig):
+        super().__init__()
+        self.data = data
+        self.frame_ids = dataset_frame_ids(data)
+
+    def setup(self, stage: str | None = None) -> None:
+        d = self.data
+        common = dict(height=d.height, width=d.width, frame_ids=self.frame_ids, img_ext=d.img_ext)
+        self.train_set = KittiRawDataset(
+            d.data_path, read_split_file(resolve_split(d.train_split)), is_train=True, **common
+        )
+        self.val_set = None
+        if d.val_split:
+            self.val_set = KittiRawDataset(
+                d.data_path,
+                read_split_file(resolve_split(d.val_split)),
+                load_depth=d.val_depth,
+                depth_shape=tuple(d.depth_shape),
+                **common,
+            )
+
+    def _loader(self, dataset, train: bool) -> DataLoader:
+        return DataLoader(
+            dataset,
+            batch_size=self.data.batch_size,
+            shuffle=train,
+            drop_last=train and len(dataset) >= self.data.batch_size,
+            num_workers=self.data.num_workers,
+            persistent_workers=self.data.num_workers > 0,
+            pin_memory=torch.cuda.is_available(),
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader(self.train_set, train=True)
+
+    def val_dataloader(self) -> DataLoader | list:
+        return self._loader(self.val_set, train=False) if self.val_set is not None else []

@@ -1,0 +1,122 @@
+"""One training run: its directory, loggers, checkpoints and network exports, on Lightning."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import lightning as L
+from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelCheckpoint
+from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+
+from hybriddepth.checkpoint import DEPTH_FILE, POSE_FILE, save_network
+from hybriddepth.config import RunConfig, config_to_dict, save_config
+from hybriddepth.errors import ConfigError
+from hybriddepth.train.data import KittiDataModule
+from hybriddepth.train.task import SelfSupervisedDepthTask
+
+
+def _hide_advert(record: logging.LogRecord) -> bool:
+    return "litlogger" not in record.getMessage()  # Lightning's tip for its cloud product
+
+
+logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(_hide_advert)
+
+
+class ExportNetworks(Callback):
+    """Writes the depth and pose nets as safetensors into the run directory at every epoch end,
+    for evaluation and inference (the Lightning checkpoints are for resuming)."""
+
+    def __init__(self, directory: Path):
+        self.directory = directory
+
+    def on_train_epoch_end(self, trainer: L.Trainer, task: SelfSupervisedDepthTask) -> None:
+        if not trainer.is_global_zero:
+            return
+        model, data = task.config.model, task.config.data
+        extra = dict(
+            height=data.height,
+            width=data.width,
+            min_depth=model.min_depth,
+            max_depth=model.max_depth,
+            seed=task.config.seed,
+            epoch=trainer.current_epoch,
+            step=trainer.global_step,
+        )
+        save_network(
+            self.directory / DEPTH_FILE,
+            task.depth_net,
+            "depth",
+            model.depth_net,
+            model.depth_args,
+            **extra,
+        )
+        if task.pose_net is not None:
+            save_network(
+                self.directory / POSE_FILE,
+                task.pose_net,
+                "pose",
+                model.pose_net,
+                model.pose_args,
+                **extra,
+            )
+
+
+def train(config: RunConfig, resume: bool = False) -> Path:
+    """Trains as ``config`` says and returns the run directory.
+
+    The directory receives ``config.yaml`` (merged, with the code revision), ``tensorboard/`` and
+    ``csv/`` logs, ``checkpoints/`` (Lightning, one per epoch plus ``last.ckpt``) and the exported
+    ``depth_net.safetensors`` / ``pose_net.safetensors``. ``resume`` continues from ``last.ckpt``.
+    """
+    run_dir = config.directory
+    last = run_dir / "checkpoints" / "last.ckpt"
+    if resume and not last.is_file():
+        raise ConfigError(f"--resume: {last} not found; start the run without --resume")
+    if not resume and last.is_file():
+        raise ConfigError(
+            f"{run_dir} already holds a run; pass --resume to continue it, or set name=... for a new run"
+        )
+    L.seed_everything(config.seed, workers=True, verbose=False)
+    save_config(config, run_dir / "config.yaml")
+    task = SelfSupervisedDepthTask(config_to_dict(config))
+    t = config.trainer
+    trainer = L.Trainer(
+        default_root_dir=run_dir,
+        max_epochs=config.optim.epochs,
+        max_steps=t.max_steps,
+        accelerator=t.accelerator,
+        devices=t.devices,
+        num_nodes=t.num_nodes,
+        strategy=t.strategy,
+        precision=t.precision,
+        limit_train_batches=t.limit_train_batches,
+        limit_val_batches=t.limit_val_batches,
+        log_every_n_steps=t.log_every_n_steps,
+        enable_progress_bar=t.progress_bar,
+        enable_model_summary=t.progress_bar,
+        num_sanity_val_steps=0,
+        logger=[
+            TensorBoardLogger(run_dir, name="tensorboard", version=""),
+            CSVLogger(run_dir, name="csv"),  # a version_N folder per (re)start keeps every row
+        ],
+        callbacks=[
+            ModelCheckpoint(
+                dirpath=run_dir / "checkpoints",
+                filename="epoch{epoch:02d}",
+                auto_insert_metric_name=False,
+                save_last=True,
+                save_top_k=-1,
+                every_n_epochs=1,
+            ),
+            LearningRateMonitor(logging_interval="epoch"),
+            ExportNetworks(run_dir),
+        ],
+    )
+    trainer.fit(
+        task,
+        datamodule=KittiDataModule(config.data),
+        ckpt_path=str(last) if resume else None,
+        weights_only=True,
+    )
+    return run_dir

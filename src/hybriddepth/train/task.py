@@ -1,0 +1,166 @@
+"""The self-supervised depth task: a depth net and a pose net trained by Monodepth2's losses."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+
+from hybriddepth.config import RunConfig, config_from_dict
+from hybriddepth.errors import ConfigError
+from hybriddepth.eval import evaluate_depth_maps, get_protocol
+from hybriddepth.geometry import transformation_from_parameters
+from hybriddepth.losses import monodepth2_loss
+from hybriddepth.models import create_depth_net, create_pose_net
+from hybriddepth.train.data import dataset_frame_ids
+from hybriddepth.viz import colorize_disparity
+
+OPTIMIZERS = {"adam": torch.optim.Adam, "adamw": torch.optim.AdamW}
+
+
+class SelfSupervisedDepthTask(L.LightningModule):
+    """Monocular, stereo or mixed (M+S) self-supervised training of any registered depth net.
+
+    Batches follow ``hybriddepth.data.kitti``'s sample contract. The networks see the
+    colour-augmented frames; the losses compare the original ones.
+    """
+
+    def __init__(self, config: dict[str, Any]):
+        super().__init__()
+        self.save_hyperparameters(
+            {"config": config}
+        )  # plain data: checkpoints load with weights_only
+        self.config: RunConfig = config_from_dict(config)
+        model, data = self.config.model, self.config.data
+        self.frame_ids = dataset_frame_ids(data)
+        self.depth_net = create_depth_net(model.depth_net, **model.depth_args)
+        temporal = [f for f in self.frame_ids[1:] if f != "s"]
+        self.pose_net = create_pose_net(model.pose_net, **model.pose_args) if temporal else None
+        if len(self.frame_ids) < 2:
+            raise ConfigError(
+                "nothing to learn from: give source frames (data.frame_ids) or data.stereo=true"
+            )
+        multiple = self.depth_net.input_multiple
+        if data.height % multiple or data.width % multiple:
+            raise ConfigError(
+                f"data.height x data.width = {data.height}x{data.width}: {model.depth_net} needs multiples of {multiple}"
+            )
+        if self.config.optim.optimizer not in OPTIMIZERS:
+            raise ConfigError(
+                f"optim.optimizer {self.config.optim.optimizer!r}: choose one of {sorted(OPTIMIZERS)}"
+            )
+        self.protocol = dataclasses.replace(
+            get_protocol("eigen"), model_min_depth=model.min_depth, model_max_depth=model.max_depth
+        )
+
+    def forward(self, images: torch.Tensor) -> dict[int, torch.Tensor]:
+        return self.depth_net(images)
+
+    def _relative_pose(self, frames: torch.Tensor, offset: int) -> torch.Tensor:
+        """Target -> source transform (B, 4, 4) from the pose net, fed in temporal order."""
+        pair = (frames[:, self.frame_ids.index(offset)], frames[:, 0])
+        if offset > 0:
+            pair = pair[::-1]
+        axisangle, translation = self.pose_net(torch.cat(pair, dim=1))
+        return transformation_from_parameters(axisangle, translation, invert=offset < 0)
+
+    def compute_losses(
+        self, batch: dict[str, Any]
+    ) -> tuple[dict[str, Any], dict[int, torch.Tensor]]:
+        color, color_aug = batch["color"], batch["color_aug"]
+        disps = self.depth_net(color_aug[0][:, 0])
+        sources, poses = [], []
+        for i, frame_id in enumerate(self.frame_ids[1:], start=1):
+            poses.append(
+                batch["stereo_T"]
+                if frame_id == "s"
+                else self._relative_pose(color_aug[0], frame_id)
+            )
+            sources.append(color[0][:, i])
+        model = self.config.model
+        losses = monodepth2_loss(
+            disps,
+            color[0][:, 0],
+            sources,
+            poses,
+            batch["K"][:, 0],
+            batch["inv_K"][:, 0],
+            {s: color[s][:, 0] for s in disps},
+            min_depth=model.min_depth,
+            max_depth=model.max_depth,
+            automask=self.config.loss.automask,
+            smoothness_weight=self.config.loss.smoothness_weight,
+        )
+        return losses, disps
+
+    def _log_losses(self, stage: str, losses: dict[str, Any], batch_size: int) -> None:
+        on_step = stage == "train"
+        for key in ("loss", "photometric", "smoothness", "automask_fraction"):
+            self.log(
+                f"{stage}/{key}",
+                losses[key],
+                prog_bar=key == "loss",
+                on_step=on_step,
+                on_epoch=not on_step,
+                batch_size=batch_size,
+                sync_dist=not on_step,
+            )
+
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
+        losses, disps = self.compute_losses(batch)
+        self._log_losses("train", losses, len(batch["index"]))
+        every = self.config.trainer.image_log_every_n_steps
+        if every > 0 and self.global_step % every == 0:
+            self._log_images(batch, disps, losses)
+        return losses["loss"]
+
+    def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        losses, disps = self.compute_losses(batch)
+        size = len(batch["index"])
+        self._log_losses("val", losses, size)
+        if "depth_gt" not in batch:
+            return
+        gt = batch["depth_gt"][:, 0].cpu().numpy()
+        pred = disps[0][:, 0].detach().float().cpu().numpy()
+        usable = [
+            i
+            for i in range(size)
+            if np.any((gt[i] > self.protocol.min_depth) & (gt[i] < self.protocol.max_depth))
+        ]
+        if usable:
+            result = evaluate_depth_maps(
+                [pred[i] for i in usable], [gt[i] for i in usable], self.protocol
+            )
+            for key in ("abs_rel", "sq_rel", "rmse", "a1"):
+                self.log(f"val/{key}", result.metrics[key], batch_size=len(usable), sync_dist=True)
+
+    def _log_images(
+        self, batch: dict[str, Any], disps: dict[int, torch.Tensor], losses: dict[str, Any]
+    ) -> None:
+        from lightning.pytorch.loggers import TensorBoardLogger
+
+        for logger in self.loggers:
+            if isinstance(logger, TensorBoardLogger):
+                step = self.global_step
+                writer = logger.experiment
+                writer.add_image("train/input", batch["color"][0][0, 0], step)
+                disp = colorize_disparity(disps[0][0, 0].detach().float().cpu().numpy())
+                writer.add_image("train/disparity", disp, step, dataformats="HWC")
+                for i, warped in losses["warped"].items():
+                    writer.add_image(f"train/warped_{self.frame_ids[i + 1]}", warped[0], step)
+
+    def configure_optimizers(self):
+        optim = self.config.optim
+        optimizer = OPTIMIZERS[optim.optimizer](
+            self.parameters(), lr=optim.lr, weight_decay=optim.weight_decay
+        )
+        scheduler = torch.optim.lr_scheduler.StepLR(
+            optimizer, step_size=optim.lr_step_epochs, gamma=optim.lr_gamma
+        )
+        return {
+            "optimizer": optimizer,
+            "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"},
+        }

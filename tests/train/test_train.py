@@ -1,0 +1,144 @@
+"""Training through the real entry point on the tiny procedural world: run directory, resume,
+stereo, evaluation, the demo in a reduced form."""
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from hybriddepth.cli import main
+from hybriddepth.config import load_config
+from hybriddepth.data.kitti import export_ground_truth
+from hybriddepth.data.synthetic import generate_world, resolve_config
+from hybriddepth.errors import ConfigError, DataError
+from hybriddepth.eval import evaluate_checkpoint
+from hybriddepth.train.task import SelfSupervisedDepthTask
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("world")
+    generate_world(out, resolve_config("tiny", seed=1, stereo=True), progress=False)
+    return out
+
+
+def _paths(world: Path) -> list[str]:
+    return [
+        f"data.data_path={world / 'kitti'}",
+        f"data.train_split={world / 'splits/synthetic/train_files.txt'}",
+        f"data.val_split={world / 'splits/synthetic/val_files.txt'}",
+    ]
+
+
+def test_train_cli_writes_run_directory_and_resumes(world, tmp_path):
+    run = tmp_path / "run"
+    args = ["train", "--config", "tiny", *_paths(world), f"run_dir={run}"]
+    assert main(args) == 0
+    assert (run / "config.yaml").read_text().startswith("# hybrid-depth ")
+    saved = yaml.safe_load((run / "config.yaml").read_text())
+    assert saved["model"]["depth_net"] == "monodepth2_tiny" and saved["run_dir"] == str(run)
+    for name in (
+        "checkpoints/last.ckpt",
+        "checkpoints/epoch00.ckpt",
+        "depth_net.safetensors",
+        "pose_net.safetensors",
+    ):
+        assert (run / name).is_file(), name
+    assert list((run / "tensorboard").glob("events.out.tfevents.*"))
+    assert main(args) == 2  # the run exists: refuse to overwrite it
+    assert main([*args, "--resume", "optim.epochs=2"]) == 0
+    assert (run / "checkpoints/epoch01.ckpt").is_file()
+    rows = (run / "csv/version_1/metrics.csv").read_text().splitlines()
+    assert rows and any(line.startswith("1,") for line in rows[1:])  # epoch 1 ran after the resume
+
+
+def test_stereo_and_mixed_training_steps(world, tmp_path):
+    for name, extra in (
+        ("ms", ["data.stereo=true"]),
+        ("s", ["data.stereo=true", "data.frame_ids=[0]"]),
+    ):
+        config = load_config(
+            "tiny", [*_paths(world), f"run_dir={tmp_path / name}", "trainer.max_steps=1", *extra]
+        )
+        from hybriddepth.train import train
+
+        run = train(config)
+        assert (run / "depth_net.safetensors").is_file()
+        assert ((run / "pose_net.safetensors").is_file()) == (name == "ms")
+
+
+def test_bad_training_configs_are_refused(world):
+    with pytest.raises(ConfigError, match="multiples of 32"):
+        SelfSupervisedDepthTask(_config(world, "data.height=50"))
+    with pytest.raises(ConfigError, match="unknown depth net 'monodepth3'"):
+        SelfSupervisedDepthTask(_config(world, "model.depth_net=monodepth3"))
+    with pytest.raises(ConfigError, match="must start with 0"):
+        SelfSupervisedDepthTask(_config(world, "data.frame_ids=[-1,0,1]"))
+    with pytest.raises(ConfigError, match="nothing to learn"):
+        SelfSupervisedDepthTask(_config(world, "data.frame_ids=[0]"))
+    with pytest.raises(ConfigError, match=r"optim\.optimizer .sgd."):
+        SelfSupervisedDepthTask(_config(world, "optim.optimizer=sgd"))
+
+
+def _config(world: Path, *overrides: str) -> dict:
+    from hybriddepth.config import config_to_dict
+
+    return config_to_dict(load_config("tiny", [*_paths(world), *overrides]))
+
+
+def test_evaluate_cli_and_gt_that_does_not_match_the_split(world, tmp_path):
+    run = tmp_path / "run"
+    assert (
+        main(["train", "--config", "tiny", *_paths(world), f"run_dir={run}", "trainer.max_steps=1"])
+        == 0
+    )
+    split = world / "splits/synthetic/test_files.txt"
+    gt = export_ground_truth(world / "kitti", split, tmp_path / "gt.npz", progress=False)
+    out = tmp_path / "row.json"
+    args = [
+        "evaluate",
+        "--checkpoint",
+        str(run),
+        "--data-path",
+        str(world / "kitti"),
+        "--split-file",
+        str(split),
+    ]
+    assert main([*args, "--gt", str(gt), "--post-process", "--json", str(out)]) == 0
+    row = json.loads(out.read_text())
+    assert row["post_process"] is True and row["resolution"] == "192x64" and row["num_images"] == 6
+    assert set(row["metrics"]) == {"abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"}
+    other = export_ground_truth(
+        world / "kitti",
+        world / "splits/synthetic/val_files.txt",
+        tmp_path / "val.npz",
+        progress=False,
+    )
+    with pytest.raises(DataError, match="does not match"):
+        evaluate_checkpoint(run, world / "kitti", split, other, progress=False)
+    odom = world / "splits/synthetic_odom/test_files_02.txt"
+    pose_args = [
+        "evaluate-pose",
+        "--checkpoint",
+        str(run),
+        "--data-path",
+        str(world / "kitti_odom"),
+    ]
+    assert main([*pose_args, "--split-file", str(odom), "--json", str(tmp_path / "pose.json")]) == 0
+    # 6 frames: 5 pairs, so two 5-frame snippets (4 relative poses each)
+    assert json.loads((tmp_path / "pose.json").read_text())["ate"]["count"] == 2
+
+
+def test_demo_reduced(tmp_path):
+    from hybriddepth.demo import run_demo
+
+    summary = run_demo(
+        tmp_path / "demo", "tiny", "tiny", drives=3, frames=4, overrides=["trainer.max_steps=2"]
+    )
+    metrics = json.loads((tmp_path / "demo/metrics.json").read_text())
+    assert set(metrics["models"]) == {"monodepth2_tiny", "monodepth2_tiny (untrained)"}  # tiny preset: monocular
+    assert {"abs_rel", "a1", "a3", "ratio_median"} <= set(metrics["models"]["monodepth2_tiny"])
+    for name in ("predictions.png", "training_curves.png", "preview.png", "gt_depths.npz"):
+        assert (tmp_path / "demo" / name).stat().st_size > 1000, name
+    assert summary["models"] == metrics["models"]
