@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import warnings
 from collections.abc import Sequence
 
 from hybriddepth.errors import HybridDepthError
@@ -38,10 +39,79 @@ def _cmd_export_gt(args: argparse.Namespace) -> None:
     print(f"wrote {path}")
 
 
+def _cmd_train(args: argparse.Namespace) -> None:
+    from hybriddepth.config import load_config
+    from hybriddepth.train import train
+
+    run_dir = train(load_config(args.config, args.overrides), resume=args.resume)
+    print(f"run directory: {run_dir}")
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> None:
+    from hybriddepth.eval import evaluate_checkpoint, format_metrics_table
+
+    row = evaluate_checkpoint(
+        args.checkpoint,
+        args.data_path,
+        args.split_file,
+        args.gt,
+        protocol=args.protocol,
+        post_process=args.post_process,
+        batch_size=args.batch_size,
+        device=args.device,
+    )
+    extra = {
+        "model": row["model"],
+        "split": row["split"],
+        "resolution": row["resolution"],
+        "post-processed": row["post_process"],
+        "protocol": row["protocol"],
+    }
+    if row["ratio_median"] is not None:
+        extra["scale ratio median / std"] = f"{row['ratio_median']:.3f} / {row['ratio_std']:.3f}"
+    print(format_metrics_table(row["metrics"], extra))
+    _write_json(args.json, row)
+
+
+def _cmd_evaluate_pose(args: argparse.Namespace) -> None:
+    from hybriddepth.eval import evaluate_pose_checkpoint
+
+    row = evaluate_pose_checkpoint(
+        args.checkpoint,
+        args.data_path,
+        args.split_file,
+        batch_size=args.batch_size,
+        device=args.device,
+    )
+    ate = row["ate"]
+    print(
+        f"{row['model']} on {row['split']}: ATE {ate['mean']:.4f} +- {ate['std']:.4f} m over {ate['count']} {row['snippet_length']}-frame snippets"
+    )
+    _write_json(args.json, row)
+
+
+def _write_json(path: str | None, row: dict) -> None:
+    if path:
+        import json
+        from pathlib import Path
+
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(row, indent=2) + "\n")
+        print(f"wrote {path}")
+
+
 def _cmd_demo(args: argparse.Namespace) -> None:
     from hybriddepth.demo import run_demo
 
-    run_demo(args.out, preset=args.preset, seed=args.seed)
+    run_demo(
+        args.out,
+        args.world_preset,
+        args.config,
+        args.seed,
+        args.drives,
+        args.frames,
+        args.overrides,
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -89,16 +159,82 @@ def build_parser() -> argparse.ArgumentParser:
     )
     export.set_defaults(func=_cmd_export_gt)
 
-    demo = sub.add_parser("demo", help="run the demo on the procedural world")
-    demo.add_argument("--out", default="runs/demo", help="run folder (default: runs/demo)")
-    demo.add_argument("--preset", default="small", help="world preset (default: small)")
+    train = sub.add_parser("train", help="self-supervised training (Lightning)")
+    train.add_argument(
+        "--config", required=True, help="a preset name (e.g. monodepth2_r18) or a .yaml file"
+    )
+    train.add_argument(
+        "--resume", action="store_true", help="continue the run from its checkpoints/last.ckpt"
+    )
+    train.add_argument(
+        "overrides",
+        nargs="*",
+        metavar="KEY=VALUE",
+        help="config overrides, e.g. optim.lr=2e-4 data.batch_size=8",
+    )
+    train.set_defaults(func=_cmd_train)
+
+    for name, func, what in (
+        ("evaluate", _cmd_evaluate, "depth (Eigen protocol)"),
+        ("evaluate-pose", _cmd_evaluate_pose, "pose (ATE on odometry)"),
+    ):
+        ev = sub.add_parser(name, help=f"evaluate {what} of a trained network")
+        ev.add_argument(
+            "--checkpoint",
+            required=True,
+            help="a run directory or its depth_net/pose_net .safetensors",
+        )
+        ev.add_argument(
+            "--data-path",
+            required=True,
+            help="KITTI raw root (evaluate) or odometry root (evaluate-pose)",
+        )
+        ev.add_argument("--split-file", required=True)
+        ev.add_argument("--batch-size", type=int, default=8)
+        ev.add_argument("--device", help="cpu, cuda, cuda:1 ... (default: cuda when available)")
+        ev.add_argument("--json", help="also write the results row to this JSON file")
+        ev.set_defaults(func=func)
+        if name == "evaluate":
+            ev.add_argument(
+                "--gt",
+                required=True,
+                help="ground truth from hybrid-depth export-gt for this split",
+            )
+            ev.add_argument(
+                "--protocol",
+                default="eigen",
+                help="eigen | eigen_stereo | eigen_benchmark | eigen_benchmark_stereo",
+            )
+            ev.add_argument(
+                "--post-process",
+                action="store_true",
+                help="average with the mirrored prediction (as the paper reports)",
+            )
+
+    demo = sub.add_parser(
+        "demo", help="generate the procedural world, train Monodepth2 on it, evaluate, plot"
+    )
+    demo.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
+    demo.add_argument("--world-preset", default="small", help="world preset (default: small)")
+    demo.add_argument("--drives", type=int, default=6)
+    demo.add_argument("--frames", type=int, default=24)
+    demo.add_argument("--config", default="demo", help="training preset (default: demo)")
     demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="training config overrides")
     demo.set_defaults(func=_cmd_demo)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    # Lightning's own use of a deprecated torch API; nothing a user can act on.
+    warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\)")
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    # KEY=VALUE overrides may come after flags (``train --config x --resume optim.lr=1e-4``).
+    if extra and hasattr(args, "overrides") and all("=" in e and not e.startswith("-") for e in extra):
+        args.overrides = [*args.overrides, *extra]
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     try:
         args.func(args)
     except HybridDepthError as err:

@@ -1,21 +1,34 @@
-"""The demo on the procedural world: generate it, export its ground truth, check it, show it.
+"""The demo on the procedural world: generate it, train Monodepth2 on it, evaluate, show the result.
 
-Everything a user needs to see that the data path works end to end: the world in KITTI and
-TuSimple formats, the Eigen-style LiDAR ground truth written by the real export, the agreement
-of that LiDAR ground truth with the renderer's exact depth, and a preview picture.
+``hybrid-depth demo --out OUT`` writes:
+
+- ``OUT/world/``: the procedural world (KITTI raw/odometry + TuSimple layouts);
+- ``OUT/gt_depths.npz``: Eigen-style LiDAR ground truth of the held-out test drive;
+- ``OUT/runs/<model>/``: the training run (config, TensorBoard logs, checkpoints, safetensors);
+- ``OUT/metrics.json``: ``{"models": {name: {abs_rel, ..., a3, ratio_median, ...}}}``, the trained
+  network and, for reference, the same network at initialisation;
+- ``OUT/predictions.png``: input, predicted disparity and true depth for a few test frames;
+- ``OUT/training_curves.png`` and ``OUT/preview.png`` (the world's frame, depth, LiDAR and lanes).
 """
 
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
 
+from hybriddepth.checkpoint import DEPTH_FILE, load_network, save_network
+from hybriddepth.config import RunConfig, load_config
 from hybriddepth.data import kitti, tusimple
 from hybriddepth.data.io import read_rgb, read_uint16_png
 from hybriddepth.data.synthetic import generate_world, resolve_config
-from hybriddepth.viz import save_world_preview
+from hybriddepth.eval import evaluate_checkpoint, format_metrics_table, predict_disparities
+from hybriddepth.models import create_depth_net
+from hybriddepth.viz import plot_predictions, plot_training_curves, save_world_preview
+
+METRIC_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 
 
 def lidar_agreement(data_path: Path, entries: list[kitti.SplitEntry]) -> dict[str, float]:
@@ -48,25 +61,8 @@ def lidar_agreement(data_path: Path, entries: list[kitti.SplitEntry]) -> dict[st
     }
 
 
-def run_demo(out: str | Path, preset: str = "small", seed: int = 0) -> dict:
-    """Runs the demo into ``out`` and returns its summary (also written to ``out/summary.json``)."""
-    out = Path(out)
-    world = out / "world"
-    print(f"[1/4] generating the procedural world ({preset}, seed {seed}) in {world}")
-    manifest = generate_world(world, resolve_config(preset, seed=seed))
+def _write_preview(out: Path, world: Path, entries: list[kitti.SplitEntry]) -> Path:
     data_path = world / "kitti"
-    split = world / "splits/synthetic/test_files.txt"
-
-    print(f"[2/4] exporting Eigen-style LiDAR ground truth of {split}")
-    gt_path = kitti.export_ground_truth(data_path, split, out / "gt_depths.npz", source="lidar")
-    gt = kitti.load_ground_truth(gt_path)
-    coverage = float(np.mean([np.mean(d > 0) for d in gt]))
-
-    print("[3/4] checking LiDAR ground truth against the renderer's exact depth")
-    entries = kitti.read_split_file(split)
-    agreement = lidar_agreement(data_path, entries)
-
-    print("[4/4] writing the preview")
     labels = tusimple.read_tusimple_labels(world / "tusimple/test_label.json")
     first = entries[0]
     drive = data_path / first.folder
@@ -79,28 +75,165 @@ def run_demo(out: str | Path, preset: str = "small", seed: int = 0) -> dict:
         drive / f"velodyne_points/data/{first.frame:010d}.bin",
     )
     lanes = [labels[0].lane_points(i) for i in range(len(labels[0].lanes))]
-    preview = save_world_preview(
+    return save_world_preview(
         out / "preview.png", image, depth, lidar, lanes, title=f"{first.folder} frame {first.frame}"
     )
 
-    config = manifest["config"]
-    summary = {
-        "world": str(world),
-        "image_size": [config["width"], config["height"]],
-        "drives": {d["name"]: d["role"] for d in manifest["drives"]},
-        "frames_per_drive": config["frames"],
-        "split_lines": manifest["split_lines"],
-        "render_frames_per_second": manifest["frames_per_second"],
-        "lidar_points_per_scan": round(
-            float(np.mean([d["lidar_points_per_scan"] for d in manifest["drives"]]))
-        ),
-        "ground_truth": str(gt_path),
-        "ground_truth_images": len(gt),
-        "ground_truth_pixel_coverage": round(coverage, 4),
-        "lidar_vs_render": {k: round(v, 4) for k, v in agreement.items()},
-        "tusimple_test_labels": manifest["tusimple_labels"]["test"],
-        "preview": str(preview),
+
+def demo_config(out: Path, world: Path, preset: str, overrides: list[str]) -> RunConfig:
+    """The training preset with the world's paths and the run directory under ``out``."""
+    paths = [
+        f"data.data_path={world / 'kitti'}",
+        f"data.train_split={world / 'splits/synthetic/train_files.txt'}",
+        f"data.val_split={world / 'splits/synthetic/val_files.txt'}",
+    ]
+    config = load_config(preset, [*paths, *overrides])
+    config.run_dir = str(out / "runs" / config.name)
+    return config
+
+
+def run_demo(
+    out: str | Path,
+    world_preset: str = "small",
+    train_preset: str = "demo",
+    seed: int = 0,
+    drives: int = 6,
+    frames: int = 24,
+    overrides: list[str] = (),
+) -> dict:
+    """Runs the demo into ``out`` and returns its summary (``out/metrics.json`` holds the metrics)."""
+    from hybriddepth.train import train
+
+    start = time.perf_counter()
+    out = Path(out)
+    world = out / "world"
+    print(
+        f"[1/5] generating the procedural world ({world_preset}, {drives} drives x {frames} frames, seed {seed})"
+    )
+    manifest = generate_world(
+        world, resolve_config(world_preset, seed=seed, drives=drives, frames=frames, stereo=True)
+    )
+    split = world / "splits/synthetic/test_files.txt"
+    entries = kitti.read_split_file(split)
+
+    print(
+        f"[2/5] exporting Eigen-style LiDAR ground truth of the test drive ({len(entries)} frames)"
+    )
+    gt_path = kitti.export_ground_truth(
+        world / "kitti", split, out / "gt_depths.npz", source="lidar"
+    )
+    agreement = lidar_agreement(world / "kitti", entries)
+    _write_preview(out, world, entries)
+
+    config = demo_config(out, world, train_preset, list(overrides))
+    config.seed = seed
+    print(
+        f"[3/5] training {config.model.depth_net} ({config.optim.epochs} epochs at {config.data.width}x{config.data.height}) in {config.run_dir}"
+    )
+    untrained = Path(config.run_dir) / "untrained" / DEPTH_FILE
+    _save_initial_network(config, untrained)
+    run_dir = train(config)
+
+    print("[4/5] evaluating on the held-out test drive (Eigen protocol, post-processed)")
+    name = config.model.depth_net
+    evaluations = {name: (run_dir, "eigen"), f"{name} (untrained)": (untrained, "eigen")}
+    if config.data.stereo:  # trained on a known baseline: metric depth, no median scaling
+        evaluations[f"{name} (metric, stereo x5.4)"] = (run_dir, "eigen_stereo")
+    rows = {
+        label: evaluate_checkpoint(
+            network, world / "kitti", split, gt_path, protocol=protocol, post_process=True
+        )
+        for label, (network, protocol) in evaluations.items()
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(json.dumps(summary, indent=2))
+    for label, row in rows.items():
+        ratio = "-" if row["ratio_median"] is None else f"{row['ratio_median']:.3f}"
+        print(
+            format_metrics_table(
+                row["metrics"],
+                {"model": label, "protocol": row["protocol"], "scale ratio median": ratio},
+            )
+        )
+
+    print("[5/5] writing predictions.png and training_curves.png")
+    _plot_predictions(
+        out / "predictions.png",
+        run_dir / DEPTH_FILE,
+        world / "kitti",
+        entries[:: max(1, len(entries) // 3)][:3],
+    )
+    plot_training_curves(out / "training_curves.png", run_dir / "csv")
+
+    models = {
+        label: {
+            **{k: row["metrics"][k] for k in METRIC_KEYS},
+            "ratio_median": row["ratio_median"],
+            "ratio_std": row["ratio_std"],
+            "protocol": row["protocol"],
+            "post_process": row["post_process"],
+            "resolution": row["resolution"],
+            "split": "synthetic test drive",
+            "seed": seed,
+        }
+        for label, row in rows.items()
+    }
+    summary = {
+        "models": models,
+        "world": {
+            "preset": world_preset,
+            "drives": drives,
+            "frames": frames,
+            "split_lines": manifest["split_lines"],
+            "lidar_vs_render": agreement,
+        },
+        "run_dir": str(run_dir),
+        "seconds": round(time.perf_counter() - start, 1),
+    }
+    (out / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(
+        f"done in {summary['seconds']:.0f} s: {out / 'metrics.json'}, {out / 'predictions.png'}, {out / 'training_curves.png'}"
+    )
     return summary
+
+
+def _plot_predictions(
+    path: Path, network: Path, data_path: Path, entries: list[kitti.SplitEntry]
+) -> Path:
+    net, meta = load_network(network, "depth")
+    dataset = kitti.KittiRawDataset(
+        data_path, entries, meta["height"], meta["width"], frame_ids=(0,)
+    )
+    disps = predict_disparities(net, dataset, progress=False)
+    images, depths = [], []
+    for entry in entries:
+        drive = data_path / entry.folder
+        images.append(np.asarray(read_rgb(drive / f"image_02/data/{entry.frame:010d}.png")))
+        depths.append(
+            read_uint16_png(drive / f"proj_depth/groundtruth/image_02/{entry.frame:010d}.png")
+            / 256.0
+        )
+    return plot_predictions(
+        path, images, disps, depths, [f"{e.folder.split('/')[-1]} frame {e.frame}" for e in entries]
+    )
+
+
+def _save_initial_network(config: RunConfig, path: Path) -> None:
+    """The depth net as training starts (same seed), kept to show what training changed."""
+    import lightning as L
+
+    L.seed_everything(config.seed, verbose=False)
+    model = config.model
+    net = create_depth_net(model.depth_net, **model.depth_args)
+    save_network(
+        path,
+        net,
+        "depth",
+        model.depth_net,
+        model.depth_args,
+        height=config.data.height,
+        width=config.data.width,
+        min_depth=model.min_depth,
+        max_depth=model.max_depth,
+        seed=config.seed,
+        epoch=-1,
+        step=0,
+    )

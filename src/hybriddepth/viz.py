@@ -33,6 +33,17 @@ def colorize_depth(
     return np.round(rgb * 255).astype(np.uint8)
 
 
+def colorize_disparity(disp: np.ndarray, cmap: str = "magma") -> np.ndarray:
+    """Colour-maps a disparity (H, W) -> uint8 (H, W, 3), normalised to its 95th percentile as
+    Monodepth2 shows it (near = bright)."""
+    import matplotlib
+
+    top = float(np.percentile(disp, 95))
+    low = float(disp.min())
+    normed = np.clip((disp - low) / max(top - low, 1e-12), 0.0, 1.0)
+    return np.round(matplotlib.colormaps[cmap](normed)[..., :3] * 255).astype(np.uint8)
+
+
 def save_world_preview(
     path: str | Path,
     image: np.ndarray,
@@ -78,5 +89,89 @@ def save_world_preview(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_predictions(
+    path: str | Path,
+    images: Sequence[np.ndarray],
+    disps: Sequence[np.ndarray],
+    depths: Sequence[np.ndarray],
+    titles: Sequence[str],
+) -> Path:
+    """Rows of input / predicted disparity / true depth, one row per frame.
+
+    Args:
+        images: (H, W, 3) uint8 frames. disps: (h, w) predicted sigmoid disparities.
+        depths: (H, W) true depth in metres (0 where none). titles: one per row.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    height, width = images[0].shape[:2]
+    fig, axes = plt.subplots(
+        len(images),
+        3,
+        figsize=(15, len(images) * 5 * height / width + 0.8),
+        squeeze=False,
+        constrained_layout=True,
+    )
+    for row, (image, disp, depth, title) in enumerate(
+        zip(images, disps, depths, titles, strict=True)
+    ):
+        for ax, picture, label in zip(
+            axes[row],
+            (image, colorize_disparity(disp), colorize_depth(depth)),
+            ("input", "predicted disparity", "true depth (inverse)"),
+            strict=True,
+        ):
+            ax.imshow(picture)
+            ax.set_title(f"{label}: {title}" if label == "input" else label, fontsize=9)
+            ax.set_axis_off()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def plot_training_curves(path: str | Path, csv_dir: str | Path) -> Path:
+    """Training loss per step and validation metrics per epoch, from a run's CSV logs (every
+    ``version_*`` folder, so resumed runs are complete)."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows: list[dict[str, str]] = []
+    for metrics in sorted(Path(csv_dir).glob("version_*/metrics.csv")):
+        with metrics.open() as f:
+            rows.extend(csv.DictReader(f))
+
+    def series(key: str, by: str) -> tuple[list[float], list[float]]:
+        points = [(float(r[by]), float(r[key])) for r in rows if r.get(key) and r.get(by)]
+        return [p[0] for p in points], [p[1] for p in points]
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 3.8), constrained_layout=True)
+    for ax, (key, by, label) in zip(
+        axes,
+        (
+            ("train/loss", "step", "training loss"),
+            ("val/loss", "epoch", "validation loss"),
+            ("val/abs_rel", "epoch", "validation abs rel"),
+        ),
+        strict=True,
+    ):
+        x, y = series(key, by)
+        ax.plot(x, y, ".-" if by == "epoch" else "-")
+        ax.set_xlabel(by)
+        ax.set_title(label)
+        ax.grid(alpha=0.3)
+    path = Path(path)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
