@@ -19,13 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
-from hybriddepth.checkpoint import DEPTH_FILE, load_network, save_network
+from hybriddepth.checkpoint import DEPTH_FILE, load_network
 from hybriddepth.config import RunConfig, load_config
 from hybriddepth.data import kitti, tusimple
 from hybriddepth.data.io import read_rgb, read_uint16_png
 from hybriddepth.data.synthetic import generate_world, resolve_config
 from hybriddepth.eval import evaluate_checkpoint, format_metrics_table, predict_disparities
 from hybriddepth.models import create_depth_net
+from hybriddepth.train.run import export_networks, train
 from hybriddepth.viz import plot_predictions, plot_training_curves, save_world_preview
 
 METRIC_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
@@ -102,8 +103,6 @@ def run_demo(
     overrides: list[str] = (),
 ) -> dict:
     """Runs the demo into ``out`` and returns its summary (``out/metrics.json`` holds the metrics)."""
-    from hybriddepth.train import train
-
     start = time.perf_counter()
     out = Path(out)
     world = out / "world"
@@ -130,7 +129,7 @@ def run_demo(
     print(
         f"[3/5] training {config.model.depth_net} ({config.optim.epochs} epochs at {config.data.width}x{config.data.height}) in {config.run_dir}"
     )
-    untrained = Path(config.run_dir) / "untrained" / DEPTH_FILE
+    untrained = Path(config.run_dir) / "untrained"
     _save_initial_network(config, untrained)
     run_dir = train(config)
 
@@ -216,24 +215,11 @@ def _plot_predictions(
     )
 
 
-def _save_initial_network(config: RunConfig, path: Path) -> None:
+def _save_initial_network(config: RunConfig, directory: Path) -> None:
     """The depth net as training starts (same seed), kept to show what training changed."""
     import lightning as L
 
     L.seed_everything(config.seed, verbose=False)
-    model = config.model
-    net = create_depth_net(model.depth_net, **model.depth_args)
-    save_network(
-        path,
-        net,
-        "depth",
-        model.depth_net,
-        model.depth_args,
-        height=config.data.height,
-        width=config.data.width,
-        min_depth=model.min_depth,
-        max_depth=model.max_depth,
-        seed=config.seed,
-        epoch=-1,
-        step=0,
+    export_networks(
+        directory, config, create_depth_net(config.model.depth_net, **config.model.depth_args)
     )

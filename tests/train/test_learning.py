@@ -7,13 +7,12 @@ Measured when written (seed 0, 2-core CPU, ~50 s): abs rel 0.487 -> 0.164, a1 0.
 
 import pytest
 
-from hybriddepth.checkpoint import save_network
 from hybriddepth.config import load_config
 from hybriddepth.data.kitti import export_ground_truth
 from hybriddepth.data.synthetic import generate_world, resolve_config
 from hybriddepth.eval import evaluate_checkpoint
 from hybriddepth.models import create_depth_net
-from hybriddepth.train import train
+from hybriddepth.train.run import export_networks, train
 
 
 @pytest.mark.slow
@@ -38,19 +37,11 @@ def test_tiny_net_learns_depth_on_the_tiny_world(tmp_path):
             "optim.lr_step_epochs=100",
         ],
     )
-    initial = save_network(
-        tmp_path / "initial.safetensors",
-        create_depth_net("monodepth2_tiny"),
-        "depth",
-        "monodepth2_tiny",
-        {},
-        height=64,
-        width=192,
-        min_depth=0.1,
-        max_depth=100.0,
-    )
+    export_networks(tmp_path / "initial", config, create_depth_net("monodepth2_tiny"))
     run = train(config)
-    before = evaluate_checkpoint(initial, world / "kitti", split, gt, progress=False)["metrics"]
+    before = evaluate_checkpoint(tmp_path / "initial", world / "kitti", split, gt, progress=False)[
+        "metrics"
+    ]
     after = evaluate_checkpoint(run, world / "kitti", split, gt, progress=False)["metrics"]
     print(
         f"abs_rel {before['abs_rel']:.3f} -> {after['abs_rel']:.3f}, a1 {before['a1']:.3f} -> {after['a1']:.3f}"

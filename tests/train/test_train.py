@@ -137,7 +137,10 @@ def test_demo_reduced(tmp_path):
         tmp_path / "demo", "tiny", "tiny", drives=3, frames=4, overrides=["trainer.max_steps=2"]
     )
     metrics = json.loads((tmp_path / "demo/metrics.json").read_text())
-    assert set(metrics["models"]) == {"monodepth2_tiny", "monodepth2_tiny (untrained)"}  # tiny preset: monocular
+    assert set(metrics["models"]) == {
+        "monodepth2_tiny",
+        "monodepth2_tiny (untrained)",
+    }  # tiny preset: monocular
     assert {"abs_rel", "a1", "a3", "ratio_median"} <= set(metrics["models"]["monodepth2_tiny"])
     for name in ("predictions.png", "training_curves.png", "preview.png", "gt_depths.npz"):
         assert (tmp_path / "demo" / name).stat().st_size > 1000, name

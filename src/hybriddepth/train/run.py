@@ -23,42 +23,46 @@ def _hide_advert(record: logging.LogRecord) -> bool:
 logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(_hide_advert)
 
 
+def export_networks(
+    directory: Path, config: RunConfig, depth_net, pose_net=None, epoch: int = -1, step: int = 0
+) -> None:
+    """Writes ``depth_net.safetensors`` (and ``pose_net.safetensors``) into ``directory``, each
+    with its registry name and options, the training resolution, depth range and seed."""
+    model, data = config.model, config.data
+    extra = dict(
+        height=data.height,
+        width=data.width,
+        min_depth=model.min_depth,
+        max_depth=model.max_depth,
+        seed=config.seed,
+        epoch=epoch,
+        step=step,
+    )
+    save_network(
+        directory / DEPTH_FILE, depth_net, "depth", model.depth_net, model.depth_args, **extra
+    )
+    if pose_net is not None:
+        save_network(
+            directory / POSE_FILE, pose_net, "pose", model.pose_net, model.pose_args, **extra
+        )
+
+
 class ExportNetworks(Callback):
-    """Writes the depth and pose nets as safetensors into the run directory at every epoch end,
-    for evaluation and inference (the Lightning checkpoints are for resuming)."""
+    """Exports the networks into the run directory at every epoch end, for evaluation and
+    inference (the Lightning checkpoints are for resuming)."""
 
     def __init__(self, directory: Path):
         self.directory = directory
 
     def on_train_epoch_end(self, trainer: L.Trainer, task: SelfSupervisedDepthTask) -> None:
-        if not trainer.is_global_zero:
-            return
-        model, data = task.config.model, task.config.data
-        extra = dict(
-            height=data.height,
-            width=data.width,
-            min_depth=model.min_depth,
-            max_depth=model.max_depth,
-            seed=task.config.seed,
-            epoch=trainer.current_epoch,
-            step=trainer.global_step,
-        )
-        save_network(
-            self.directory / DEPTH_FILE,
-            task.depth_net,
-            "depth",
-            model.depth_net,
-            model.depth_args,
-            **extra,
-        )
-        if task.pose_net is not None:
-            save_network(
-                self.directory / POSE_FILE,
+        if trainer.is_global_zero:
+            export_networks(
+                self.directory,
+                task.config,
+                task.depth_net,
                 task.pose_net,
-                "pose",
-                model.pose_net,
-                model.pose_args,
-                **extra,
+                trainer.current_epoch,
+                trainer.global_step,
             )
 
 
