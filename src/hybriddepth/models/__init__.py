@@ -6,7 +6,7 @@ Depth-net contract: [0, 1] RGB images (B, 3, H, W) -> {scale s: sigmoid disparit
 know which net they run.
 """
 
-from hybriddepth.models import monodepth2, pose  # noqa: F401  (registers the nets)
+from hybriddepth.models import hybrid, monodepth2, pose  # noqa: F401  (registers the nets)
 from hybriddepth.models.registry import (
     create_depth_net,
     create_pose_net,

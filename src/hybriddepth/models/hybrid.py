@@ -1,0 +1,328 @@
+"""Hybrid-depth stage 2: CLIP + DINOv2 features aligned pixel-wise with learnable depth prompts.
+
+The net honours the depth-net contract ([0, 1] images -> {scale: sigmoid disparity}), so the
+Monodepth2 trainer, evaluator and demo run it unchanged ("Monodepth2 w/ Hybrid-depth"). Defaults
+follow the paper; the authors' public code departs in places, each a named switch:
+
+- ``fusion``: "project" (paper: concatenate, learnable 1x1 to the text dimension) or "authors"
+  (CLIP 1x1 to D - C_dino channels, then concatenate to exactly D).
+- ``clip_resize``: "bilinear" (paper) or "nearest" (authors) when CLIP maps go to the DINO grid.
+- ``align``: "replace" (paper: the decoder sees f_d only) or "concat" (authors: [f, f_d]).
+- ``normalise_inputs``: each tower's own mean/std (paper) or none (authors' stage 2).
+- ``text_trainable``: "none" (paper: the text encoder is frozen) or "authors" (token and
+  positional embeddings, final LayerNorm and projection train; the tokens always train).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from hybriddepth.errors import ConfigError
+from hybriddepth.models.monodepth2 import NUM_SCALES, check_input_size
+from hybriddepth.models.registry import register_depth_net
+from hybriddepth.models.towers import ClipVisualTower, DinoTower, TextTower, create_clip
+
+TEMPLATE = "This patch appears to be X."  # X: where each learnable depth token goes
+_CHOICES = {
+    "fusion": ("project", "authors"),
+    "clip_resize": ("bilinear", "nearest"),
+    "align": ("replace", "concat"),
+    "text_trainable": ("none", "authors"),
+}
+
+
+def _check_choice(name: str, value: str) -> None:
+    if value not in _CHOICES[name]:
+        raise ConfigError(f"{name}={value!r}: choose one of {_CHOICES[name]}")
+
+
+class DepthPrompts(nn.Module):
+    """N learnable word embeddings in the template, encoded by the frozen text tower.
+
+    ``forward()`` returns g (N, D), L2-normalised. It is recomputed only when the tokens change
+    (their in-place version counter moves with every optimiser step or load) or when autograd is
+    switched on or off, so training computes it once per step and inference never runs the text
+    transformer after the first call.
+    """
+
+    def __init__(self, text: TextTower, num_tokens: int = 256, template: str = TEMPLATE):
+        super().__init__()
+        if num_tokens < 2:
+            raise ConfigError(f"num_tokens={num_tokens}: at least 2 depth tokens are needed")
+        self.text = text
+        token_ids, self.placeholder, _ = text.prompt_template(template)
+        self.register_buffer("token_ids", token_ids, persistent=False)
+        self.tokens = nn.Parameter(
+            torch.randn(num_tokens, text.width) * 0.02
+        )  # N(0, 0.02), as the paper
+        self._cache: Tensor | None = None
+        self._cache_key: tuple | None = None
+
+    def forward(self) -> Tensor:
+        key = (self.tokens._version, self.tokens.device, self.tokens.dtype, torch.is_grad_enabled())
+        if self._cache is None or self._cache_key != key:
+            g = self.text.encode_with_tokens(self.token_ids, self.placeholder, self.tokens)
+            self._cache, self._cache_key = F.normalize(g, dim=-1), key
+        return self._cache
+
+
+class HybridEncoder(nn.Module):
+    """CLIP and/or DINOv2 towers -> 4 fused feature maps (B, D, h, w) in the text space.
+
+    With both towers every level lives on the DINO grid (stride 14); with one tower, on its grid.
+    """
+
+    def __init__(
+        self,
+        clip: ClipVisualTower | None,
+        dino: DinoTower | None,
+        text_dim: int,
+        fusion: str = "project",
+        clip_resize: str = "bilinear",
+    ):
+        super().__init__()
+        if clip is None and dino is None:
+            raise ConfigError("the hybrid encoder needs at least one tower (use_clip or use_dino)")
+        _check_choice("fusion", fusion)
+        _check_choice("clip_resize", clip_resize)
+        self.clip, self.dino, self.clip_resize = clip, dino, clip_resize
+        clip_ch = clip.channels if clip is not None else [0] * 4
+        dino_ch = dino.channels if dino is not None else [0] * 4
+        if fusion == "authors" and clip is not None and dino is not None:
+            if any(c >= text_dim for c in dino_ch):
+                raise ConfigError(
+                    f"fusion='authors' needs DINO channels below the text dimension {text_dim}"
+                )
+            self.clip_proj = nn.ModuleList(
+                nn.Conv2d(c, text_dim - d, 1) for c, d in zip(clip_ch, dino_ch, strict=True)
+            )
+            self.proj = None
+        else:
+            self.clip_proj = None
+            self.proj = nn.ModuleList(
+                nn.Conv2d(c + d, text_dim, 1) for c, d in zip(clip_ch, dino_ch, strict=True)
+            )
+
+    def forward(self, images: Tensor) -> list[Tensor]:
+        clip_maps = self.clip(images) if self.clip is not None else [None] * 4
+        dino_maps = self.dino(images) if self.dino is not None else [None] * 4
+        fused = []
+        for k, (c, d) in enumerate(zip(clip_maps, dino_maps, strict=True)):
+            if c is not None and self.clip_proj is not None:
+                c = self.clip_proj[k](c)
+            if c is not None and d is not None:
+                mode = (
+                    dict(mode="bilinear", align_corners=False)
+                    if self.clip_resize == "bilinear"
+                    else dict(mode="nearest")
+                )
+                c = F.interpolate(c, size=d.shape[-2:], **mode)
+            x = torch.cat([t for t in (c, d) if t is not None], dim=1)
+            fused.append(x if self.proj is None else self.proj[k](x))
+        return fused
+
+
+def align(features: Tensor, g: Tensor, scale: float) -> Tensor:
+    """Pixel-wise alignment: (B, D, h, w) features, L2-normalised per pixel, against g (N, D)
+    -> (B, N, h, w) scaled cosine similarities (a fixed 1x1 convolution with weight scale * g)."""
+    return scale * torch.einsum("bdhw,nd->bnhw", F.normalize(features, dim=1), g)
+
+
+class ResidualConvUnit(nn.Module):
+    def __init__(self, channels: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x + self.conv2(F.relu(self.conv1(F.relu(x))))
+
+
+class FusionBlock(nn.Module):
+    """RefineNet-style fusion: (path + residual(skip)), a residual unit, upsampling to ``size``."""
+
+    def __init__(self, channels: int, with_skip: bool = True):
+        super().__init__()
+        self.skip = ResidualConvUnit(channels) if with_skip else None
+        self.refine = ResidualConvUnit(channels)
+        self.out = nn.Conv2d(channels, channels, 1)
+
+    def forward(self, path: Tensor, skip: Tensor | None, size: tuple[int, int]) -> Tensor:
+        x = path if self.skip is None else path + self.skip(skip)
+        x = F.interpolate(self.refine(x), size=size, mode="bilinear", align_corners=False)
+        return self.out(x)
+
+
+class DPTDecoder(nn.Module):
+    """DPT-style decoder: 4 maps on any grids -> {s: sigmoid disparity (B, 1, H/2^s, W/2^s)}.
+
+    Reassemble: 1x1 projection, resampling to strides 4/8/16/32 of the input, 3x3 convolution.
+    Fusion runs top-down; heads read stride 8 (scale 3), 4 (scale 2), 2 (scale 1) and 1 (scale 0).
+    """
+
+    def __init__(self, in_channels: Sequence[int], features: int = 256):
+        super().__init__()
+        widths = [max(features // 4, 8), max(features // 2, 8), features, features]
+        self.project = nn.ModuleList(
+            nn.Conv2d(c, w, 1) for c, w in zip(in_channels, widths, strict=True)
+        )
+        self.resample = nn.ModuleList(nn.Conv2d(w, features, 3, padding=1) for w in widths)
+        self.fuse = nn.ModuleList(FusionBlock(features, with_skip=k < 3) for k in range(4))
+        self.heads = nn.ModuleList(
+            nn.Sequential(
+                nn.Conv2d(features, features // 2, 3, padding=1),
+                nn.ReLU(),
+                nn.Conv2d(features // 2, 1, 3, padding=1),
+            )
+            for _ in range(NUM_SCALES)
+        )
+
+    def forward(self, levels: Sequence[Tensor], size: tuple[int, int]) -> dict[int, Tensor]:
+        height, width = size
+        grid = [(height // s, width // s) for s in (4, 8, 16, 32)]
+        maps = [
+            self.resample[k](
+                F.interpolate(
+                    self.project[k](x), size=grid[k], mode="bilinear", align_corners=False
+                )
+            )
+            for k, x in enumerate(levels)
+        ]
+        path = self.fuse[3](maps[3], None, grid[2])  # stride 32 -> 16
+        path = self.fuse[2](path, maps[2], grid[1])  # -> 8
+        disps = {3: path}
+        path = self.fuse[1](path, maps[1], grid[0])  # -> 4
+        disps[2] = path
+        path = self.fuse[0](path, maps[0], (height // 2, width // 2))  # -> 2
+        disps[1] = path
+        disps[0] = F.interpolate(path, size=size, mode="bilinear", align_corners=False)
+        return {s: torch.sigmoid(self.heads[s](disps[s])) for s in sorted(disps)}
+
+
+class HybridDepthNet(nn.Module):
+    """Hybrid encoder -> ALIGN with the learnable depth prompts -> DPT decoder.
+
+    Input [0, 1] RGB (B, 3, H, W), H and W multiples of 32; output {s: (B, 1, H/2^s, W/2^s)}.
+    """
+
+    input_multiple = 32
+    num_scales = NUM_SCALES
+
+    def __init__(
+        self,
+        encoder: HybridEncoder,
+        prompts: DepthPrompts,
+        align_mode: str = "replace",
+        align_scale: float = 1 / 0.07,
+        decoder_features: int = 256,
+    ):
+        super().__init__()
+        _check_choice("align", align_mode)
+        self.encoder, self.prompts = encoder, prompts
+        self.align_mode, self.align_scale = align_mode, align_scale
+        num_tokens, text_dim = prompts.tokens.shape[0], prompts.text.embed_dim
+        in_channels = [num_tokens + (text_dim if align_mode == "concat" else 0)] * 4
+        self.decoder = DPTDecoder(in_channels, decoder_features)
+
+    def forward(self, images: Tensor) -> dict[int, Tensor]:
+        check_input_size(images, self.input_multiple, type(self).__name__)
+        g = self.prompts()
+        levels = []
+        for f in self.encoder(images):
+            f_d = align(f, g, self.align_scale)
+            levels.append(f_d if self.align_mode == "replace" else torch.cat([f, f_d], dim=1))
+        return self.decoder(levels, images.shape[-2:])
+
+
+def _build(
+    clip_model,
+    dino: DinoTower | None,
+    use_clip: bool,
+    num_tokens: int,
+    align_mode: str,
+    fusion: str,
+    clip_resize: str,
+    normalise_inputs: bool,
+    text_trainable: str,
+    decoder_features: int,
+) -> HybridDepthNet:
+    _check_choice("text_trainable", text_trainable)
+    text = TextTower.from_clip(clip_model)
+    clip = ClipVisualTower(clip_model.visual) if use_clip else None
+    if not normalise_inputs:
+        for tower in (clip, dino):
+            if tower is not None:
+                tower.disable_normalisation()
+    if text_trainable == "authors":
+        text.unfreeze_embeddings_and_projection()
+    encoder = HybridEncoder(clip, dino, text.embed_dim, fusion, clip_resize)
+    prompts = DepthPrompts(text, num_tokens)
+    return HybridDepthNet(encoder, prompts, align_mode, decoder_features=decoder_features)
+
+
+@register_depth_net
+def hybrid_rn50_vitb14(
+    num_tokens: int = 256,
+    align: str = "replace",
+    fusion: str = "project",
+    clip_resize: str = "bilinear",
+    use_clip: bool = True,
+    use_dino: bool = True,
+    normalise_inputs: bool = True,
+    text_trainable: str = "none",
+    clip_weights: str | None = None,
+    dino_weights: str | None = None,
+    decoder_features: int = 256,
+) -> nn.Module:
+    """Hybrid-depth with CLIP RN50 and DINOv2 ViT-B/14 (the paper's model).
+
+    ``clip_weights``: None (random), an open_clip tag ("openai") or a local file;
+    ``dino_weights``: None, a timm tag / True, or a local file.
+    """
+    clip_model = create_clip("RN50", clip_weights)
+    dino = DinoTower("vit_base_patch14_dinov2", weights=dino_weights) if use_dino else None
+    return _build(
+        clip_model,
+        dino,
+        use_clip,
+        num_tokens,
+        align,
+        fusion,
+        clip_resize,
+        normalise_inputs,
+        text_trainable,
+        decoder_features,
+    )
+
+
+@register_depth_net
+def hybrid_tiny(
+    num_tokens: int = 16,
+    align: str = "replace",
+    fusion: str = "project",
+    clip_resize: str = "bilinear",
+    use_clip: bool = True,
+    use_dino: bool = True,
+    normalise_inputs: bool = True,
+    text_trainable: str = "none",
+    decoder_features: int = 16,
+) -> nn.Module:
+    """A tiny Hybrid-depth (tiny CLIP, 4-block 32-wide ViT) for tests and quick demos."""
+    clip_model = create_clip("RN50", tiny=True)
+    dino = DinoTower(embed_dim=32, depth=4, num_heads=2, indices=(0, 1, 2, 3)) if use_dino else None
+    return _build(
+        clip_model,
+        dino,
+        use_clip,
+        num_tokens,
+        align,
+        fusion,
+        clip_resize,
+        normalise_inputs,
+        text_trainable,
+        decoder_features,
+    )
