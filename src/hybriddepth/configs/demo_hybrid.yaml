@@ -1,0 +1,14 @@
+# The demo's second model: the tiny Hybrid-depth net (tiny CLIP + tiny DINOv2-style ViT, 16
+# learnable depth tokens) trained exactly like the demo's Monodepth2 baseline. With random
+# towers the 16 prompt embeddings are nearly parallel (cosine ~0.98), so the paper's
+# ALIGN-replace leaves the decoder almost one channel per level and learns slowly; the demo uses
+# the authors' ALIGN-concat. The full hybrid_rn50_vitb14 is too slow for a CPU demo: train it
+# with monodepth2_hybrid on a GPU.
+base: demo
+name: demo_hybrid
+model:
+  depth_net: hybrid_tiny
+  depth_args: {align: concat}
+optim:
+  optimizer: adamw
+  lr: 1.0e-3  # the tiny net needs it; at the baseline's 2e-4 it barely moves in 5 epochs

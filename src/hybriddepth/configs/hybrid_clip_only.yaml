@@ -1,0 +1,5 @@
+# Ablation: CLIP features only (no DINOv2), still aligned with the learnable depth prompts.
+base: monodepth2_hybrid
+name: hybrid_clip_only
+model:
+  depth_args: {clip_weights: openai, use_dino: false, num_tokens: 256}

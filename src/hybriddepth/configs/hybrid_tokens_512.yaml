@@ -1,0 +1,5 @@
+# Ablation: 512 learnable depth tokens (the paper's token-count table; 256 is the default).
+base: monodepth2_hybrid
+name: hybrid_tokens_512
+model:
+  depth_args: {clip_weights: openai, dino_weights: true, num_tokens: 512}

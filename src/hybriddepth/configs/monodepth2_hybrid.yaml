@@ -1,0 +1,17 @@
+# Monodepth2 w/ Hybrid-depth (stage 2), the paper's setting: CLIP RN50 + DINOv2 ViT-B/14 from
+# their official weights, 256 learnable depth tokens, AdamW 1e-4, StepLR, 10 epochs, batch 16,
+# 640x192, monocular, KITTI eigen_zhou. The paper does not give the StepLR step; 8 epochs here.
+# Offline, point the weights at local files: model.depth_args={clip_weights: /path/RN50.pt, ...}.
+base: monodepth2_r18
+name: monodepth2_hybrid
+data:
+  batch_size: 16
+model:
+  depth_net: hybrid_rn50_vitb14
+  depth_args: {clip_weights: openai, dino_weights: true, num_tokens: 256}
+optim:
+  optimizer: adamw
+  lr: 1.0e-4
+  epochs: 10
+  lr_step_epochs: 8
+  lr_gamma: 0.1
