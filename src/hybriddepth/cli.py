@@ -218,7 +218,11 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--world-preset", default="small", help="world preset (default: small)")
     demo.add_argument("--drives", type=int, default=6)
     demo.add_argument("--frames", type=int, default=24)
-    demo.add_argument("--config", default="demo", help="training preset (default: demo)")
+    demo.add_argument(
+        "--config",
+        action="append",
+        help="a training preset, one model each; repeat for several (default: demo and demo_hybrid)",
+    )
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="training config overrides")
     demo.set_defaults(func=_cmd_demo)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,7 @@ from hybriddepth.models import create_depth_net
 from hybriddepth.train.run import export_networks, train
 from hybriddepth.viz import plot_predictions, plot_training_curves, save_world_preview
 
+DEMO_PRESETS = ("demo", "demo_hybrid")  # the Monodepth2 baseline, then the hybrid net
 METRIC_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 
 
@@ -96,7 +98,7 @@ def demo_config(out: Path, world: Path, preset: str, overrides: list[str]) -> Ru
 def run_demo(
     out: str | Path,
     world_preset: str = "small",
-    train_preset: str = "demo",
+    train_presets: Sequence[str] | None = None,
     seed: int = 0,
     drives: int = 6,
     frames: int = 24,
@@ -124,43 +126,47 @@ def run_demo(
     agreement = lidar_agreement(world / "kitti", entries)
     _write_preview(out, world, entries)
 
-    config = demo_config(out, world, train_preset, list(overrides))
-    config.seed = seed
-    print(
-        f"[3/5] training {config.model.depth_net} ({config.optim.epochs} epochs at {config.data.width}x{config.data.height}) in {config.run_dir}"
-    )
-    untrained = Path(config.run_dir) / "untrained"
-    _save_initial_network(config, untrained)
-    run_dir = train(config)
-
-    print("[4/5] evaluating on the held-out test drive (Eigen protocol, post-processed)")
-    name = config.model.depth_net
-    evaluations = {name: (run_dir, "eigen"), f"{name} (untrained)": (untrained, "eigen")}
-    if config.data.stereo:  # trained on a known baseline: metric depth, no median scaling
-        evaluations[f"{name} (metric, stereo x5.4)"] = (run_dir, "eigen_stereo")
-    rows = {
-        label: evaluate_checkpoint(
-            network, world / "kitti", split, gt_path, protocol=protocol, post_process=True
-        )
-        for label, (network, protocol) in evaluations.items()
-    }
-    for label, row in rows.items():
-        ratio = "-" if row["ratio_median"] is None else f"{row['ratio_median']:.3f}"
+    rows, runs = {}, []
+    for preset in train_presets or DEMO_PRESETS:
+        config = demo_config(out, world, preset, list(overrides))
+        config.seed = seed
         print(
-            format_metrics_table(
-                row["metrics"],
-                {"model": label, "protocol": row["protocol"], "scale ratio median": ratio},
-            )
+            f"[3/5] training {preset}: {config.model.depth_net} ({config.optim.epochs} epochs at "
+            f"{config.data.width}x{config.data.height}) in {config.run_dir}"
         )
+        untrained = Path(config.run_dir) / "untrained"
+        _save_initial_network(config, untrained)
+        run_dir = train(config)
+        runs.append(run_dir)
+
+        print(
+            f"[4/5] evaluating {config.model.depth_net} on the held-out test drive (Eigen protocol, post-processed)"
+        )
+        name = config.model.depth_net
+        evaluations = {name: (run_dir, "eigen"), f"{name} (untrained)": (untrained, "eigen")}
+        if config.data.stereo:  # trained on a known baseline: metric depth, no median scaling
+            evaluations[f"{name} (metric, stereo x5.4)"] = (run_dir, "eigen_stereo")
+        for label, (network, protocol) in evaluations.items():
+            row = evaluate_checkpoint(
+                network, world / "kitti", split, gt_path, protocol=protocol, post_process=True
+            )
+            ratio = "-" if row["ratio_median"] is None else f"{row['ratio_median']:.3f}"
+            print(
+                format_metrics_table(
+                    row["metrics"],
+                    {"model": label, "protocol": row["protocol"], "scale ratio median": ratio},
+                )
+            )
+            rows[label] = row
 
     print("[5/5] writing predictions.png and training_curves.png")
     _plot_predictions(
         out / "predictions.png",
-        run_dir / DEPTH_FILE,
+        [run / DEPTH_FILE for run in runs],
         world / "kitti",
         entries[:: max(1, len(entries) // 3)][:3],
     )
-    plot_training_curves(out / "training_curves.png", run_dir / "csv")
+    plot_training_curves(out / "training_curves.png", {run.name: run / "csv" for run in runs})
 
     models = {
         label: {
@@ -184,7 +190,7 @@ def run_demo(
             "split_lines": manifest["split_lines"],
             "lidar_vs_render": agreement,
         },
-        "run_dir": str(run_dir),
+        "run_dirs": [str(run) for run in runs],
         "seconds": round(time.perf_counter() - start, 1),
     }
     (out / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -195,13 +201,15 @@ def run_demo(
 
 
 def _plot_predictions(
-    path: Path, network: Path, data_path: Path, entries: list[kitti.SplitEntry]
+    path: Path, networks: list[Path], data_path: Path, entries: list[kitti.SplitEntry]
 ) -> Path:
-    net, meta = load_network(network, "depth")
-    dataset = kitti.KittiRawDataset(
-        data_path, entries, meta["height"], meta["width"], frame_ids=(0,)
-    )
-    disps = predict_disparities(net, dataset, progress=False)
+    predictions = {}
+    for network in networks:
+        net, meta = load_network(network, "depth")
+        dataset = kitti.KittiRawDataset(
+            data_path, entries, meta["height"], meta["width"], frame_ids=(0,)
+        )
+        predictions[meta["name"]] = predict_disparities(net, dataset, progress=False)
     images, depths = [], []
     for entry in entries:
         drive = data_path / entry.folder
@@ -210,9 +218,8 @@ def _plot_predictions(
             read_uint16_png(drive / f"proj_depth/groundtruth/image_02/{entry.frame:010d}.png")
             / 256.0
         )
-    return plot_predictions(
-        path, images, disps, depths, [f"{e.folder.split('/')[-1]} frame {e.frame}" for e in entries]
-    )
+    titles = [f"{e.folder.split('/')[-1]} frame {e.frame}" for e in entries]
+    return plot_predictions(path, images, predictions, depths, titles)
 
 
 def _save_initial_network(config: RunConfig, directory: Path) -> None:

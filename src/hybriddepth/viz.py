@@ -96,15 +96,15 @@ def save_world_preview(
 def plot_predictions(
     path: str | Path,
     images: Sequence[np.ndarray],
-    disps: Sequence[np.ndarray],
+    predictions: dict[str, Sequence[np.ndarray]],
     depths: Sequence[np.ndarray],
     titles: Sequence[str],
 ) -> Path:
-    """Rows of input / predicted disparity / true depth, one row per frame.
+    """Rows of input / each model's predicted disparity / true depth, one row per frame.
 
     Args:
-        images: (H, W, 3) uint8 frames. disps: (h, w) predicted sigmoid disparities.
-        depths: (H, W) true depth in metres (0 where none). titles: one per row.
+        images: (H, W, 3) uint8 frames. predictions: model name -> per frame (h, w) sigmoid
+        disparity. depths: (H, W) true depth in metres (0 where none). titles: one per row.
     """
     import matplotlib
 
@@ -112,24 +112,24 @@ def plot_predictions(
     import matplotlib.pyplot as plt
 
     height, width = images[0].shape[:2]
+    columns = 2 + len(predictions)
     fig, axes = plt.subplots(
         len(images),
-        3,
-        figsize=(15, len(images) * 5 * height / width + 0.8),
+        columns,
+        figsize=(5 * columns, len(images) * 5 * height / width + 0.8),
         squeeze=False,
         constrained_layout=True,
     )
-    for row, (image, disp, depth, title) in enumerate(
-        zip(images, disps, depths, titles, strict=True)
-    ):
-        for ax, picture, label in zip(
-            axes[row],
-            (image, colorize_disparity(disp), colorize_depth(depth)),
-            ("input", "predicted disparity", "true depth (inverse)"),
-            strict=True,
-        ):
+    for row, (image, depth, title) in enumerate(zip(images, depths, titles, strict=True)):
+        panels = [(image, f"input: {title}")]
+        panels += [
+            (colorize_disparity(disps[row]), f"{name}: disparity")
+            for name, disps in predictions.items()
+        ]
+        panels.append((colorize_depth(depth), "true depth (inverse)"))
+        for ax, (picture, label) in zip(axes[row], panels, strict=True):
             ax.imshow(picture)
-            ax.set_title(f"{label}: {title}" if label == "input" else label, fontsize=9)
+            ax.set_title(label, fontsize=9)
             ax.set_axis_off()
     path = Path(path)
     fig.savefig(path, dpi=100)
@@ -137,9 +137,9 @@ def plot_predictions(
     return path
 
 
-def plot_training_curves(path: str | Path, csv_dir: str | Path) -> Path:
-    """Training loss per step and validation metrics per epoch, from a run's CSV logs (every
-    ``version_*`` folder, so resumed runs are complete)."""
+def plot_training_curves(path: str | Path, runs: dict[str, str | Path]) -> Path:
+    """Training loss per step and validation metrics per epoch, one line per run, from each run's
+    CSV logs (every ``version_*`` folder, so resumed runs are complete)."""
     import csv
 
     import matplotlib
@@ -147,30 +147,30 @@ def plot_training_curves(path: str | Path, csv_dir: str | Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows: list[dict[str, str]] = []
-    for metrics in sorted(Path(csv_dir).glob("version_*/metrics.csv")):
-        with metrics.open() as f:
-            rows.extend(csv.DictReader(f))
-
-    def series(key: str, by: str) -> tuple[list[float], list[float]]:
-        points = [(float(r[by]), float(r[key])) for r in rows if r.get(key) and r.get(by)]
-        return [p[0] for p in points], [p[1] for p in points]
-
+    panels = (
+        ("train/loss", "step", "training loss"),
+        ("val/loss", "epoch", "validation loss"),
+        ("val/abs_rel", "epoch", "validation abs rel"),
+    )
     fig, axes = plt.subplots(1, 3, figsize=(15, 3.8), constrained_layout=True)
-    for ax, (key, by, label) in zip(
-        axes,
-        (
-            ("train/loss", "step", "training loss"),
-            ("val/loss", "epoch", "validation loss"),
-            ("val/abs_rel", "epoch", "validation abs rel"),
-        ),
-        strict=True,
-    ):
-        x, y = series(key, by)
-        ax.plot(x, y, ".-" if by == "epoch" else "-")
+    for name, csv_dir in runs.items():
+        rows: list[dict[str, str]] = []
+        for metrics in sorted(Path(csv_dir).glob("version_*/metrics.csv")):
+            with metrics.open() as f:
+                rows.extend(csv.DictReader(f))
+        for ax, (key, by, _) in zip(axes, panels, strict=True):
+            points = [(float(r[by]), float(r[key])) for r in rows if r.get(key) and r.get(by)]
+            ax.plot(
+                [p[0] for p in points],
+                [p[1] for p in points],
+                ".-" if by == "epoch" else "-",
+                label=name,
+            )
+    for ax, (_, by, title) in zip(axes, panels, strict=True):
         ax.set_xlabel(by)
-        ax.set_title(label)
+        ax.set_title(title)
         ax.grid(alpha=0.3)
+    axes[0].legend()
     path = Path(path)
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -16,7 +16,13 @@ from hybriddepth.train.run import export_networks, train
 
 
 @pytest.mark.slow
-def test_tiny_net_learns_depth_on_the_tiny_world(tmp_path):
+# With random towers the hybrid's prompt embeddings are nearly parallel, so the paper's
+# ALIGN-replace learns slowly; the authors' ALIGN-concat is what learns within a minute.
+@pytest.mark.parametrize(
+    "preset, model_overrides",
+    [("tiny", []), ("hybrid_tiny", ["model.depth_args={align: concat}"])],
+)
+def test_tiny_net_learns_depth_on_the_tiny_world(tmp_path, preset, model_overrides):
     world = tmp_path / "world"
     generate_world(
         world, resolve_config("tiny", seed=0, drives=5, frames=20, stereo=True), progress=False
@@ -24,7 +30,7 @@ def test_tiny_net_learns_depth_on_the_tiny_world(tmp_path):
     split = world / "splits/synthetic/test_files.txt"
     gt = export_ground_truth(world / "kitti", split, tmp_path / "gt.npz", progress=False)
     config = load_config(
-        "tiny",
+        preset,
         [
             f"data.data_path={world / 'kitti'}",
             f"data.train_split={world / 'splits/synthetic/train_files.txt'}",
@@ -35,9 +41,14 @@ def test_tiny_net_learns_depth_on_the_tiny_world(tmp_path):
             "data.batch_size=4",
             "optim.epochs=8",
             "optim.lr_step_epochs=100",
+            *model_overrides,
         ],
     )
-    export_networks(tmp_path / "initial", config, create_depth_net("monodepth2_tiny"))
+    export_networks(
+        tmp_path / "initial",
+        config,
+        create_depth_net(config.model.depth_net, **config.model.depth_args),
+    )
     run = train(config)
     before = evaluate_checkpoint(tmp_path / "initial", world / "kitti", split, gt, progress=False)[
         "metrics"

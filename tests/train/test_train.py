@@ -134,14 +134,49 @@ def test_demo_reduced(tmp_path):
     from hybriddepth.demo import run_demo
 
     summary = run_demo(
-        tmp_path / "demo", "tiny", "tiny", drives=3, frames=4, overrides=["trainer.max_steps=2"]
+        tmp_path / "demo",
+        "tiny",
+        ["tiny", "hybrid_tiny"],
+        drives=3,
+        frames=4,
+        overrides=["trainer.max_steps=2"],
     )
     metrics = json.loads((tmp_path / "demo/metrics.json").read_text())
+    # tiny presets train monocular: no metric-scale rows
     assert set(metrics["models"]) == {
         "monodepth2_tiny",
         "monodepth2_tiny (untrained)",
-    }  # tiny preset: monocular
+        "hybrid_tiny",
+        "hybrid_tiny (untrained)",
+    }
     assert {"abs_rel", "a1", "a3", "ratio_median"} <= set(metrics["models"]["monodepth2_tiny"])
     for name in ("predictions.png", "training_curves.png", "preview.png", "gt_depths.npz"):
         assert (tmp_path / "demo" / name).stat().st_size > 1000, name
     assert summary["models"] == metrics["models"]
+
+
+def test_hybrid_training_step_trains_all_but_the_text_encoder(world):
+    """Monodepth2 w/ Hybrid-depth through the same task: the text encoder stays bit-identical
+    while tokens, towers, fusion, decoder and pose net all receive gradients."""
+    import torch
+    from torch.utils.data import default_collate
+
+    from hybriddepth.data.kitti import KittiRawDataset, read_split_file
+
+    config = _config(world, "model.depth_net=hybrid_tiny", "model.depth_args={}")
+    task = SelfSupervisedDepthTask(config)
+    entries = read_split_file(world / "splits/synthetic/train_files.txt")[:2]
+    batch = default_collate(
+        [KittiRawDataset(world / "kitti", entries, 64, 192, is_train=True)[i] for i in range(2)]
+    )
+    text = task.depth_net.prompts.text
+    before = {k: v.clone() for k, v in text.state_dict().items()}
+    optimizer = task.configure_optimizers()["optimizer"]
+    losses, _ = task.compute_losses(batch)
+    losses["loss"].backward()
+    for part in ("prompts.tokens", "encoder.clip", "encoder.dino", "encoder.proj", "decoder"):
+        grads = [p.grad for n, p in task.depth_net.named_parameters() if n.startswith(part)]
+        assert grads and all(g is not None for g in grads), part
+    assert all(p.grad is not None for p in task.pose_net.parameters())
+    optimizer.step()
+    assert all(torch.equal(v, before[k]) for k, v in text.state_dict().items())
