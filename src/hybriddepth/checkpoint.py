@@ -20,6 +20,7 @@ from torch import nn
 
 from hybriddepth.errors import ConfigError, DataError
 from hybriddepth.models import create_depth_net, create_pose_net
+from hybriddepth.models.weights import shapes, state_mismatch
 
 FORMAT = "hybriddepth/1"
 DEPTH_FILE, POSE_FILE = "depth_net.safetensors", "pose_net.safetensors"
@@ -85,22 +86,9 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
 def _load_state(
     net: nn.Module, state: dict[str, torch.Tensor], source: str, description: str
 ) -> None:
-    expected = net.state_dict()
-    missing = sorted(set(expected) - set(state))
-    unexpected = sorted(set(state) - set(expected))
-    wrong = [k for k in expected if k in state and state[k].shape != expected[k].shape]
-    if missing or unexpected or wrong:
-        details = []
-        if missing:
-            details.append(f"{len(missing)} missing (e.g. {missing[0]})")
-        if unexpected:
-            details.append(f"{len(unexpected)} unexpected (e.g. {unexpected[0]})")
-        if wrong:
-            k = wrong[0]
-            details.append(
-                f"{len(wrong)} of the wrong shape (e.g. {k}: expected {tuple(expected[k].shape)}, found {tuple(state[k].shape)})"
-            )
-        raise DataError(f"{source}: its weights do not fit {description}: {'; '.join(details)}")
+    problem = state_mismatch(shapes(net.state_dict()), shapes(state))
+    if problem:
+        raise DataError(f"{source}: its weights do not fit {description}: {problem}")
     net.load_state_dict(state)
 
 

@@ -9,6 +9,7 @@ import torch
 from torch import nn
 
 from hybriddepth.errors import ConfigError
+from hybriddepth.models.weights import shapes, state_mismatch
 
 # Monodepth2 normalises every input this way (not with the ImageNet mean/std).
 MONODEPTH2_MEAN, MONODEPTH2_STD = 0.45, 0.225
@@ -70,21 +71,17 @@ def _check_weights_file(path: Path, model: nn.Module) -> None:
         from safetensors import safe_open
 
         with safe_open(str(path), framework="pt") as f:
-            shapes = {key: tuple(f.get_slice(key).get_shape()) for key in f.keys()}
+            found = {key: tuple(f.get_slice(key).get_shape()) for key in f.keys()}
     else:
         state = torch.load(path, map_location="cpu", weights_only=True)
-        shapes = {key: tuple(value.shape) for key, value in state.items() if torch.is_tensor(value)}
-    expected = {key: tuple(value.shape) for key, value in model.state_dict().items()}
-    missing = sorted(set(expected) - set(shapes))
-    first_conv = next(iter(expected))
-    wrong = [k for k in expected if k in shapes and k != first_conv and shapes[k] != expected[k]]
-    if missing or wrong:
-        detail = f"{len(missing)} tensors missing (e.g. {missing[0]})" if missing else ""
-        if wrong:
-            k = wrong[0]
-            detail += f"{'; ' if detail else ''}{len(wrong)} of the wrong shape (e.g. {k}: expected {expected[k]}, found {shapes[k]})"
+        found = shapes(state)
+    expected = shapes(model.state_dict())
+    problem = state_mismatch(
+        expected, found, allow_unexpected=True, any_shape=[next(iter(expected))]
+    )
+    if problem:
         raise ConfigError(
-            f"pretrained weights file {path} does not fit a {type(model).__name__} encoder: {detail}; "
+            f"pretrained weights file {path} does not fit a {type(model).__name__} encoder: {problem}; "
             "give the ImageNet state dict of the same timm architecture"
         )
 

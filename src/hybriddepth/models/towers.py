@@ -25,6 +25,7 @@ from open_clip.modified_resnet import ModifiedResNet
 from torch import nn
 
 from hybriddepth.errors import ConfigError
+from hybriddepth.models.weights import shapes, state_mismatch
 
 WeightsPath = str | os.PathLike[str]
 
@@ -132,26 +133,10 @@ def _read_state_dict(path: Path, hint: str) -> dict[str, torch.Tensor]:
 def _load_weights_file(model: nn.Module, path: Path, hint: str) -> None:
     """Strict load of a weights file, refused with the first key that does not fit."""
     state = _read_state_dict(path, hint)
-    expected = model.state_dict()
-    missing = [key for key in expected if key not in state]
-    unexpected = [key for key in state if key not in expected]
-    misshaped = [
-        key for key in expected if key in state and state[key].shape != expected[key].shape
-    ]
-    problems = []
-    if missing:
-        problems.append(f"{len(missing)} missing keys, first {missing[0]!r}")
-    if unexpected:
-        problems.append(f"{len(unexpected)} unexpected keys, first {unexpected[0]!r}")
-    if misshaped:
-        key = misshaped[0]
-        problems.append(
-            f"{len(misshaped)} mis-shaped keys, first {key!r}: {tuple(state[key].shape)} in the "
-            f"file, {tuple(expected[key].shape)} in the model"
-        )
-    if problems:
+    problem = state_mismatch(shapes(model.state_dict()), shapes(state))
+    if problem:
         raise ConfigError(
-            f"weights file {path} does not fit {type(model).__name__} ({'; '.join(problems)}): "
+            f"weights file {path} does not fit {type(model).__name__} ({problem}): "
             f"it holds another architecture; {hint}"
         )
     model.load_state_dict(state, strict=True)
