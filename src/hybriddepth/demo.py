@@ -34,6 +34,22 @@ DEMO_PRESETS = ("demo", "demo_hybrid")  # the Monodepth2 baseline, then the hybr
 METRIC_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 
 
+def _image(data_path: Path, entry: kitti.SplitEntry) -> np.ndarray:
+    return np.asarray(read_rgb(data_path / entry.folder / f"image_02/data/{entry.frame:010d}.png"))
+
+
+def _rendered_depth(data_path: Path, entry: kitti.SplitEntry) -> np.ndarray:
+    """The world's exact depth in metres (0 = sky), from its proj_depth PNG."""
+    return read_uint16_png(kitti.raw_annotated_path(data_path, entry)) / 256.0
+
+
+def _lidar_depth(data_path: Path, entry: kitti.SplitEntry) -> np.ndarray:
+    """Camera-z LiDAR depth (``vel_depth=False``), as the renderer's depth is z."""
+    return kitti.generate_depth_map(
+        data_path / kitti.raw_date(entry), kitti.raw_velodyne_path(data_path, entry)
+    )
+
+
 def lidar_agreement(data_path: Path, entries: list[kitti.SplitEntry]) -> dict[str, float]:
     """Relative difference between LiDAR ground truth and the rendered depth at the LiDAR pixels.
 
@@ -43,15 +59,7 @@ def lidar_agreement(data_path: Path, entries: list[kitti.SplitEntry]) -> dict[st
     """
     rel = []
     for entry in entries:
-        drive = data_path / entry.folder
-        lidar = kitti.generate_depth_map(
-            data_path / entry.folder.split("/")[0],
-            drive / f"velodyne_points/data/{entry.frame:010d}.bin",
-        )
-        rendered = (
-            read_uint16_png(drive / f"proj_depth/groundtruth/image_02/{entry.frame:010d}.png")
-            / 256.0
-        )
+        lidar, rendered = _lidar_depth(data_path, entry), _rendered_depth(data_path, entry)
         v, u = np.nonzero(lidar[:-1, :-1] > 0)
         truth = rendered[v + 1, u + 1]
         ok = truth > 0
@@ -68,15 +76,8 @@ def _write_preview(out: Path, world: Path, entries: list[kitti.SplitEntry]) -> P
     data_path = world / "kitti"
     labels = tusimple.read_tusimple_labels(world / "tusimple/test_label.json")
     first = entries[0]
-    drive = data_path / first.folder
-    image = np.asarray(read_rgb(drive / f"image_02/data/{first.frame:010d}.png"))
-    depth = (
-        read_uint16_png(drive / f"proj_depth/groundtruth/image_02/{first.frame:010d}.png") / 256.0
-    )
-    lidar = kitti.generate_depth_map(
-        data_path / first.folder.split("/")[0],
-        drive / f"velodyne_points/data/{first.frame:010d}.bin",
-    )
+    image, depth = _image(data_path, first), _rendered_depth(data_path, first)
+    lidar = _lidar_depth(data_path, first)
     lanes = [labels[0].lane_points(i) for i in range(len(labels[0].lanes))]
     return save_world_preview(
         out / "preview.png", image, depth, lidar, lanes, title=f"{first.folder} frame {first.frame}"
@@ -210,14 +211,8 @@ def _plot_predictions(
             data_path, entries, meta["height"], meta["width"], frame_ids=(0,)
         )
         predictions[meta["name"]] = predict_disparities(net, dataset, progress=False)
-    images, depths = [], []
-    for entry in entries:
-        drive = data_path / entry.folder
-        images.append(np.asarray(read_rgb(drive / f"image_02/data/{entry.frame:010d}.png")))
-        depths.append(
-            read_uint16_png(drive / f"proj_depth/groundtruth/image_02/{entry.frame:010d}.png")
-            / 256.0
-        )
+    images = [_image(data_path, entry) for entry in entries]
+    depths = [_rendered_depth(data_path, entry) for entry in entries]
     titles = [f"{e.folder.split('/')[-1]} frame {e.frame}" for e in entries]
     return plot_predictions(path, images, predictions, depths, titles)
 

@@ -51,6 +51,9 @@ __all__ = [
     "load_ground_truth",
     "load_ground_truth_lines",
     "load_velodyne_points",
+    "raw_annotated_path",
+    "raw_date",
+    "raw_velodyne_path",
     "read_calib_file",
     "read_poses_file",
     "read_split_file",
@@ -376,7 +379,7 @@ def _read_text(path: Path, what: str) -> str:
 # --- raw layout ---------------------------------------------------------------------------------
 
 
-def _raw_date(entry: SplitEntry) -> str:
+def raw_date(entry: SplitEntry) -> str:
     """The date folder of a raw split line (where its calibration lives)."""
     date, slash, _ = entry.folder.partition("/")
     if not slash:
@@ -389,15 +392,17 @@ def _raw_date(entry: SplitEntry) -> str:
 
 
 def _raw_drive_dir(root: Path, entry: SplitEntry) -> Path:
-    _raw_date(entry)  # rejects odometry lines with a clear message
+    raw_date(entry)  # rejects odometry lines with a clear message
     return root / entry.folder
 
 
-def _raw_velodyne_path(root: Path, entry: SplitEntry) -> Path:
+def raw_velodyne_path(root: Path, entry: SplitEntry) -> Path:
+    """The velodyne scan of a raw split line."""
     return _raw_drive_dir(root, entry) / "velodyne_points" / "data" / f"{entry.frame:010d}.bin"
 
 
-def _raw_annotated_path(root: Path, entry: SplitEntry) -> Path:
+def raw_annotated_path(root: Path, entry: SplitEntry) -> Path:
+    """The proj_depth/groundtruth PNG (depth * 256) of a raw split line's camera."""
     camera = f"image_0{_CAMERA[entry.side]}"
     drive = _raw_drive_dir(root, entry)
     return drive / "proj_depth" / "groundtruth" / camera / f"{entry.frame:010d}.png"
@@ -774,10 +779,10 @@ class KittiRawDataset(_KittiDataset):
         return f"{frame:010d}"
 
     def _calib_group(self, entry: SplitEntry) -> str:
-        return _raw_date(entry)
+        return raw_date(entry)
 
     def _read_intrinsics(self, entry: SplitEntry, side: str) -> np.ndarray | None:
-        path = self.data_path / _raw_date(entry) / "calib_cam_to_cam.txt"
+        path = self.data_path / raw_date(entry) / "calib_cam_to_cam.txt"
         calib = read_calib_file(path)
         projection_key, size_key = f"P_rect_0{_CAMERA[side]}", f"S_rect_0{_CAMERA[side]}"
         if projection_key not in calib or size_key not in calib:
@@ -788,8 +793,8 @@ class KittiRawDataset(_KittiDataset):
 
     def _lidar_source(self, entry: SplitEntry) -> _LidarSource:
         return _LidarSource(
-            self.data_path / _raw_date(entry),
-            _raw_velodyne_path(self.data_path, entry),
+            self.data_path / raw_date(entry),
+            raw_velodyne_path(self.data_path, entry),
             _CAMERA[entry.side],
         )
 
@@ -903,10 +908,10 @@ def export_ground_truth(
 
 def _ground_truth_inputs(root: Path, entry: SplitEntry, source: str) -> list[Path]:
     if source == "annotated":
-        return [_raw_annotated_path(root, entry)]
-    calib_dir = root / _raw_date(entry)
+        return [raw_annotated_path(root, entry)]
+    calib_dir = root / raw_date(entry)
     return [
-        _raw_velodyne_path(root, entry),
+        raw_velodyne_path(root, entry),
         calib_dir / "calib_cam_to_cam.txt",
         calib_dir / "calib_velo_to_cam.txt",
     ]
@@ -931,10 +936,10 @@ def _read_ground_truth_map(
     root: Path, entry: SplitEntry, source: str, duplicates: str
 ) -> np.ndarray:
     if source == "annotated":
-        return read_uint16_png(_raw_annotated_path(root, entry)).astype(np.float32) / 256
+        return read_uint16_png(raw_annotated_path(root, entry)).astype(np.float32) / 256
     depth = generate_depth_map(
-        root / _raw_date(entry),
-        _raw_velodyne_path(root, entry),
+        root / raw_date(entry),
+        raw_velodyne_path(root, entry),
         _CAMERA[entry.side],
         vel_depth=True,
         duplicates=duplicates,
