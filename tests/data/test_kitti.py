@@ -20,7 +20,7 @@ import torchvision.transforms.functional as TF
 from PIL import Image
 from torch.utils.data import DataLoader
 
-from hybriddepth.data import kitti
+from hybriddepth.data import kitti, transforms
 from hybriddepth.data.io import write_uint16_png
 from hybriddepth.data.kitti import (
     DEFAULT_INTRINSICS,
@@ -502,7 +502,7 @@ def test_raw_jitter_brightness_applies_one_factor(
 ) -> None:
     brightness_only = (torch.tensor([3, 2, 0, 1]), 1.1, 1.0, 1.0, 0.0)
     monkeypatch.setattr(
-        kitti.ColorJitter, "get_params", staticmethod(lambda *ranges: brightness_only)
+        transforms.ColorJitter, "get_params", staticmethod(lambda *ranges: brightness_only)
     )
     item = raw_dataset(raw_root, [(2, "l")], is_train=True, flip_prob=0, jitter_prob=1)[0]
     for scale in range(SCALES):

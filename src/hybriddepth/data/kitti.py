@@ -33,10 +33,10 @@ import torch
 import torchvision.transforms.functional as TF
 from PIL import Image
 from torch.utils.data import Dataset
-from torchvision.transforms import ColorJitter
 from tqdm import tqdm
 
 from hybriddepth.data.io import read_rgb, read_uint16_png
+from hybriddepth.data.transforms import ColourJitter
 from hybriddepth.errors import ConfigError, DataError
 
 __all__ = [
@@ -74,8 +74,6 @@ _OTHER_SIDE = {"l": "r", "r": "l"}
 _IMAGE_EXTENSIONS = (".png", ".jpg")  # png first: if a frame exists in both, the lossless one wins
 _DUPLICATE_MODES = ("reference", "exact")
 _GROUND_TRUTH_SOURCES = ("lidar", "annotated")
-_JITTER_RANGE = (0.8, 1.2)  # brightness, contrast and saturation factors
-_HUE_RANGE = (-0.1, 0.1)
 _MAX_REPORTED = 20
 _EXPORT_HINT = (
     "create it with `hybrid-depth export-gt --data-path ROOT --split-file FILE --out gt.npz`"
@@ -447,29 +445,6 @@ class _DirectoryIndex:
         return next((folder / (stem + ext) for ext in extensions if stem + ext in names), None)
 
 
-@dataclass(frozen=True)
-class _ColourJitter:
-    """One draw of the colour jitter, applied identically to every image it is called on."""
-
-    order: tuple[int, ...]
-    factors: tuple[float, float, float, float]  # brightness, contrast, saturation, hue
-
-    @classmethod
-    def sample(cls) -> _ColourJitter:
-        # torch's RNG, which a DataLoader seeds per worker, so a run is reproducible.
-        order, *factors = ColorJitter.get_params(
-            _JITTER_RANGE, _JITTER_RANGE, _JITTER_RANGE, _HUE_RANGE
-        )
-        return cls(tuple(order.tolist()), tuple(factors))
-
-    def __call__(self, images: torch.Tensor) -> torch.Tensor:
-        """Jitters (..., 3, H, W) float images in [0, 1]."""
-        adjust = (TF.adjust_brightness, TF.adjust_contrast, TF.adjust_saturation, TF.adjust_hue)
-        for op in self.order:
-            images = adjust[op](images, self.factors[op])
-        return images
-
-
 def _stereo_transform(side: str, flipped: bool) -> torch.Tensor:
     """(4, 4) float32 pose of the stereo partner camera relative to the sample's camera.
 
@@ -713,7 +688,7 @@ class _KittiDataset(Dataset, abc.ABC):
             images = [image.transpose(Image.Transpose.FLIP_LEFT_RIGHT) for image in images]
         color = self._pyramid(images)
         if jitter:
-            colour_jitter = _ColourJitter.sample()
+            colour_jitter = ColourJitter.sample()
             color_aug = {scale: colour_jitter(batch) for scale, batch in color.items()}
         else:
             color_aug = dict(color)
