@@ -128,10 +128,11 @@ def test_weights_of_another_architecture(tiny_depth_file, tmp_path):
     with pytest.raises(DataError, match=r"its weights do not fit a monodepth2_r18") as err:
         load_network(relabelled)
     message = str(err.value)
-    assert re.search(r"\d+ missing keys, first 'encoder\.body\.layer1\.1\.", message), message
+    assert re.search(r"\d+ missing keys: 'encoder\.body\.layer1\.1\.", message), message
     # The tiny stage-1 convolutions have 8 output channels where ResNet-18 has 64.
-    assert "mis-shaped keys, first 'encoder.body.layer1.0.conv1.weight': " in message
+    assert "mis-shaped keys: 'encoder.body.layer1.0.conv1.weight' " in message
     assert "(8, 64, 3, 3) in the file, (64, 64, 3, 3) in the model" in message
+    assert re.search(r"\(and \d+ more\)", message), message
 
 
 def test_a_tensor_removed_from_the_file(tiny_depth_file, tmp_path):
@@ -144,7 +145,8 @@ def test_a_tensor_removed_from_the_file(tiny_depth_file, tmp_path):
     damaged = tmp_path / "damaged.safetensors"
     save_file(state, str(damaged), metadata=metadata)
     with pytest.raises(
-        DataError, match=r"1 missing keys, first 'decoder\.heads\.0\.bias'; 1 unexpected"
+        DataError,
+        match=r"1 missing keys: 'decoder\.heads\.0\.bias'; 1 unexpected keys: 'extra\.weight'",
     ):
         load_network(damaged)
 

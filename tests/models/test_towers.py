@@ -253,7 +253,7 @@ def test_weights_of_another_architecture_are_refused_naming_the_file(tmp_path):
     path = tmp_path / "depth2.safetensors"
     save_file(other.state_dict(), path)
 
-    with pytest.raises(ConfigError, match=r"missing keys, first 'blocks\.2") as err:
+    with pytest.raises(ConfigError, match=r"missing keys: 'blocks\.2") as err:
         DinoTower(weights=path, indices=(0, 1, 2, 3), **TINY_DINO)
     assert str(path) in str(err.value)
     with pytest.raises(ConfigError, match="unexpected keys") as err:
@@ -266,7 +266,7 @@ def test_a_mis_shaped_key_is_named(tmp_path):
     state["token_embedding.weight"] = torch.zeros(10, 32)
     path = tmp_path / "clip.safetensors"
     save_file(state, path)
-    with pytest.raises(ConfigError, match=r"first 'token_embedding\.weight': \(10, 32\)"):
+    with pytest.raises(ConfigError, match=r"mis-shaped keys: 'token_embedding\.weight' \(10, 32\)"):
         create_clip(tiny=True, weights=path)
 
 

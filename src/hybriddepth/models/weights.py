@@ -23,16 +23,25 @@ def state_mismatch(
     ]
     problems = []
     if missing:
-        problems.append(f"{len(missing)} missing keys, first {missing[0]!r}")
+        problems.append(f"{len(missing)} missing keys: {_listing(missing)}")
     if unexpected:
-        problems.append(f"{len(unexpected)} unexpected keys, first {unexpected[0]!r}")
+        problems.append(f"{len(unexpected)} unexpected keys: {_listing(unexpected)}")
     if misshaped:
-        k = misshaped[0]
-        problems.append(
-            f"{len(misshaped)} mis-shaped keys, first {k!r}: {tuple(found[k])} in the file, "
-            f"{tuple(expected[k])} in the model"
-        )
+        shown = [
+            f"{k!r} {tuple(found[k])} in the file, {tuple(expected[k])} in the model"
+            for k in misshaped[:MAX_LISTED]
+        ]
+        problems.append(f"{len(misshaped)} mis-shaped keys: {_listing(misshaped, shown)}")
     return "; ".join(problems) or None
+
+
+MAX_LISTED = 5  # keys named per kind of problem
+
+
+def _listing(keys: list[str], shown: list[str] | None = None) -> str:
+    shown = shown or [repr(k) for k in keys[:MAX_LISTED]]
+    more = f" (and {len(keys) - len(shown)} more)" if len(keys) > len(shown) else ""
+    return ", ".join(shown) + more
 
 
 def shapes(state: Mapping) -> dict[str, tuple[int, ...]]:
