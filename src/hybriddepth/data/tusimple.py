@@ -2,8 +2,9 @@
 
 A TuSimple label file is JSON lines. Each line is one object with ``raw_file`` (the image path
 relative to the dataset root), ``h_samples`` (image rows y) and ``lanes`` (per lane, one x per
-row, negative where the lane is absent; TuSimple writes -2). Other keys, such as ``run_time``, are
-ignored.
+row, negative where the lane is absent; TuSimple writes -2). An optional ``depths`` key, in the
+layout of ``lanes``, gives each lane point's camera depth in metres (the procedural world writes
+it; real TuSimple has none). Other keys, such as ``run_time``, are ignored.
 
 Lane coordinates follow the pixel-centre convention: pixel (i, j) covers [j, j+1) x [i, i+1) and
 its centre is (j + 0.5, i + 0.5) in continuous terms, written (j, i) in pixel coordinates. Resizing
@@ -44,6 +45,7 @@ class TuSimpleLabel:
         lanes: per lane, R x values; a negative x means the lane is absent at that row.
         source: the label file this line came from (for messages).
         line: the 1-based line number in ``source``.
+        depths: per lane, R depths in metres (the layout of ``lanes``), or None when unknown.
     """
 
     raw_file: str
@@ -51,6 +53,7 @@ class TuSimpleLabel:
     lanes: tuple[tuple[float, ...], ...]
     source: str
     line: int
+    depths: tuple[tuple[float, ...], ...] | None = None
 
     @property
     def where(self) -> str:
@@ -68,6 +71,15 @@ class TuSimpleLabel:
         ys = np.asarray(self.h_samples, dtype=np.float32)
         points = np.stack([xs, ys], axis=1)[xs >= 0]
         return points[np.argsort(points[:, 1], kind="stable")]
+
+    def lane_depths(self, i: int) -> np.ndarray | None:
+        """The depths (n,) in metres of ``lane_points(i)``, in the same order; None when unknown."""
+        if self.depths is None:
+            return None
+        xs = np.asarray(self.lanes[i], dtype=np.float32)
+        ys = np.asarray(self.h_samples, dtype=np.float32)[xs >= 0]
+        depths = np.asarray(self.depths[i], dtype=np.float32)[xs >= 0]
+        return depths[np.argsort(ys, kind="stable")]
 
 
 def read_tusimple_labels(path: str | Path) -> list[TuSimpleLabel]:
@@ -158,7 +170,8 @@ class TuSimpleDataset(Dataset):
             label for file in label_files for label in read_tusimple_labels(self.root / file)
         ]
         _check_images_exist(self.root, self.labels)
-        self._lanes = [_visible_lanes(label, min_points) for label in self.labels]
+        # per label, the indices of the lanes kept (those with min_points visible points)
+        self.lane_indices = [_visible_lanes(label, min_points) for label in self.labels]
 
     def __len__(self) -> int:
         return len(self.labels)
@@ -168,8 +181,9 @@ class TuSimpleDataset(Dataset):
 
         Returns:
             ``"image"``: float32 (3, height, width) in [0, 1]; ``"lanes"``: list of float32
-            (n_i, 2) tensors of (x, y) in resized pixels, top to bottom; ``"raw_file"``: str;
-            ``"index"``: int.
+            (n_i, 2) tensors of (x, y) in resized pixels, top to bottom; ``"depths"``: list of
+            float32 (n_i,) depths in metres of those points (NaN where the label has none);
+            ``"raw_file"``: str; ``"index"``: int.
 
         Raises:
             DataError: the image is corrupt or truncated; the message names the file.
@@ -181,12 +195,14 @@ class TuSimpleDataset(Dataset):
         if image.size != (self.width, self.height):
             image = image.resize((self.width, self.height), Image.Resampling.BILINEAR)
         pixels = torch.from_numpy(np.asarray(image, dtype=np.float32) / 255.0)
+        lanes = self.lane_indices[index]
         return {
             "image": pixels.permute(2, 0, 1).contiguous(),
             "lanes": [
-                torch.from_numpy(_scale_points(points, scale_x, scale_y))
-                for points in self._lanes[index]
+                torch.from_numpy(_scale_points(label.lane_points(i), scale_x, scale_y))
+                for i in lanes
             ],
+            "depths": [torch.from_numpy(_depths_or_nan(label, i)) for i in lanes],
             "raw_file": label.raw_file,
             "index": index,
         }
@@ -196,12 +212,13 @@ def collate_lanes(batch: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Collates ``TuSimpleDataset`` samples; lanes stay ragged.
 
     Returns:
-        ``"image"``: float32 (B, 3, H, W); ``"lanes"``: per sample, its list of (n_i, 2) tensors;
-        ``"raw_file"``: list of B str; ``"index"``: int64 (B,).
+        ``"image"``: float32 (B, 3, H, W); ``"lanes"`` and ``"depths"``: per sample, its list of
+        (n_i, 2) and (n_i,) tensors; ``"raw_file"``: list of B str; ``"index"``: int64 (B,).
     """
     return {
         "image": torch.stack([sample["image"] for sample in batch]),
         "lanes": [list(sample["lanes"]) for sample in batch],
+        "depths": [list(sample["depths"]) for sample in batch],
         "raw_file": [sample["raw_file"] for sample in batch],
         "index": torch.tensor([sample["index"] for sample in batch], dtype=torch.int64),
     }
@@ -230,16 +247,22 @@ def _label_from_object(obj: Any, path: Path, line_number: int) -> TuSimpleLabel:
     if not isinstance(raw_file, str) or not raw_file:
         raise DataError(f"{where}: raw_file must be a non-empty path string, got {raw_file!r}")
     rows = _rows(h_samples, f"{where}: h_samples")
-    return TuSimpleLabel(
-        raw_file=raw_file,
-        h_samples=rows,
-        lanes=tuple(
-            _lane(lane, len(rows), f"{where}: lane {i}")
-            for i, lane in enumerate(_list(lanes, f"{where}: lanes"))
-        ),
-        source=str(path),
-        line=line_number,
+    lanes = tuple(
+        _lane(lane, len(rows), f"{where}: lane {i}")
+        for i, lane in enumerate(_list(lanes, f"{where}: lanes"))
     )
+    depths = None
+    if "depths" in obj:
+        depths = tuple(
+            _lane(lane, len(rows), f"{where}: depths of lane {i}")
+            for i, lane in enumerate(_list(obj["depths"], f"{where}: depths"))
+        )
+        if len(depths) != len(lanes):
+            raise DataError(
+                f"{where}: depths has {len(depths)} lanes but lanes has {len(lanes)}; "
+                "give one depth list per lane"
+            )
+    return TuSimpleLabel(raw_file, rows, lanes, str(path), line_number, depths)
 
 
 def _rows(value: Any, where: str) -> tuple[int, ...]:
@@ -282,9 +305,14 @@ def _numpy_to_json(value: Any) -> Any:
     raise TypeError(f"{type(value).__name__} is not JSON serialisable")
 
 
-def _visible_lanes(label: TuSimpleLabel, min_points: int) -> list[np.ndarray]:
-    lanes = (label.lane_points(i) for i in range(len(label.lanes)))
-    return [points for points in lanes if len(points) >= min_points]
+def _visible_lanes(label: TuSimpleLabel, min_points: int) -> list[int]:
+    """Indices of the lanes with at least ``min_points`` visible points."""
+    return [i for i in range(len(label.lanes)) if len(label.lane_points(i)) >= min_points]
+
+
+def _depths_or_nan(label: TuSimpleLabel, i: int) -> np.ndarray:
+    depths = label.lane_depths(i)
+    return np.full(len(label.lane_points(i)), np.nan, np.float32) if depths is None else depths
 
 
 def _scale_points(points: np.ndarray, scale_x: float, scale_y: float) -> np.ndarray:

@@ -1,0 +1,118 @@
+"""Lane patches for the coarse stage: N points along each lane, farthest first, in two views.
+
+Depth grows along a lane marking towards the horizon, so patches picked along a lane from the
+top of the image down come in a known depth order: patch 0 is the farthest. Patches sit on the
+lane's labelled rows: the n visible rows are cut into N runs of consecutive rows, as equal as
+possible, and one row is taken from each run, its middle one for evaluation, a random one when
+training. Rows are thereby spread regularly over the lane's visible extent and stay strictly
+ordered. Lanes with fewer than N visible rows are skipped.
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from hybriddepth.data.transforms import ColourJitter
+from hybriddepth.data.tusimple import TuSimpleDataset
+from hybriddepth.errors import ConfigError, DataError
+
+
+def patch_rows(num_rows: int, num_patches: int, rng: random.Random | None = None) -> np.ndarray:
+    """Indices (num_patches,) into a lane's ``num_rows`` visible rows, increasing.
+
+    The rows are cut into ``num_patches`` runs of consecutive rows (sizes differ by at most one);
+    each patch takes the middle row of its run, or with ``rng`` a uniformly random row of it.
+
+    Raises:
+        ValueError: fewer rows than patches.
+    """
+    if num_rows < num_patches:
+        raise ValueError(f"{num_rows} rows cannot hold {num_patches} patches")
+    runs = np.array_split(np.arange(num_rows), num_patches)
+    if rng is None:
+        return np.array([run[(len(run) - 1) // 2] for run in runs])
+    return np.array([run[rng.randrange(len(run))] for run in runs])
+
+
+class LanePatchDataset(Dataset):
+    """Images of a TuSimple-format dataset, each with its lanes' patches and two views.
+
+    Args:
+        root: dataset root (``raw_file`` paths are relative to it).
+        label_files: one label file or a list, relative to ``root`` or absolute.
+        height, width: the network input size images are resized to.
+        num_patches: patches per lane (N = 7 in the paper).
+        is_train: random patch rows, random horizontal flips and two random colour jitters;
+            otherwise middle rows, no flip, the image itself and one jitter fixed by the index.
+
+    Images without any lane of ``num_patches`` visible rows are left out.
+
+    Raises:
+        DataError: no image has a usable lane, or as ``TuSimpleDataset``.
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        label_files: str | Path | Sequence[str | Path],
+        height: int,
+        width: int,
+        num_patches: int = 7,
+        is_train: bool = False,
+        flip_prob: float = 0.5,
+    ):
+        if num_patches < 2:
+            raise ConfigError(f"num_patches={num_patches}: at least 2 patches per lane are needed")
+        self.images = TuSimpleDataset(root, label_files, height, width, min_points=num_patches)
+        self.num_patches, self.is_train, self.flip_prob = num_patches, is_train, flip_prob
+        self.samples = [i for i, lanes in enumerate(self.images.lane_indices) if lanes]
+        self.num_lanes = sum(len(self.images.lane_indices[i]) for i in self.samples)
+        if not self.samples:
+            raise DataError(
+                f"{root}: none of the {len(self.images)} labelled images in {label_files} has a "
+                f"lane with {num_patches} visible rows; check the label files"
+            )
+        self.has_depth = all(label.depths is not None for label in self.images.labels)
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        """Returns ``"views"`` float32 (2, 3, H, W) in [0, 1], ``"points"`` float32 (L, N, 2) of
+        (x, y) in input pixels, ``"depths"`` float32 (L, N) in metres (NaN where unknown) and
+        ``"index"``."""
+        sample = self.images[self.samples[index]]
+        image, width = sample["image"], self.images.width
+        rng = random.Random(random.getrandbits(64)) if self.is_train else None
+        rows = [patch_rows(len(lane), self.num_patches, rng) for lane in sample["lanes"]]
+        points = torch.stack([lane[r] for lane, r in zip(sample["lanes"], rows, strict=True)])
+        depths = torch.stack([d[r] for d, r in zip(sample["depths"], rows, strict=True)])
+        if self.is_train:
+            if random.random() < self.flip_prob:
+                image = image.flip(-1)
+                points[..., 0] = width - 1 - points[..., 0]
+            views = [ColourJitter.sample()(image), ColourJitter.sample()(image)]
+        else:
+            views = [image, ColourJitter.sample(seed=index)(image)]
+        return {"views": torch.stack(views), "points": points, "depths": depths, "index": index}
+
+
+def collate_lane_patches(batch: Sequence[Mapping[str, Any]]) -> dict[str, torch.Tensor]:
+    """Stacks images and concatenates lanes: ``"views"`` (B, 2, 3, H, W), ``"points"`` (L, N, 2),
+    ``"depths"`` (L, N), ``"lane_image"`` (L,) the batch index of each lane's image, ``"index"``."""
+    return {
+        "views": torch.stack([s["views"] for s in batch]),
+        "points": torch.cat([s["points"] for s in batch]),
+        "depths": torch.cat([s["depths"] for s in batch]),
+        "lane_image": torch.cat(
+            [torch.full((len(s["points"]),), b, dtype=torch.int64) for b, s in enumerate(batch)]
+        ),
+        "index": torch.tensor([s["index"] for s in batch], dtype=torch.int64),
+    }
