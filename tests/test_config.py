@@ -8,6 +8,7 @@ import pytest
 import yaml
 
 from hybriddepth.config import (
+    CoarseConfig,
     RunConfig,
     config_from_dict,
     config_to_dict,
@@ -31,13 +32,58 @@ def test_the_documented_presets_ship():
     )
 
 
-@pytest.mark.parametrize("preset", list_presets())
-def test_every_preset_loads_and_names_registered_nets(preset):
+COARSE_PRESETS = [p for p in list_presets() if "coarse" in p]
+FINE_PRESETS = [p for p in list_presets() if p not in COARSE_PRESETS]
+
+
+@pytest.mark.parametrize("preset", FINE_PRESETS)
+def test_every_fine_preset_loads_and_names_registered_nets(preset):
     config = load_config(preset)
     assert isinstance(config, RunConfig)
     assert config.name == preset
     assert config.model.depth_net in list_depth_nets()
     assert config.model.pose_net in list_pose_nets()
+
+
+@pytest.mark.parametrize("preset", COARSE_PRESETS)
+def test_every_coarse_preset_loads_and_names_a_hybrid_net(preset):
+    config = load_config(preset, kind=CoarseConfig)
+    assert config.name == preset and config.stage == "coarse"
+    assert config.model.depth_net.startswith("hybrid_")
+
+
+# Options that leave the encoder and text tower (what a stage-1 checkpoint holds) unchanged.
+_FINE_ONLY_OPTIONS = {"align", "num_tokens", "normalise_inputs", "text_trainable"}
+
+
+@pytest.mark.parametrize("preset", FINE_PRESETS)
+def test_fine_presets_start_from_a_coarse_run_of_the_same_encoder(preset):
+    config = load_config(preset)
+    if config.model.init_from is None:
+        return
+    match = re.fullmatch(r"runs/(\w+)/stage1\.safetensors", config.model.init_from)
+    assert match, config.model.init_from
+    coarse = load_config(match[1], kind=CoarseConfig)
+    assert coarse.name == match[1]
+    assert coarse.model.depth_net == config.model.depth_net
+
+    def encoder_args(args):
+        return {k: v for k, v in args.items() if k not in _FINE_ONLY_OPTIONS}
+
+    assert encoder_args(coarse.model.depth_args) == encoder_args(config.model.depth_args)
+
+
+def test_a_config_of_the_other_stage_is_refused_naming_the_command():
+    with pytest.raises(
+        ConfigError,
+        match=r"coarse.*'coarse' config given to hybrid-depth train; run it with hybrid-depth coarse",
+    ):
+        load_config("coarse")
+    with pytest.raises(
+        ConfigError,
+        match=r"'fine' config given to hybrid-depth coarse; run it with hybrid-depth train",
+    ):
+        load_config("demo", kind=CoarseConfig)
 
 
 def test_no_preset_gives_the_defaults():

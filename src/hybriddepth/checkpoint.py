@@ -23,7 +23,9 @@ from hybriddepth.models import create_depth_net, create_pose_net
 from hybriddepth.models.weights import shapes, state_mismatch
 
 FORMAT = "hybriddepth/1"
+STAGE1_FORMAT = "hybriddepth-stage1/1"
 DEPTH_FILE, POSE_FILE = "depth_net.safetensors", "pose_net.safetensors"
+STAGE1_FILE = "stage1.safetensors"  # beside it, stage1.json says what it holds
 
 
 def atomic_write(path: Path, write) -> None:
@@ -120,3 +122,74 @@ def resolve_network_file(checkpoint: str | Path, kind: str = "depth") -> Path:
             f"{DEPTH_FILE} (exported from the checkpoint at every epoch end)"
         )
     return checkpoint
+
+
+def save_stage1(path: str | Path, modules: dict[str, nn.Module], contents: dict[str, Any]) -> Path:
+    """Writes a stage-1 checkpoint: each module's tensors under ``"<group>."`` (the groups of
+    ``HybridDepthNet.stage1_modules``), with ``contents`` (what was trained, how, its metrics)
+    in the metadata and in a ``.json`` beside the file."""
+    path = Path(path)
+    state = {
+        f"{group}.{key}": value.detach().contiguous().cpu()
+        for group, module in modules.items()
+        for key, value in module.state_dict().items()
+    }
+    contents = {**contents, "groups": {g: len(m.state_dict()) for g, m in modules.items()}}
+    metadata = {"format": STAGE1_FORMAT, "contents": json.dumps(contents)}
+    atomic_write(path, lambda tmp: save_file(state, tmp, metadata=metadata))
+    text = json.dumps(contents, indent=2) + "\n"
+    atomic_write(path.with_suffix(".json"), lambda tmp: Path(tmp).write_text(text))
+    return path
+
+
+def load_stage1(net: nn.Module, path: str | Path) -> dict[str, Any]:
+    """Loads a stage-1 checkpoint into a Hybrid-depth net's encoder and text tower; returns its
+    contents. Every tensor must fit: a mismatch stops with the keys at fault, before anything is
+    loaded."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / STAGE1_FILE
+    if not path.is_file():
+        raise DataError(
+            f"{path}: stage-1 checkpoint not found; run hybrid-depth coarse first (it writes "
+            f"{STAGE1_FILE} into its run directory), or set model.init_from=null to train "
+            "without the coarse stage (the 'w/o co' row)"
+        )
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            raw = f.metadata() or {}
+        state = load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as err:
+        raise DataError(f"{path}: not a safetensors file ({err})") from err
+    if raw.get("format") != STAGE1_FORMAT:
+        raise DataError(
+            f"{path}: not a stage-1 checkpoint (metadata format {raw.get('format')!r}, expected "
+            f"{STAGE1_FORMAT!r}); model.init_from takes the {STAGE1_FILE} of a coarse run"
+        )
+    contents = json.loads(raw.get("contents", "{}"))
+    if not hasattr(net, "stage1_modules"):
+        raise ConfigError(
+            f"model.init_from={path}: {type(net).__name__} has no Hybrid-depth encoder to load "
+            "a stage-1 checkpoint into; use a hybrid_* depth net"
+        )
+    modules = net.stage1_modules()
+    by_group: dict[str, dict[str, torch.Tensor]] = {}
+    for key, value in state.items():
+        group, _, name = key.partition(".")
+        by_group.setdefault(group, {})[name] = value
+    problems = []
+    for group in sorted(set(modules) | set(by_group)):
+        expected = shapes(modules[group].state_dict()) if group in modules else {}
+        problem = state_mismatch(expected, shapes(by_group.get(group, {})))
+        if problem:
+            problems.append(f"{group}: {problem}")
+    if problems:
+        built = f"{contents.get('depth_net')} {contents.get('depth_args')}"
+        raise DataError(
+            f"{path}: the stage-1 checkpoint (built for {built}) does not fit this "
+            f"{type(net).__name__}: " + "; ".join(problems) + ". Give the fine stage the "
+            "model.depth_net and depth_args the coarse stage used."
+        )
+    for group, module in modules.items():
+        module.load_state_dict(by_group[group])
+    return contents

@@ -47,6 +47,17 @@ def _cmd_train(args: argparse.Namespace) -> None:
     print(f"run directory: {run_dir}")
 
 
+def _cmd_coarse(args: argparse.Namespace) -> None:
+    from hybriddepth.config import CoarseConfig, load_config
+    from hybriddepth.train.coarse import train_coarse
+
+    config = load_config(args.config, args.overrides, CoarseConfig)
+    run_dir = train_coarse(config, resume=args.resume)
+    print(
+        f"run directory: {run_dir}; the fine stage starts from it with model.init_from={run_dir / 'stage1.safetensors'}"
+    )
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> None:
     from hybriddepth.eval import evaluate_checkpoint, format_metrics_table
 
@@ -159,20 +170,24 @@ def build_parser() -> argparse.ArgumentParser:
     )
     export.set_defaults(func=_cmd_export_gt)
 
-    train = sub.add_parser("train", help="self-supervised training (Lightning)")
-    train.add_argument(
-        "--config", required=True, help="a preset name (e.g. monodepth2_r18) or a .yaml file"
-    )
-    train.add_argument(
-        "--resume", action="store_true", help="continue the run from its checkpoints/last.ckpt"
-    )
-    train.add_argument(
-        "overrides",
-        nargs="*",
-        metavar="KEY=VALUE",
-        help="config overrides, e.g. optim.lr=2e-4 data.batch_size=8",
-    )
-    train.set_defaults(func=_cmd_train)
+    for name, func, what, example in (
+        ("coarse", _cmd_coarse, "stage 1: rank lane patches against depth prompts", "coarse"),
+        ("train", _cmd_train, "self-supervised depth training (Lightning)", "monodepth2_r18"),
+    ):
+        run = sub.add_parser(name, help=what)
+        run.add_argument(
+            "--config", required=True, help=f"a preset name (e.g. {example}) or a .yaml file"
+        )
+        run.add_argument(
+            "--resume", action="store_true", help="continue the run from its checkpoints/last.ckpt"
+        )
+        run.add_argument(
+            "overrides",
+            nargs="*",
+            metavar="KEY=VALUE",
+            help="config overrides, e.g. optim.lr=2e-4 data.batch_size=8",
+        )
+        run.set_defaults(func=func)
 
     for name, func, what in (
         ("evaluate", _cmd_evaluate, "depth (Eigen protocol)"),

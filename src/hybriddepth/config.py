@@ -19,6 +19,7 @@ from typing import Any
 import yaml
 
 from hybriddepth.errors import ConfigError
+from hybriddepth.models.coarse import RANK_WORDS
 
 
 @dataclass
@@ -51,6 +52,7 @@ class ModelConfig:
     pose_args: dict[str, Any] = field(default_factory=lambda: {"pretrained": True})
     min_depth: float = 0.1  # m, disparity 1
     max_depth: float = 100.0  # m, disparity 0
+    init_from: str | None = None  # a stage-1 checkpoint (hybrid-depth coarse) to start from
 
 
 @dataclass
@@ -84,8 +86,17 @@ class TrainerConfig:
     progress_bar: bool = True
 
 
+class _Run:
+    @property
+    def directory(self) -> Path:
+        return Path(self.run_dir) if self.run_dir else Path("runs") / self.name
+
+
 @dataclass
-class RunConfig:
+class RunConfig(_Run):
+    """The fine stage (``hybrid-depth train``): self-supervised depth from video or stereo."""
+
+    stage: str = "fine"
     name: str = "monodepth2_r18"  # run name; the run directory defaults to runs/<name>
     run_dir: str | None = None  # where config, logs and checkpoints go
     seed: int = 0
@@ -95,9 +106,65 @@ class RunConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
 
-    @property
-    def directory(self) -> Path:
-        return Path(self.run_dir) if self.run_dir else Path("runs") / self.name
+
+@dataclass
+class LaneDataConfig:
+    root: str = "tusimple/train_set"  # TuSimple-format root (raw_file paths are relative to it)
+    train_labels: list[str] = field(
+        default_factory=lambda: ["label_data_0313.json", "label_data_0531.json"]
+    )  # label files (JSON lines), relative to root or absolute
+    val_labels: list[str] = field(
+        default_factory=lambda: ["label_data_0601.json"]
+    )  # held-out lanes for the ordinal metrics; [] skips validation
+    height: int = 352  # network input height (TuSimple is 1280x720)
+    width: int = 640
+    batch_size: int = 16  # per device
+    num_workers: int = 4
+    flip_prob: float = 0.5  # random horizontal flips when training
+
+
+@dataclass
+class CoarseModelConfig:
+    depth_net: str = "hybrid_rn50_vitb14"  # the Hybrid-depth net whose towers train
+    depth_args: dict[str, Any] = field(
+        default_factory=lambda: {"clip_weights": "openai", "dino_weights": True}
+    )  # its options, as the fine stage will give them
+    freeze_dino: bool = False  # paper: DINO trains; the authors' code freezes it
+    rank_words: list[str] = field(
+        default_factory=lambda: list(RANK_WORDS)
+    )  # farthest first; one patch per word
+    prompt_order: str = "paper"  # paper: patch 0 (farthest) <-> first word | reversed (authors)
+
+
+@dataclass
+class CoarseLossConfig:
+    language_weight: float = 1.0  # L_c, patches against the rank prompts (0: "w/ L_i", "w/o co-gc")
+    intramodal_weight: float = 1.0  # L_i, patches across two views (0: "w/ L_c")
+    intramodal: str = "two_view"  # two_view (paper) | authors (distance-weighted cosine)
+    margin: float = 0.0  # inside the two-view L_i hinge
+    logit_scale: float = 1 / 0.07  # s = scale * cosine in L_c (CLIP's initial temperature)
+
+
+@dataclass
+class CoarseConfig(_Run):
+    """The coarse stage (``hybrid-depth coarse``): lane-patch ranking against depth prompts."""
+
+    stage: str = "coarse"
+    name: str = "coarse"
+    run_dir: str | None = None
+    seed: int = 0
+    data: LaneDataConfig = field(default_factory=LaneDataConfig)
+    model: CoarseModelConfig = field(default_factory=CoarseModelConfig)
+    loss: CoarseLossConfig = field(default_factory=CoarseLossConfig)
+    optim: OptimConfig = field(
+        default_factory=lambda: OptimConfig(
+            optimizer="adamw", lr=1e-4, epochs=10, lr_step_epochs=8, lr_gamma=0.1
+        )
+    )
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+
+
+_STAGE_COMMANDS = {"fine": "hybrid-depth train", "coarse": "hybrid-depth coarse"}
 
 
 def list_presets() -> list[str]:
@@ -233,20 +300,30 @@ def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
     return cls(**values)
 
 
-def load_config(preset: str | None = None, overrides: list[str] = ()) -> RunConfig:
-    """Defaults, then the preset (name or .yaml path), then ``key=value`` overrides."""
+def load_config(preset: str | None = None, overrides: list[str] = (), kind: type = RunConfig):
+    """Defaults, then the preset (name or .yaml path), then ``key=value`` overrides, as a
+    ``kind`` (RunConfig for the fine stage, CoarseConfig for the coarse one)."""
     data = _read_yaml(_preset_path(preset)) if preset else {}
     for text in overrides:
         data = _merge(data, parse_override(text))
-    return _build(RunConfig, data, "")
+    return config_from_dict(data, kind, preset)
 
 
-def config_to_dict(config: RunConfig) -> dict[str, Any]:
+def config_to_dict(config: RunConfig | CoarseConfig) -> dict[str, Any]:
     return dataclasses.asdict(config)
 
 
-def config_from_dict(data: dict[str, Any]) -> RunConfig:
-    return _build(RunConfig, data, "")
+def config_from_dict(data: dict[str, Any], kind: type = RunConfig, source: str | None = None):
+    """A ``kind`` config from plain data; a config without ``stage`` is a fine-stage one."""
+    found = data.get("stage", "fine")
+    if found != kind.stage:
+        command = _STAGE_COMMANDS.get(found)
+        where = f"{source}: " if source else ""
+        hint = f"run it with {command}" if command else f"stage is one of {list(_STAGE_COMMANDS)}"
+        if kind.stage == "coarse" and "stage" not in data:
+            hint += " (a coarse config says stage: coarse, or starts from base: coarse)"
+        raise ConfigError(f"{where}{found!r} config given to {_STAGE_COMMANDS[kind.stage]}; {hint}")
+    return _build(kind, data, "")
 
 
 def code_revision() -> str:
@@ -274,7 +351,7 @@ def code_revision() -> str:
     return rev + ("+dirty" if dirty else "")
 
 
-def save_config(config: RunConfig, path: Path) -> None:
+def save_config(config: RunConfig | CoarseConfig, path: Path) -> None:
     """Writes the merged config as YAML, headed by the code revision."""
     path.parent.mkdir(parents=True, exist_ok=True)
     text = yaml.safe_dump(config_to_dict(config), sort_keys=False)

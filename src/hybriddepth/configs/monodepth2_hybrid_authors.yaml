@@ -17,6 +17,7 @@ model:
     clip_resize: nearest
     normalise_inputs: false
     text_trainable: authors
+  init_from: runs/coarse_authors/stage1.safetensors  # hybrid-depth coarse --config coarse_authors
 optim:
   epochs: 30
   lr_step_epochs: 24

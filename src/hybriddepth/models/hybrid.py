@@ -7,7 +7,8 @@ follow the paper; the authors' public code departs in places, each a named switc
 - ``fusion``: "project" (paper: concatenate, learnable 1x1 to the text dimension) or "authors"
   (CLIP 1x1 to D - C_dino channels, then concatenate to exactly D).
 - ``clip_resize``: "bilinear" (paper) or "nearest" (authors) when CLIP maps go to the DINO grid.
-- ``align``: "replace" (paper: the decoder sees f_d only) or "concat" (authors: [f, f_d]).
+- ``align``: "replace" (paper: the decoder sees f_d only) or "concat" (authors: [f, f_d]); "none"
+  feeds the fused features f without language alignment (the paper's "w/o fi-gc" ablation).
 - ``normalise_inputs``: each tower's own mean/std (paper) or none (authors' stage 2).
 - ``text_trainable``: "none" (paper: the text encoder is frozen) or "authors" (token and
   positional embeddings, final LayerNorm and projection train; the tokens always train).
@@ -30,7 +31,7 @@ TEMPLATE = "This patch appears to be X."  # X: where each learnable depth token 
 _CHOICES = {
     "fusion": ("project", "authors"),
     "clip_resize": ("bilinear", "nearest"),
-    "align": ("replace", "concat"),
+    "align": ("replace", "concat", "none"),
     "text_trainable": ("none", "authors"),
 }
 
@@ -225,17 +226,28 @@ class HybridDepthNet(nn.Module):
         self.encoder, self.prompts = encoder, prompts
         self.align_mode, self.align_scale = align_mode, align_scale
         num_tokens, text_dim = prompts.tokens.shape[0], prompts.text.embed_dim
-        in_channels = [num_tokens + (text_dim if align_mode == "concat" else 0)] * 4
-        self.decoder = DPTDecoder(in_channels, decoder_features)
+        width = {"replace": num_tokens, "concat": text_dim + num_tokens, "none": text_dim}
+        self.decoder = DPTDecoder([width[align_mode]] * 4, decoder_features)
+        if align_mode == "none":
+            prompts.tokens.requires_grad_(False)  # unused: nothing may wait for its gradient
 
     def forward(self, images: Tensor) -> dict[int, Tensor]:
         check_input_size(images, self.input_multiple, type(self).__name__)
-        g = self.prompts()
-        levels = []
-        for f in self.encoder(images):
-            f_d = align(f, g, self.align_scale)
-            levels.append(f_d if self.align_mode == "replace" else torch.cat([f, f_d], dim=1))
+        levels = self.encoder(images)
+        if self.align_mode != "none":
+            g = self.prompts()
+            aligned = [align(f, g, self.align_scale) for f in levels]
+            if self.align_mode == "concat":
+                aligned = [
+                    torch.cat([f, f_d], dim=1) for f, f_d in zip(levels, aligned, strict=True)
+                ]
+            levels = aligned
         return self.decoder(levels, images.shape[-2:])
+
+    def stage1_modules(self) -> dict[str, nn.Module]:
+        """The parts a stage-1 (coarse) checkpoint holds: the encoder (towers and fusion), which
+        the coarse stage trains, and the frozen text tower it ranks against."""
+        return {"encoder": self.encoder, "text": self.prompts.text}
 
 
 def _build(

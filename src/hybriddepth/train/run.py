@@ -10,7 +10,7 @@ from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelChec
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
 from hybriddepth.checkpoint import DEPTH_FILE, POSE_FILE, save_network
-from hybriddepth.config import RunConfig, config_to_dict, save_config
+from hybriddepth.config import CoarseConfig, RunConfig, config_to_dict, save_config
 from hybriddepth.errors import ConfigError
 from hybriddepth.train.data import KittiDataModule
 from hybriddepth.train.task import SelfSupervisedDepthTask
@@ -66,13 +66,9 @@ class ExportNetworks(Callback):
             )
 
 
-def train(config: RunConfig, resume: bool = False) -> Path:
-    """Trains as ``config`` says and returns the run directory.
-
-    The directory receives ``config.yaml`` (merged, with the code revision), ``tensorboard/`` and
-    ``csv/`` logs, ``checkpoints/`` (Lightning, one per epoch plus ``last.ckpt``) and the exported
-    ``depth_net.safetensors`` / ``pose_net.safetensors``. ``resume`` continues from ``last.ckpt``.
-    """
+def start_run(config: RunConfig | CoarseConfig, resume: bool) -> Path | None:
+    """Checks the run directory, seeds, writes ``config.yaml``; returns the checkpoint to resume
+    from (None for a fresh run)."""
     run_dir = config.directory
     last = run_dir / "checkpoints" / "last.ckpt"
     if resume and not last.is_file():
@@ -83,9 +79,14 @@ def train(config: RunConfig, resume: bool = False) -> Path:
         )
     L.seed_everything(config.seed, workers=True, verbose=False)
     save_config(config, run_dir / "config.yaml")
-    task = SelfSupervisedDepthTask(config_to_dict(config))
-    t = config.trainer
-    trainer = L.Trainer(
+    return last if resume else None
+
+
+def make_trainer(config: RunConfig | CoarseConfig, callbacks: list[Callback]) -> L.Trainer:
+    """A Lightning trainer as ``config.trainer`` says, logging and checkpointing into the run
+    directory: TensorBoard, CSV, one checkpoint per epoch and ``last.ckpt``, the learning rate."""
+    run_dir, t = config.directory, config.trainer
+    return L.Trainer(
         default_root_dir=run_dir,
         max_epochs=config.optim.epochs,
         max_steps=t.max_steps,
@@ -114,13 +115,25 @@ def train(config: RunConfig, resume: bool = False) -> Path:
                 every_n_epochs=1,
             ),
             LearningRateMonitor(logging_interval="epoch"),
-            ExportNetworks(run_dir),
+            *callbacks,
         ],
     )
+
+
+def train(config: RunConfig, resume: bool = False) -> Path:
+    """Trains as ``config`` says and returns the run directory.
+
+    The directory receives ``config.yaml`` (merged, with the code revision), ``tensorboard/`` and
+    ``csv/`` logs, ``checkpoints/`` (Lightning, one per epoch plus ``last.ckpt``) and the exported
+    ``depth_net.safetensors`` / ``pose_net.safetensors``. ``resume`` continues from ``last.ckpt``.
+    """
+    last = start_run(config, resume)
+    task = SelfSupervisedDepthTask(config_to_dict(config))
+    trainer = make_trainer(config, [ExportNetworks(config.directory)])
     trainer.fit(
         task,
         datamodule=KittiDataModule(config.data),
-        ckpt_path=str(last) if resume else None,
+        ckpt_path=str(last) if last else None,
         weights_only=True,
     )
-    return run_dir
+    return config.directory

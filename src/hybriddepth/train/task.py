@@ -9,7 +9,8 @@ import lightning as L
 import numpy as np
 import torch
 
-from hybriddepth.config import RunConfig, config_from_dict
+from hybriddepth.checkpoint import load_stage1
+from hybriddepth.config import ModelConfig, OptimConfig, RunConfig, config_from_dict
 from hybriddepth.errors import ConfigError
 from hybriddepth.eval import evaluate_depth_maps, get_protocol
 from hybriddepth.geometry import transformation_from_parameters
@@ -36,7 +37,7 @@ class SelfSupervisedDepthTask(L.LightningModule):
         self.config: RunConfig = config_from_dict(config)
         model, data = self.config.model, self.config.data
         self.frame_ids = dataset_frame_ids(data)
-        self.depth_net = create_depth_net(model.depth_net, **model.depth_args)
+        self.depth_net = build_depth_net(model)
         temporal = [f for f in self.frame_ids[1:] if f != "s"]
         self.pose_net = create_pose_net(model.pose_net, **model.pose_args) if temporal else None
         if len(self.frame_ids) < 2:
@@ -48,10 +49,7 @@ class SelfSupervisedDepthTask(L.LightningModule):
             raise ConfigError(
                 f"data.height x data.width = {data.height}x{data.width}: {model.depth_net} needs multiples of {multiple}"
             )
-        if self.config.optim.optimizer not in OPTIMIZERS:
-            raise ConfigError(
-                f"optim.optimizer {self.config.optim.optimizer!r}: choose one of {sorted(OPTIMIZERS)}"
-            )
+        check_optim(self.config.optim)
         self.protocol = dataclasses.replace(
             get_protocol("eigen"), model_min_depth=model.min_depth, model_max_depth=model.max_depth
         )
@@ -153,14 +151,30 @@ class SelfSupervisedDepthTask(L.LightningModule):
                     writer.add_image(f"train/warped_{self.frame_ids[i + 1]}", warped[0], step)
 
     def configure_optimizers(self):
-        optim = self.config.optim
-        optimizer = OPTIMIZERS[optim.optimizer](
-            self.parameters(), lr=optim.lr, weight_decay=optim.weight_decay
+        return build_optimizers(self.parameters(), self.config.optim)
+
+
+def build_depth_net(model: ModelConfig) -> torch.nn.Module:
+    """The configured depth net, started from the stage-1 checkpoint ``model.init_from`` if set."""
+    net = create_depth_net(model.depth_net, **model.depth_args)
+    if model.init_from:
+        load_stage1(net, model.init_from)
+    return net
+
+
+def check_optim(optim: OptimConfig) -> None:
+    if optim.optimizer not in OPTIMIZERS:
+        raise ConfigError(
+            f"optim.optimizer {optim.optimizer!r}: choose one of {sorted(OPTIMIZERS)}"
         )
-        scheduler = torch.optim.lr_scheduler.StepLR(
-            optimizer, step_size=optim.lr_step_epochs, gamma=optim.lr_gamma
-        )
-        return {
-            "optimizer": optimizer,
-            "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"},
-        }
+
+
+def build_optimizers(parameters, optim: OptimConfig) -> dict[str, Any]:
+    """The configured optimiser over the trainable ``parameters``, with StepLR per epoch."""
+    check_optim(optim)
+    trainable = [p for p in parameters if p.requires_grad]
+    optimizer = OPTIMIZERS[optim.optimizer](trainable, lr=optim.lr, weight_decay=optim.weight_decay)
+    scheduler = torch.optim.lr_scheduler.StepLR(
+        optimizer, step_size=optim.lr_step_epochs, gamma=optim.lr_gamma
+    )
+    return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}

@@ -1,0 +1,138 @@
+"""Hybrid-depth stage 1, coarse depth sensing: lane patches ranked against depth prompts.
+
+The visual towers and the fusion of a Hybrid-depth net learn ordinal depth: a patch's fused
+feature (sampled at a lane point on each of the 4 levels, combined across levels) must be most
+similar to the rank prompt of its own position along the lane ("This patch appears to be very
+distant." for the top patch, ..., "very close." for the bottom one). The model shares its
+modules with the stage-2 net it is built from, so what it learns is exactly what stage 2 loads.
+
+Switches (paper first): ``prompt_order`` "paper" (patch 0, the farthest, <-> "very distant") or
+"reversed" (the authors' code); ``freeze_dino`` False (paper: DINO trains) or True (authors).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from hybriddepth.errors import ConfigError
+from hybriddepth.models.hybrid import HybridDepthNet, HybridEncoder
+from hybriddepth.models.towers import TextTower
+
+RANK_WORDS = (
+    "very distant",
+    "distant",
+    "slightly distant",
+    "neither close nor distant",
+    "slightly close",
+    "close",
+    "very close",
+)  # farthest first
+PROMPT_TEMPLATE = "This patch appears to be {}."
+PROMPT_ORDERS = ("paper", "reversed")
+
+
+def rank_prompts(words: Sequence[str] = RANK_WORDS, order: str = "paper") -> list[str]:
+    """The N rank prompts, prompt i meant for patch i (patch 0 the farthest).
+
+    ``order="reversed"`` pairs patch 0 with the last word ("very close"), as the authors' code.
+    """
+    if order not in PROMPT_ORDERS:
+        raise ConfigError(f"prompt_order={order!r}: choose one of {PROMPT_ORDERS}")
+    if len(words) < 2:
+        raise ConfigError(f"rank_words {list(words)}: at least 2 rank words are needed")
+    words = list(words) if order == "paper" else list(reversed(words))
+    return [PROMPT_TEMPLATE.format(word) for word in words]
+
+
+def sample_patch_features(
+    levels: Sequence[Tensor], points: Tensor, lane_image: Tensor, image_size: tuple[int, int]
+) -> Tensor:
+    """Fused features at lane points: bilinear on each level, L2-normalised, averaged over the
+    levels and L2-normalised again.
+
+    Args:
+        levels: feature maps (B, D, h_k, w_k), each covering the whole input image.
+        points: (L, N, 2) (x, y) in input pixels (pixel centres at integers).
+        lane_image: (L,) index into the batch of each lane's image.
+        image_size: the input (height, width).
+
+    Returns:
+        (L, N, D) unit-norm patch features.
+    """
+    height, width = image_size
+    lanes, n = points.shape[:2]
+    scale = points.new_tensor([2.0 / width, 2.0 / height])
+    grid = (points + 0.5) * scale - 1  # align_corners=False coordinates in [-1, 1]
+    combined = 0
+    for level in levels:
+        feats = level.new_zeros(lanes, n, level.shape[1])
+        for b in lane_image.unique().tolist():
+            mine = lane_image == b
+            sampled = F.grid_sample(
+                level[b : b + 1],
+                grid[mine].reshape(1, -1, 1, 2).to(level.dtype),
+                mode="bilinear",
+                align_corners=False,
+            )  # (1, D, L_b * N, 1)
+            feats[mine] = sampled[0, :, :, 0].T.reshape(-1, n, level.shape[1])
+        combined = combined + F.normalize(feats, dim=-1)
+    return F.normalize(combined, dim=-1)
+
+
+class CoarseDepthSensing(nn.Module):
+    """A Hybrid-depth encoder and its frozen text tower, for lane-patch ranking.
+
+    ``forward(images, points, lane_image)`` gives the (L, N, D) patch features;
+    ``text_features()`` the (N, D) rank prompt features (both unit-norm).
+    """
+
+    def __init__(
+        self,
+        encoder: HybridEncoder,
+        text: TextTower,
+        rank_words: Sequence[str] = RANK_WORDS,
+        prompt_order: str = "paper",
+        freeze_dino: bool = False,
+    ):
+        super().__init__()
+        self.encoder, self.text = encoder, text
+        self.prompts = rank_prompts(rank_words, prompt_order)
+        self.register_buffer("prompt_tokens", text.tokenize(self.prompts), persistent=False)
+        if freeze_dino:
+            if encoder.dino is None:
+                raise ConfigError("freeze_dino=true, but the net has no DINO tower (use_dino)")
+            encoder.dino.requires_grad_(False)
+
+    @classmethod
+    def from_depth_net(cls, net: nn.Module, **kwargs) -> CoarseDepthSensing:
+        """Shares the encoder and text tower of a Hybrid-depth net (registry name hybrid_*)."""
+        if not isinstance(net, HybridDepthNet):
+            raise ConfigError(
+                f"the coarse stage trains a Hybrid-depth net's towers; {type(net).__name__} has "
+                "none (model.depth_net must be hybrid_rn50_vitb14, hybrid_tiny, ...)"
+            )
+        return cls(net.encoder, net.prompts.text, **kwargs)
+
+    @property
+    def num_patches(self) -> int:
+        return len(self.prompts)
+
+    def text_features(self) -> Tensor:
+        """(N, D) unit-norm features of the rank prompts (the text tower is frozen)."""
+        with torch.no_grad():
+            return F.normalize(self.text.encode_tokens(self.prompt_tokens), dim=-1)
+
+    def forward(self, images: Tensor, points: Tensor, lane_image: Tensor) -> Tensor:
+        return sample_patch_features(self.encoder(images), points, lane_image, images.shape[-2:])
+
+
+def predicted_farness(patch_feats: Tensor, text_feats: Tensor, logit_scale: float) -> Tensor:
+    """(L, N) how far each patch looks: minus its expected prompt index under the softmax over
+    the prompts (prompt i is meant for the i-th farthest patch), so larger means farther."""
+    probs = (logit_scale * patch_feats @ text_feats.T).softmax(dim=-1)
+    ranks = torch.arange(probs.shape[-1], device=probs.device, dtype=probs.dtype)
+    return -(probs * ranks).sum(dim=-1)

@@ -1,0 +1,260 @@
+"""The coarse stage on Lightning: lane-patch ranking, its metrics and the stage-1 checkpoint.
+
+``train_coarse(config)`` validates the untrained towers (the chance level of the metrics), trains,
+and writes into the run directory ``stage1.safetensors`` + ``stage1.json`` (at every epoch end),
+``metrics.json`` (held-out ordinal accuracy and Spearman before and after training), besides the
+config, logs and Lightning checkpoints every run has. The fine stage starts from it with
+``model.init_from: <run dir>/stage1.safetensors``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import torch
+from lightning.pytorch.callbacks import Callback
+from torch.utils.data import DataLoader
+
+from hybriddepth.checkpoint import STAGE1_FILE, atomic_write, save_stage1
+from hybriddepth.config import CoarseConfig, LaneDataConfig, config_from_dict, config_to_dict
+from hybriddepth.data.lanes import LanePatchDataset, collate_lane_patches
+from hybriddepth.errors import ConfigError
+from hybriddepth.eval.ordinal import OrdinalStats, ordinal_stats
+from hybriddepth.losses import (
+    distance_weighted_cosine_loss,
+    intramodal_rank_loss,
+    language_rank_loss,
+)
+from hybriddepth.models import create_depth_net
+from hybriddepth.models.coarse import CoarseDepthSensing, predicted_farness, rank_prompts
+from hybriddepth.train.run import make_trainer, start_run
+from hybriddepth.train.task import build_optimizers, check_optim
+
+INTRAMODAL_VARIANTS = ("two_view", "authors")
+METRICS = ("ordinal_accuracy", "spearman")
+
+
+class LanePatchDataModule(L.LightningDataModule):
+    """Training and held-out lanes of a TuSimple-format dataset, as lane patches in two views."""
+
+    def __init__(self, data: LaneDataConfig, num_patches: int):
+        super().__init__()
+        self.data, self.num_patches = data, num_patches
+
+    def setup(self, stage: str | None = None) -> None:
+        d = self.data
+        common = dict(height=d.height, width=d.width, num_patches=self.num_patches)
+        if not d.train_labels:
+            raise ConfigError("data.train_labels is empty; give the label files to train on")
+        self.train_set = LanePatchDataset(
+            d.root, d.train_labels, is_train=True, flip_prob=d.flip_prob, **common
+        )
+        self.val_set = LanePatchDataset(d.root, d.val_labels, **common) if d.val_labels else None
+
+    def _loader(self, dataset: LanePatchDataset, train: bool) -> DataLoader:
+        return DataLoader(
+            dataset,
+            batch_size=self.data.batch_size,
+            shuffle=train,
+            drop_last=train and len(dataset) >= self.data.batch_size,
+            num_workers=self.data.num_workers,
+            persistent_workers=self.data.num_workers > 0,
+            pin_memory=torch.cuda.is_available(),
+            collate_fn=collate_lane_patches,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader(self.train_set, train=True)
+
+    def val_dataloader(self) -> DataLoader | list:
+        return self._loader(self.val_set, train=False) if self.val_set is not None else []
+
+
+class CoarseDepthTask(L.LightningModule):
+    """Trains a Hybrid-depth net's towers and fusion by L_c (patches against the rank prompts)
+    plus L_i (patches against themselves in a second view); the text tower stays frozen."""
+
+    def __init__(self, config: dict[str, Any]):
+        super().__init__()
+        self.save_hyperparameters({"config": config})  # plain data: weights_only checkpoints
+        self.config: CoarseConfig = config_from_dict(config, CoarseConfig)
+        model, loss, data = self.config.model, self.config.loss, self.config.data
+        if loss.intramodal not in INTRAMODAL_VARIANTS:
+            raise ConfigError(
+                f"loss.intramodal={loss.intramodal!r}: choose one of {INTRAMODAL_VARIANTS}"
+            )
+        weights = (loss.language_weight, loss.intramodal_weight)
+        if min(weights) < 0 or max(weights) <= 0:
+            raise ConfigError(
+                f"loss.language_weight={weights[0]}, loss.intramodal_weight={weights[1]}: weights "
+                "must be >= 0 and at least one > 0"
+            )
+        check_optim(self.config.optim)
+        net = create_depth_net(model.depth_net, **model.depth_args)
+        self.model = CoarseDepthSensing.from_depth_net(
+            net,
+            rank_words=model.rank_words,
+            prompt_order=model.prompt_order,
+            freeze_dino=model.freeze_dino,
+        )
+        multiple = net.input_multiple
+        if data.height % multiple or data.width % multiple:
+            raise ConfigError(
+                f"data.height x data.width = {data.height}x{data.width}: {model.depth_net} "
+                f"needs multiples of {multiple}"
+            )
+        self._val_stats = OrdinalStats()
+        self.val_metrics: dict[str, float] = {}  # of the last validation
+
+    @property
+    def two_views(self) -> bool:
+        loss = self.config.loss
+        return loss.intramodal == "two_view" and loss.intramodal_weight > 0
+
+    def compute_losses(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """L_c on the first view; L_i across the two views (or the authors' within the first)."""
+        views, points, lane_image = batch["views"], batch["points"], batch["lane_image"]
+        loss = self.config.loss
+        if self.two_views:  # both views in one pass: image b view v is row 2b + v
+            feats = self.model(
+                views.flatten(0, 1), points.repeat(2, 1, 1), lane_image_2(lane_image)
+            )
+            feats, feats_other = feats.chunk(2)
+        else:
+            feats = self.model(views[:, 0], points, lane_image)
+        text = self.model.text_features()
+        out = {"language": language_rank_loss(feats, text, loss.logit_scale)}
+        out["loss"] = loss.language_weight * out["language"]
+        if self.two_views:
+            out["intramodal"] = intramodal_rank_loss(feats, feats_other, loss.margin)
+        elif loss.intramodal == "authors":
+            out["intramodal"] = distance_weighted_cosine_loss(feats)
+        if "intramodal" in out:
+            out["loss"] = out["loss"] + loss.intramodal_weight * out["intramodal"]
+        out["farness"] = predicted_farness(feats.detach(), text, loss.logit_scale)
+        return out
+
+    def _log_losses(self, stage: str, out: dict[str, torch.Tensor], lanes: int) -> None:
+        on_step = stage == "train"
+        for key in [k for k in ("loss", "language", "intramodal") if k in out]:
+            self.log(
+                f"{stage}/{key}",
+                out[key],
+                prog_bar=key == "loss",
+                on_step=on_step,
+                on_epoch=not on_step,
+                batch_size=lanes,
+                sync_dist=not on_step,
+            )
+
+    def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
+        out = self.compute_losses(batch)
+        self._log_losses("train", out, len(batch["points"]))
+        return out["loss"]
+
+    def on_validation_epoch_start(self) -> None:
+        self._val_stats = OrdinalStats()
+
+    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        out = self.compute_losses(batch)
+        self._log_losses("val", out, len(batch["points"]))
+        self._val_stats += ordinal_stats(
+            out["farness"].float().cpu().numpy(), batch["depths"].cpu().numpy()
+        )
+
+    def on_validation_epoch_end(self) -> None:
+        sums = torch.tensor(self._val_stats.as_tuple(), dtype=torch.float64, device=self.device)
+        sums = self.trainer.strategy.reduce(sums, reduce_op="sum")  # over devices
+        metrics = OrdinalStats(*sums.tolist()).metrics()
+        for key in METRICS:
+            self.log(f"val/{key}", metrics[key])  # already summed over devices
+        self.val_metrics = metrics
+
+    def configure_optimizers(self):
+        return build_optimizers(self.model.parameters(), self.config.optim)
+
+
+def lane_image_2(lane_image: torch.Tensor) -> torch.Tensor:
+    """Lane -> image row when a batch's two views are interleaved (image b, view v at 2b + v)."""
+    return torch.cat([2 * lane_image, 2 * lane_image + 1])
+
+
+def stage1_contents(config: CoarseConfig, **extra: Any) -> dict[str, Any]:
+    model = config.model
+    return {
+        "depth_net": model.depth_net,
+        "depth_args": model.depth_args,
+        "trained": ["encoder"],
+        "frozen": ["text"] + (["encoder.dino"] if model.freeze_dino else []),
+        "prompts": rank_prompts(model.rank_words, model.prompt_order),
+        "height": config.data.height,
+        "width": config.data.width,
+        "seed": config.seed,
+        **extra,
+    }
+
+
+class ExportStage1(Callback):
+    """Writes ``stage1.safetensors`` (+ ``.json``) into the run directory at every epoch end."""
+
+    def __init__(self, directory: Path):
+        self.directory = directory
+
+    def on_train_epoch_end(self, trainer: L.Trainer, task: CoarseDepthTask) -> None:
+        if trainer.is_global_zero:
+            save_stage1(
+                self.directory / STAGE1_FILE,
+                {"encoder": task.model.encoder, "text": task.model.text},
+                stage1_contents(
+                    task.config,
+                    epoch=trainer.current_epoch,
+                    step=trainer.global_step,
+                    metrics=_finite(task.val_metrics),
+                ),
+            )
+
+
+def _finite(metrics: dict[str, float]) -> dict[str, float | None]:
+    return {k: (v if math.isfinite(v) else None) for k, v in metrics.items()}
+
+
+def train_coarse(config: CoarseConfig, resume: bool = False) -> Path:
+    """Runs the coarse stage as ``config`` says; returns the run directory (see the module)."""
+    last = start_run(config, resume)
+    run_dir = config.directory
+    task = CoarseDepthTask(config_to_dict(config))
+    datamodule = LanePatchDataModule(config.data, task.model.num_patches)
+    trainer = make_trainer(config, [ExportStage1(run_dir)])
+    before = {}
+    if config.data.val_labels and last is None:
+        trainer.validate(task, datamodule=datamodule, verbose=False)
+        before = task.val_metrics
+    trainer.fit(
+        task, datamodule=datamodule, ckpt_path=str(last) if last else None, weights_only=True
+    )
+    after = task.val_metrics
+    if trainer.is_global_zero:
+        summary = {"untrained": _finite(before), "trained": _finite(after)}
+        text = json.dumps(summary, indent=2) + "\n"
+        atomic_write(run_dir / "metrics.json", lambda tmp: Path(tmp).write_text(text))
+        if after:
+            print(format_ordinal_metrics(before, after, datamodule))
+    return run_dir
+
+
+def format_ordinal_metrics(before: dict, after: dict, datamodule: LanePatchDataModule) -> str:
+    """A small table of the held-out metrics before and after training."""
+    val = datamodule.val_set
+    source = "true depth" if val.has_depth else "patch order (labels without depths)"
+    lines = [
+        f"held-out lanes: {val.num_lanes} in {len(val)} images; reference: {source}",
+        f"{'':18}{'untrained':>11}{'trained':>11}",
+    ]
+    for key in METRICS:
+        was = f"{before[key]:.3f}" if key in before else "-"
+        lines.append(f"{key:18}{was:>11}{after[key]:>11.3f}")
+    return "\n".join(lines)
