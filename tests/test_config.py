@@ -10,6 +10,7 @@ import yaml
 from hybriddepth.config import (
     CoarseConfig,
     RunConfig,
+    coarse_run_name,
     config_from_dict,
     config_to_dict,
     list_presets,
@@ -61,10 +62,10 @@ def test_fine_presets_start_from_a_coarse_run_of_the_same_encoder(preset):
     config = load_config(preset)
     if config.model.init_from is None:
         return
-    match = re.fullmatch(r"runs/(\w+)/stage1\.safetensors", config.model.init_from)
-    assert match, config.model.init_from
-    coarse = load_config(match[1], kind=CoarseConfig)
-    assert coarse.name == match[1]
+    name = coarse_run_name(config.model.init_from)
+    assert name, config.model.init_from
+    coarse = load_config(name, kind=CoarseConfig)
+    assert coarse.name == name
     assert coarse.model.depth_net == config.model.depth_net
 
     def encoder_args(args):

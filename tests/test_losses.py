@@ -1,4 +1,5 @@
-"""Monodepth2 losses on hand-computed cases and on a frame pair of the procedural world."""
+"""Monodepth2 losses on hand-computed cases and on a frame pair of the procedural world; the
+stage-1 ranking losses on hand-built similarity matrices."""
 
 import math
 from pathlib import Path
@@ -13,7 +14,10 @@ from hybriddepth.data.kitti import read_calib_file, read_poses_file
 from hybriddepth.data.synthetic import generate_world, resolve_config
 from hybriddepth.geometry import backproject, project, transformation_from_parameters, warp
 from hybriddepth.losses import (
+    distance_weighted_cosine_loss,
     edge_aware_smoothness,
+    intramodal_rank_loss,
+    language_rank_loss,
     min_reprojection,
     monodepth2_loss,
     photometric_error,
@@ -289,3 +293,125 @@ def test_monodepth2_loss_is_lower_for_the_true_disparity(world):
         return out["loss"].item()
 
     assert loss(true_disp) < 0.5 * loss(torch.full_like(true_disp, 0.2))
+
+
+# --- stage-1 ranking losses ---------------------------------------------------------------------
+
+HALF = 1 / math.sqrt(2)  # cosine of a unit vector with (e_a + e_b) / sqrt(2)
+
+
+def one_hot(*indices: int, dim: int) -> torch.Tensor:
+    """(len(indices), dim) rows e_i, one per index."""
+    return torch.eye(dim, dtype=torch.float64)[list(indices)]
+
+
+def test_language_rank_loss_is_zero_when_every_patch_is_its_own_prompt():
+    text = torch.eye(5, dtype=torch.float64)
+    patches = 3.0 * torch.eye(5, dtype=torch.float64)[None]  # unnormalised on purpose
+    assert language_rank_loss(patches, text, logit_scale=100.0).item() == 0.0
+
+
+def test_language_rank_loss_of_two_swapped_patches_is_one_scaled_violation():
+    # Patches 0 and 1 swapped: s[0, 1] = 1 > s[1, 1] = 0 is the only violation; patch 1 being
+    # more similar to prompt 0 than patch 0 (a nearer patch) costs nothing.
+    patches = one_hot(1, 0, 2, dim=3)[None]
+    loss = language_rank_loss(patches, torch.eye(3, dtype=torch.float64), logit_scale=10.0)
+    assert loss.item() == pytest.approx(10.0, abs=1e-12)
+
+
+def test_language_rank_loss_of_mixed_patches_sums_partial_violations():
+    # s rows: f0 = e3 -> (0, 0, 0, 1); f1 = (e1 + e2)/sqrt2 -> (0, h, h, 0); f2 = e1 -> (0, 1, 0, 0);
+    # f3 = (e0 + 2 e3)/sqrt5 -> (1/sqrt5, 0, 0, 2/sqrt5). Own: 0, h, 0, 2/sqrt5.
+    # Violations: (i'=1, i=2): h - 0; (i'=0, i=3): 1 - 2/sqrt5; every other pair is <= 0.
+    patches = torch.tensor(
+        [[0, 0, 0, 1], [0, 1, 1, 0], [0, 1, 0, 0], [1, 0, 0, 2]], dtype=torch.float64
+    )[None]
+    loss = language_rank_loss(patches, torch.eye(4, dtype=torch.float64), logit_scale=2.5)
+    expected = 2.5 * (HALF + 1 - 2 / math.sqrt(5))
+    assert loss.item() == pytest.approx(expected, abs=1e-12)
+
+
+def test_language_rank_loss_averages_over_lanes():
+    text = torch.eye(3, dtype=torch.float64)
+    ordered = one_hot(0, 1, 2, dim=3)
+    # f0 = f1 = e2, f2 = e0: own similarities all 0, and s[0, 2] = s[1, 2] = 1: two violations.
+    disordered = one_hot(2, 2, 0, dim=3)
+    assert language_rank_loss(disordered[None], text, 4.0).item() == pytest.approx(8.0)
+    loss = language_rank_loss(torch.stack([ordered, disordered]), text, logit_scale=4.0)
+    assert loss.item() == pytest.approx(4.0, abs=1e-12)
+
+
+def test_language_rank_loss_only_penalises_farther_patches_resembling_a_nearer_prompt():
+    text = one_hot(0, 1, dim=3)
+    # The farther patch 0 is exactly prompt 1, the nearer patch 1 only half of it.
+    farther_wins = torch.tensor([[0, 1, 0], [0, 1, 1]], dtype=torch.float64)[None]
+    loss = language_rank_loss(farther_wins, text, logit_scale=3.0)
+    assert loss.item() == pytest.approx(3.0 * (1 - HALF), abs=1e-12)
+    # The mirror image (patches and prompts both reversed): the nearer patch 1 is exactly prompt 0,
+    # more similar to it than patch 0 is, and that costs nothing.
+    nearer_wins = farther_wins.flip(1)
+    assert language_rank_loss(nearer_wins, text.flip(0), logit_scale=3.0).item() == 0.0
+
+
+def test_language_rank_loss_has_finite_gradients():
+    patches = one_hot(1, 0, 2, dim=3)[None].clone().requires_grad_(True)
+    loss = language_rank_loss(patches, torch.eye(3, dtype=torch.float64), logit_scale=10.0)
+    loss.backward()
+    assert torch.isfinite(patches.grad).all() and patches.grad.abs().sum() > 0
+
+
+def test_ranking_losses_of_zero_lanes_are_zero_and_differentiable():
+    patches = torch.zeros(0, 7, 4, requires_grad=True)
+    for loss in (
+        language_rank_loss(patches, torch.eye(7, 4), logit_scale=10.0),
+        intramodal_rank_loss(patches, patches, margin=0.5),
+        distance_weighted_cosine_loss(patches),
+    ):
+        assert loss.shape == () and loss.item() == 0.0
+        loss.backward()
+
+
+def test_intramodal_rank_loss_of_identical_orthogonal_views_is_the_margin_excess():
+    n = 5
+    feats = torch.eye(n, dtype=torch.float64)[None]
+    # s[i', i] = 0 and s[i, i] = 1: each of the n(n-1)/2 pairs gives max(0, -1 + margin).
+    assert intramodal_rank_loss(feats, feats).item() == 0.0
+    assert intramodal_rank_loss(feats, feats, margin=0.5).item() == 0.0
+    loss = intramodal_rank_loss(feats, 2.0 * feats, margin=1.5)
+    assert loss.item() == pytest.approx(0.5 * n * (n - 1) / 2, abs=1e-12)  # 5.0
+
+
+def test_intramodal_rank_loss_of_a_swapped_second_view():
+    feats = one_hot(0, 1, 2, dim=3)[None]
+    other = one_hot(1, 0, 2, dim=3)[None]
+    # s[i, j] = <f_i, f'_j>: s[0, 1] = s[1, 0] = s[2, 2] = 1, own (0, 0, 1).
+    # Pairs: (0, 1): 1 - 0; (0, 2): 0 - 1; (1, 2): 0 - 1.
+    assert intramodal_rank_loss(feats, other).item() == pytest.approx(1.0, abs=1e-12)
+    assert intramodal_rank_loss(feats, other, margin=0.25).item() == pytest.approx(1.25, abs=1e-12)
+    assert intramodal_rank_loss(feats, other, margin=1.5).item() == pytest.approx(
+        2.5 + 0.5 + 0.5, abs=1e-12
+    )
+
+
+def test_distance_weighted_cosine_loss_of_orthogonal_features_is_zero():
+    assert distance_weighted_cosine_loss(torch.eye(7)[None]).item() == 0.0
+
+
+def test_distance_weighted_cosine_loss_of_identical_features_is_the_weight_sum():
+    # sum_{i, j} |i - j| = 2 * sum_{d=1..6} d (7 - d) = 2 * 56 = 112, over N - 1 = 6.
+    identical = torch.full((1, 7, 7), 0.3, dtype=torch.float64)
+    assert distance_weighted_cosine_loss(identical).item() == pytest.approx(112 / 6, abs=1e-12)
+    # Averaged over lanes with an orthogonal lane (loss 0).
+    lanes = torch.cat([identical, torch.eye(7, dtype=torch.float64)[None]])
+    assert distance_weighted_cosine_loss(lanes).item() == pytest.approx(56 / 6, abs=1e-12)
+
+
+def test_distance_weighted_cosine_loss_of_opposite_features_is_negative():
+    # N = 2: the weights are |0 - 1| / 1 = 1 on both off-diagonal entries, cos = -1.
+    feats = torch.tensor([[[1.0, 0.0], [-2.0, 0.0]]], dtype=torch.float64)
+    assert distance_weighted_cosine_loss(feats).item() == pytest.approx(-2.0, abs=1e-12)
+
+
+def test_distance_weighted_cosine_loss_needs_two_patches():
+    with pytest.raises(ValueError, match="at least 2 patches"):
+        distance_weighted_cosine_loss(torch.ones(3, 1, 4))

@@ -8,6 +8,7 @@ directory, with the code revision, so a run can be repeated exactly.
 from __future__ import annotations
 
 import dataclasses
+import re
 import subprocess
 import types
 import typing
@@ -162,6 +163,13 @@ class CoarseConfig(_Run):
         )
     )
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
+
+
+def coarse_run_name(init_from: str | None) -> str | None:
+    """The coarse run a fine config starts from, when ``model.init_from`` is the conventional
+    ``runs/<name>/stage1.safetensors`` (``<name>`` then also names the coarse preset)."""
+    match = re.fullmatch(r"runs/(\w+)/stage1\.safetensors", init_from or "")
+    return match[1] if match else None
 
 
 _STAGE_COMMANDS = {"fine": "hybrid-depth train", "coarse": "hybrid-depth coarse"}

@@ -1,12 +1,16 @@
-"""The demo on the procedural world: generate it, train Monodepth2 on it, evaluate, show the result.
+"""The demo on the procedural world: generate it, train on it coarse to fine, evaluate, show it.
 
-``hybrid-depth demo --out OUT`` writes:
+``hybrid-depth demo --out OUT`` trains Monodepth2-R18, the tiny Hybrid-depth net coarse to fine
+(stage 1 on the world's TuSimple lanes, then stage 2) and the same net without stage 1 ("w/o co"),
+and writes:
 
 - ``OUT/world/``: the procedural world (KITTI raw/odometry + TuSimple layouts);
 - ``OUT/gt_depths.npz``: Eigen-style LiDAR ground truth of the held-out test drive;
-- ``OUT/runs/<model>/``: the training run (config, TensorBoard logs, checkpoints, safetensors);
-- ``OUT/metrics.json``: ``{"models": {name: {abs_rel, ..., a3, ratio_median, ...}}}``, the trained
-  network and, for reference, the same network at initialisation;
+- ``OUT/runs/<preset>/``: each run (config, TensorBoard logs, checkpoints, safetensors), the
+  coarse one included;
+- ``OUT/metrics.json``: ``{"models": {label: {abs_rel, ..., a3, ratio_median, ...}}, "coarse":
+  {preset: held-out ordinal metrics before and after stage 1}}``, each trained network and, for
+  reference, the same network as its fine stage starts;
 - ``OUT/predictions.png``: input, predicted disparity and true depth for a few test frames;
 - ``OUT/training_curves.png`` and ``OUT/preview.png`` (the world's frame, depth, LiDAR and lanes).
 """
@@ -14,6 +18,7 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -21,16 +26,18 @@ from pathlib import Path
 import numpy as np
 
 from hybriddepth.checkpoint import DEPTH_FILE, load_network
-from hybriddepth.config import RunConfig, load_config
+from hybriddepth.config import CoarseConfig, RunConfig, coarse_run_name, load_config
 from hybriddepth.data import kitti, tusimple
 from hybriddepth.data.io import read_rgb, read_uint16_png
 from hybriddepth.data.synthetic import generate_world, resolve_config
 from hybriddepth.eval import evaluate_checkpoint, format_metrics_table, predict_disparities
-from hybriddepth.models import create_depth_net
+from hybriddepth.train.coarse import train_coarse
 from hybriddepth.train.run import export_networks, train
+from hybriddepth.train.task import build_depth_net
 from hybriddepth.viz import plot_predictions, plot_training_curves, save_world_preview
 
-DEMO_PRESETS = ("demo", "demo_hybrid")  # the Monodepth2 baseline, then the hybrid net
+# The Monodepth2 baseline, the hybrid net coarse to fine, the hybrid net without stage 1.
+DEMO_PRESETS = ("demo", "demo_hybrid", "demo_hybrid_wo_co")
 METRIC_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 
 
@@ -96,6 +103,23 @@ def demo_config(out: Path, world: Path, preset: str, overrides: list[str]) -> Ru
     return config
 
 
+def demo_coarse_config(out: Path, world: Path, preset: str, overrides: list[str]) -> CoarseConfig:
+    """A coarse preset on the world's TuSimple labels, its run directory under ``out``; of the
+    demo's overrides, only ``trainer.*`` ones apply (the others are fine-stage keys)."""
+    trainer = [o for o in overrides if o.startswith("trainer.")]
+    config = load_config(preset, [f"data.root={world / 'tusimple'}", *trainer], CoarseConfig)
+    config.run_dir = str(out / "runs" / config.name)
+    return config
+
+
+def row_label(config: RunConfig) -> str:
+    """A results row's name: the depth net, and for Hybrid-depth whether stage 1 came first."""
+    name = config.model.depth_net
+    if not name.startswith("hybrid_"):
+        return name
+    return f"{name} ({'coarse-to-fine' if config.model.init_from else 'w/o co'})"
+
+
 def run_demo(
     out: str | Path,
     world_preset: str = "small",
@@ -113,7 +137,9 @@ def run_demo(
         f"[1/5] generating the procedural world ({world_preset}, {drives} drives x {frames} frames, seed {seed})"
     )
     manifest = generate_world(
-        world, resolve_config(world_preset, seed=seed, drives=drives, frames=frames, stereo=True)
+        world,
+        resolve_config(world_preset, seed=seed, drives=drives, frames=frames, stereo=True),
+        workers=min(drives, os.cpu_count() or 1),  # drives render in parallel, deterministically
     )
     split = world / "splits/synthetic/test_files.txt"
     entries = kitti.read_split_file(split)
@@ -127,27 +153,33 @@ def run_demo(
     agreement = lidar_agreement(world / "kitti", entries)
     _write_preview(out, world, entries)
 
-    rows, runs = {}, []
+    rows, runs, coarse = {}, {}, {}
     for preset in train_presets or DEMO_PRESETS:
         config = demo_config(out, world, preset, list(overrides))
         config.seed = seed
+        stage1 = coarse_run_name(config.model.init_from)
+        if stage1:  # the conventional runs/<coarse preset>/stage1.safetensors: run it here
+            config.model.init_from = str(out / config.model.init_from)
+            if stage1 not in coarse:
+                coarse_config = demo_coarse_config(out, world, stage1, list(overrides))
+                coarse[stage1] = _run_coarse(coarse_config, seed)
+        label = row_label(config)
         print(
-            f"[3/5] training {preset}: {config.model.depth_net} ({config.optim.epochs} epochs at "
+            f"[3/5] training {preset}: {label} ({config.optim.epochs} epochs at "
             f"{config.data.width}x{config.data.height}) in {config.run_dir}"
         )
         untrained = Path(config.run_dir) / "untrained"
         _save_initial_network(config, untrained)
         run_dir = train(config)
-        runs.append(run_dir)
+        runs[label] = run_dir
 
         print(
-            f"[4/5] evaluating {config.model.depth_net} on the held-out test drive (Eigen protocol, post-processed)"
+            f"[4/5] evaluating {label} on the held-out test drive (Eigen protocol, post-processed)"
         )
-        name = config.model.depth_net
-        evaluations = {name: (run_dir, "eigen"), f"{name} (untrained)": (untrained, "eigen")}
+        evaluations = {label: (run_dir, "eigen"), f"{label} (untrained)": (untrained, "eigen")}
         if config.data.stereo:  # trained on a known baseline: metric depth, no median scaling
-            evaluations[f"{name} (metric, stereo x5.4)"] = (run_dir, "eigen_stereo")
-        for label, (network, protocol) in evaluations.items():
+            evaluations[f"{label} (metric, stereo x5.4)"] = (run_dir, "eigen_stereo")
+        for name, (network, protocol) in evaluations.items():
             row = evaluate_checkpoint(
                 network, world / "kitti", split, gt_path, protocol=protocol, post_process=True
             )
@@ -155,19 +187,21 @@ def run_demo(
             print(
                 format_metrics_table(
                     row["metrics"],
-                    {"model": label, "protocol": row["protocol"], "scale ratio median": ratio},
+                    {"model": name, "protocol": row["protocol"], "scale ratio median": ratio},
                 )
             )
-            rows[label] = row
+            rows[name] = row
 
     print("[5/5] writing predictions.png and training_curves.png")
     _plot_predictions(
         out / "predictions.png",
-        [run / DEPTH_FILE for run in runs],
+        {label: run / DEPTH_FILE for label, run in runs.items()},
         world / "kitti",
         entries[:: max(1, len(entries) // 3)][:3],
     )
-    plot_training_curves(out / "training_curves.png", {run.name: run / "csv" for run in runs})
+    plot_training_curves(
+        out / "training_curves.png", {label: run / "csv" for label, run in runs.items()}
+    )
 
     models = {
         label: {
@@ -191,7 +225,8 @@ def run_demo(
             "split_lines": manifest["split_lines"],
             "lidar_vs_render": agreement,
         },
-        "run_dirs": [str(run) for run in runs],
+        "coarse": coarse,
+        "run_dirs": [str(out / "runs" / name) for name in coarse] + [str(r) for r in runs.values()],
         "seconds": round(time.perf_counter() - start, 1),
     }
     (out / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -201,16 +236,28 @@ def run_demo(
     return summary
 
 
+def _run_coarse(config: CoarseConfig, seed: int) -> dict:
+    """Runs a coarse stage for the demo; returns its held-out metrics before and after."""
+    config.seed = seed
+    print(
+        f"[3/5] stage 1 ({config.name}): {config.model.depth_net} ranks lane patches of the "
+        f"world's TuSimple labels ({config.optim.epochs} epochs at {config.data.width}x"
+        f"{config.data.height}) in {config.run_dir}"
+    )
+    run_dir = train_coarse(config)
+    return json.loads((run_dir / "metrics.json").read_text())
+
+
 def _plot_predictions(
-    path: Path, networks: list[Path], data_path: Path, entries: list[kitti.SplitEntry]
+    path: Path, networks: dict[str, Path], data_path: Path, entries: list[kitti.SplitEntry]
 ) -> Path:
     predictions = {}
-    for network in networks:
+    for label, network in networks.items():
         net, meta = load_network(network, "depth")
         dataset = kitti.KittiRawDataset(
             data_path, entries, meta["height"], meta["width"], frame_ids=(0,)
         )
-        predictions[meta["name"]] = predict_disparities(net, dataset, progress=False)
+        predictions[label] = predict_disparities(net, dataset, progress=False)
     images = [_image(data_path, entry) for entry in entries]
     depths = [_rendered_depth(data_path, entry) for entry in entries]
     titles = [f"{e.folder.split('/')[-1]} frame {e.frame}" for e in entries]
@@ -222,6 +269,4 @@ def _save_initial_network(config: RunConfig, directory: Path) -> None:
     import lightning as L
 
     L.seed_everything(config.seed, verbose=False)
-    export_networks(
-        directory, config, create_depth_net(config.model.depth_net, **config.model.depth_args)
-    )
+    export_networks(directory, config, build_depth_net(config.model))

@@ -20,7 +20,7 @@ import torchvision.transforms.functional as TF
 from PIL import Image
 from torch.utils.data import DataLoader
 
-from hybriddepth.data import kitti, transforms
+from hybriddepth.data import transforms
 from hybriddepth.data.io import write_uint16_png
 from hybriddepth.data.kitti import (
     DEFAULT_INTRINSICS,

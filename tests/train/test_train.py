@@ -131,12 +131,18 @@ def test_evaluate_cli_and_gt_that_does_not_match_the_split(world, tmp_path):
 
 
 def test_demo_reduced(tmp_path):
+    """The demo's whole path, coarse stage included, on the tiny world in a few steps."""
     from hybriddepth.demo import run_demo
 
+    coarse_to_fine = tmp_path / "hybrid_c2f.yaml"
+    coarse_to_fine.write_text(
+        "base: hybrid_tiny\nname: hybrid_c2f\n"
+        "model: {init_from: runs/coarse_tiny/stage1.safetensors}\n"
+    )
     summary = run_demo(
         tmp_path / "demo",
         "tiny",
-        ["tiny", "hybrid_tiny"],
+        ["tiny", str(coarse_to_fine)],
         drives=3,
         frames=4,
         overrides=["trainer.max_steps=2"],
@@ -146,10 +152,14 @@ def test_demo_reduced(tmp_path):
     assert set(metrics["models"]) == {
         "monodepth2_tiny",
         "monodepth2_tiny (untrained)",
-        "hybrid_tiny",
-        "hybrid_tiny (untrained)",
+        "hybrid_tiny (coarse-to-fine)",
+        "hybrid_tiny (coarse-to-fine) (untrained)",
     }
     assert {"abs_rel", "a1", "a3", "ratio_median"} <= set(metrics["models"]["monodepth2_tiny"])
+    coarse = metrics["coarse"]["coarse_tiny"]
+    assert set(coarse) == {"untrained", "trained"}
+    assert 0 <= coarse["trained"]["ordinal_accuracy"] <= 1
+    assert (tmp_path / "demo/runs/coarse_tiny/stage1.safetensors").is_file()
     for name in ("predictions.png", "training_curves.png", "preview.png", "gt_depths.npz"):
         assert (tmp_path / "demo" / name).stat().st_size > 1000, name
     assert summary["models"] == metrics["models"]

@@ -1,5 +1,7 @@
 # The demo's second model: the tiny Hybrid-depth net (tiny CLIP + tiny DINOv2-style ViT, 16
-# learnable depth tokens) trained exactly like the demo's Monodepth2 baseline. With random
+# learnable depth tokens), coarse to fine: started from the demo's stage-1 run (demo_coarse,
+# which `hybrid-depth demo` runs first), then trained exactly like the demo's Monodepth2
+# baseline. demo_hybrid_wo_co is the same without stage 1. With random
 # towers the 16 prompt embeddings are nearly parallel (cosine ~0.98), so the paper's
 # ALIGN-replace leaves the decoder almost one channel per level and learns slowly; the demo uses
 # the authors' ALIGN-concat. The full hybrid_rn50_vitb14 is too slow for a CPU demo: train it
@@ -9,6 +11,7 @@ name: demo_hybrid
 model:
   depth_net: hybrid_tiny
   depth_args: {align: concat}
+  init_from: runs/demo_coarse/stage1.safetensors
 optim:
   optimizer: adamw
   lr: 1.0e-3  # the tiny net needs it; at the baseline's 2e-4 it barely moves in 5 epochs

@@ -79,7 +79,7 @@ class LanePatchDataset(Dataset):
                 f"{root}: none of the {len(self.images)} labelled images in {label_files} has a "
                 f"lane with {num_patches} visible rows; check the label files"
             )
-        self.has_depth = all(label.depths is not None for label in self.images.labels)
+        self.has_depth = all(self.images.labels[i].depths is not None for i in self.samples)
 
     def __len__(self) -> int:
         return len(self.samples)

@@ -130,9 +130,27 @@ class CoarseDepthSensing(nn.Module):
         return sample_patch_features(self.encoder(images), points, lane_image, images.shape[-2:])
 
 
-def predicted_farness(patch_feats: Tensor, text_feats: Tensor, logit_scale: float) -> Tensor:
-    """(L, N) how far each patch looks: minus its expected prompt index under the softmax over
-    the prompts (prompt i is meant for the i-th farthest patch), so larger means farther."""
-    probs = (logit_scale * patch_feats @ text_feats.T).softmax(dim=-1)
+READOUTS = ("similarity", "prompt")
+
+
+def predicted_farness(
+    patch_feats: Tensor, text_feats: Tensor, logit_scale: float, readout: str = "similarity"
+) -> Tensor:
+    """(L, N) how far each patch looks (larger = farther), read from its prompt similarities.
+
+    ``"similarity"``: minus the mean cosine to the rank prompts. L_c asks each prompt to be more
+    similar to its own patch than to every farther one, so what it trains, summed over the
+    prompts, is that nearer patches are more similar to the prompts. ``"prompt"``: minus the
+    expected prompt index under the softmax over the prompts (prompt i is meant for the i-th
+    farthest patch), which needs each patch to match its own prompt best: L_c allows that but
+    does not enforce it (a loss constraining each prompt's column of the similarity matrix
+    leaves the rows free).
+    """
+    similarity = patch_feats @ text_feats.T
+    if readout == "similarity":
+        return -similarity.mean(dim=-1)
+    if readout != "prompt":
+        raise ConfigError(f"readout={readout!r}: choose one of {READOUTS}")
+    probs = (logit_scale * similarity).softmax(dim=-1)
     ranks = torch.arange(probs.shape[-1], device=probs.device, dtype=probs.dtype)
     return -(probs * ranks).sum(dim=-1)

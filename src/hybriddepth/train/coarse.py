@@ -30,12 +30,19 @@ from hybriddepth.losses import (
     language_rank_loss,
 )
 from hybriddepth.models import create_depth_net
-from hybriddepth.models.coarse import CoarseDepthSensing, predicted_farness, rank_prompts
+from hybriddepth.models.coarse import (
+    READOUTS,
+    CoarseDepthSensing,
+    predicted_farness,
+    rank_prompts,
+)
 from hybriddepth.train.run import make_trainer, start_run
 from hybriddepth.train.task import build_optimizers, check_optim
 
 INTRAMODAL_VARIANTS = ("two_view", "authors")
-METRICS = ("ordinal_accuracy", "spearman")
+# Held-out metrics: by the "similarity" readout (ordinal_accuracy, spearman) and by the "prompt"
+# readout (prompt_ordinal_accuracy, prompt_spearman); see models.coarse.predicted_farness.
+METRICS = ("ordinal_accuracy", "spearman", "prompt_ordinal_accuracy", "prompt_spearman")
 
 
 class LanePatchDataModule(L.LightningDataModule):
@@ -107,7 +114,7 @@ class CoarseDepthTask(L.LightningModule):
                 f"data.height x data.width = {data.height}x{data.width}: {model.depth_net} "
                 f"needs multiples of {multiple}"
             )
-        self._val_stats = OrdinalStats()
+        self._val_stats = {readout: OrdinalStats() for readout in READOUTS}
         self.val_metrics: dict[str, float] = {}  # of the last validation
 
     @property
@@ -135,7 +142,10 @@ class CoarseDepthTask(L.LightningModule):
             out["intramodal"] = distance_weighted_cosine_loss(feats)
         if "intramodal" in out:
             out["loss"] = out["loss"] + loss.intramodal_weight * out["intramodal"]
-        out["farness"] = predicted_farness(feats.detach(), text, loss.logit_scale)
+        out["farness"] = {
+            readout: predicted_farness(feats.detach(), text, loss.logit_scale, readout)
+            for readout in READOUTS
+        }
         return out
 
     def _log_losses(self, stage: str, out: dict[str, torch.Tensor], lanes: int) -> None:
@@ -157,19 +167,23 @@ class CoarseDepthTask(L.LightningModule):
         return out["loss"]
 
     def on_validation_epoch_start(self) -> None:
-        self._val_stats = OrdinalStats()
+        self._val_stats = {readout: OrdinalStats() for readout in READOUTS}
 
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         out = self.compute_losses(batch)
         self._log_losses("val", out, len(batch["points"]))
-        self._val_stats += ordinal_stats(
-            out["farness"].float().cpu().numpy(), batch["depths"].cpu().numpy()
-        )
+        depths = batch["depths"].cpu().numpy()
+        for readout, farness in out["farness"].items():
+            self._val_stats[readout] += ordinal_stats(farness.float().cpu().numpy(), depths)
 
     def on_validation_epoch_end(self) -> None:
-        sums = torch.tensor(self._val_stats.as_tuple(), dtype=torch.float64, device=self.device)
-        sums = self.trainer.strategy.reduce(sums, reduce_op="sum")  # over devices
-        metrics = OrdinalStats(*sums.tolist()).metrics()
+        metrics = {}
+        for readout, stats in self._val_stats.items():
+            sums = torch.tensor(stats.as_tuple(), dtype=torch.float64, device=self.device)
+            sums = self.trainer.strategy.reduce(sums, reduce_op="sum")  # over devices
+            prefix = "" if readout == "similarity" else f"{readout}_"
+            for key, value in OrdinalStats(*sums.tolist()).metrics().items():
+                metrics[prefix + key] = value
         for key in METRICS:
             self.log(f"val/{key}", metrics[key])  # already summed over devices
         self.val_metrics = metrics
@@ -252,9 +266,9 @@ def format_ordinal_metrics(before: dict, after: dict, datamodule: LanePatchDataM
     source = "true depth" if val.has_depth else "patch order (labels without depths)"
     lines = [
         f"held-out lanes: {val.num_lanes} in {len(val)} images; reference: {source}",
-        f"{'':18}{'untrained':>11}{'trained':>11}",
+        f"{'':24}{'untrained':>11}{'trained':>11}",
     ]
     for key in METRICS:
         was = f"{before[key]:.3f}" if key in before else "-"
-        lines.append(f"{key:18}{was:>11}{after[key]:>11.3f}")
+        lines.append(f"{key:24}{was:>11}{after[key]:>11.3f}")
     return "\n".join(lines)
