@@ -175,3 +175,42 @@ def plot_training_curves(path: str | Path, runs: dict[str, str | Path]) -> Path:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def similarity_figure(similarity: np.ndarray, prompts: Sequence[str], title: str = ""):
+    """A matplotlib figure: heat map of the mean patch-prompt cosine s[i, j] over held-out lanes,
+    rows the patches from the farthest (top) down, columns the rank prompts."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(prompts)
+    fig, ax = plt.subplots(figsize=(0.8 * n + 2.5, 0.7 * n + 1.5), constrained_layout=True)
+    shown = ax.imshow(similarity, cmap="viridis")
+    for i in range(n):
+        for j in range(n):
+            ax.text(
+                j, i, f"{similarity[i, j]:.2f}", ha="center", va="center", fontsize=7, color="w"
+            )
+    words = [p.removeprefix("This patch appears to be ").rstrip(".") for p in prompts]
+    ax.set_xticks(range(n), words, rotation=35, ha="right", fontsize=8)
+    ax.set_yticks(range(n), [f"patch {i}" for i in range(n)], fontsize=8)
+    ax.set_xlabel("rank prompt")
+    ax.set_ylabel("lane patch (0 = farthest)")
+    ax.set_title(title or "mean cosine, held-out lanes", fontsize=9)
+    fig.colorbar(shown, ax=ax)
+    return fig
+
+
+def plot_similarity_matrix(
+    path: str | Path, similarity: np.ndarray, prompts: Sequence[str], title: str = ""
+) -> Path:
+    """Writes ``similarity_figure`` to ``path``."""
+    import matplotlib.pyplot as plt
+
+    fig = similarity_figure(similarity, prompts, title)
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

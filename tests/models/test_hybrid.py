@@ -101,6 +101,27 @@ def test_switches_build_and_run(options):
         assert any("token_embedding" in n for n in names) and any("ln_final" in n for n in names)
 
 
+def test_align_none_feeds_the_fused_features_and_leaves_the_prompts_out(monkeypatch):
+    """ "w/o fi-gc": the decoder reads the encoder's features as they are; the tokens neither
+    train nor run (no unused parameter waits for a gradient under DDP)."""
+    net = create_depth_net("hybrid_tiny", align="none").train()
+    x = _images(1)
+    levels = net.encoder(x)
+    seen = []
+    forward = net.decoder.forward
+    monkeypatch.setattr(
+        net.decoder, "forward", lambda lv, size: seen.append(lv) or forward(lv, size)
+    )
+    monkeypatch.setattr(net.prompts, "forward", lambda: pytest.fail("the prompts ran"))
+    out = net(x)
+    for got, expected in zip(seen[0], levels, strict=True):
+        torch.testing.assert_close(got, expected)
+    assert not net.prompts.tokens.requires_grad
+    sum(d.mean() for d in out.values()).backward()
+    trainable = [n for n, p in net.named_parameters() if p.requires_grad]
+    assert all(p.grad is not None for n, p in net.named_parameters() if n in trainable)
+
+
 def test_bad_switches_and_sizes_are_refused():
     with pytest.raises(ConfigError, match="align='sideways'"):
         create_depth_net("hybrid_tiny", align="sideways")

@@ -207,6 +207,7 @@ def test_coarse_cli_writes_the_run_resumes_and_feeds_the_fine_stage(world, tmp_p
         STAGE1_FILE,
         "stage1.json",
         "metrics.json",
+        "similarity.png",
         "checkpoints/last.ckpt",
     ):
         assert (run_dir / name).is_file(), name

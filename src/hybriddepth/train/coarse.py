@@ -38,6 +38,7 @@ from hybriddepth.models.coarse import (
 )
 from hybriddepth.train.run import make_trainer, start_run
 from hybriddepth.train.task import build_optimizers, check_optim
+from hybriddepth.viz import plot_similarity_matrix
 
 INTRAMODAL_VARIANTS = ("two_view", "authors")
 # Held-out metrics: by the "similarity" readout (ordinal_accuracy, spearman) and by the "prompt"
@@ -115,7 +116,10 @@ class CoarseDepthTask(L.LightningModule):
                 f"needs multiples of {multiple}"
             )
         self._val_stats = {readout: OrdinalStats() for readout in READOUTS}
+        n = self.model.num_patches
+        self._val_similarity, self._val_lanes = torch.zeros(n, n, dtype=torch.float64), 0
         self.val_metrics: dict[str, float] = {}  # of the last validation
+        self.val_similarity: torch.Tensor | None = None  # (N, N) mean s[i, j] of the last one
 
     @property
     def two_views(self) -> bool:
@@ -142,6 +146,7 @@ class CoarseDepthTask(L.LightningModule):
             out["intramodal"] = distance_weighted_cosine_loss(feats)
         if "intramodal" in out:
             out["loss"] = out["loss"] + loss.intramodal_weight * out["intramodal"]
+        out["similarity"] = torch.einsum("lid,jd->lij", feats.detach(), text)
         out["farness"] = {
             readout: predicted_farness(feats.detach(), text, loss.logit_scale, readout)
             for readout in READOUTS
@@ -168,6 +173,8 @@ class CoarseDepthTask(L.LightningModule):
 
     def on_validation_epoch_start(self) -> None:
         self._val_stats = {readout: OrdinalStats() for readout in READOUTS}
+        self._val_similarity = torch.zeros_like(self._val_similarity)
+        self._val_lanes = 0
 
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         out = self.compute_losses(batch)
@@ -175,6 +182,8 @@ class CoarseDepthTask(L.LightningModule):
         depths = batch["depths"].cpu().numpy()
         for readout, farness in out["farness"].items():
             self._val_stats[readout] += ordinal_stats(farness.float().cpu().numpy(), depths)
+        self._val_similarity += out["similarity"].sum(0).double().cpu()
+        self._val_lanes += len(batch["points"])
 
     def on_validation_epoch_end(self) -> None:
         metrics = {}
@@ -187,6 +196,26 @@ class CoarseDepthTask(L.LightningModule):
         for key in METRICS:
             self.log(f"val/{key}", metrics[key])  # already summed over devices
         self.val_metrics = metrics
+        n = self.model.num_patches
+        sums = torch.cat([self._val_similarity.flatten(), torch.tensor([self._val_lanes])])
+        sums = self.trainer.strategy.reduce(sums.to(self.device, torch.float64), reduce_op="sum")
+        self.val_similarity = (sums[:-1] / sums[-1].clamp(min=1)).reshape(n, n).float().cpu()
+        self._log_similarity_image()
+
+    def _log_similarity_image(self) -> None:
+        from lightning.pytorch.loggers import TensorBoardLogger
+
+        loggers = [lg for lg in self.loggers if isinstance(lg, TensorBoardLogger)]
+        if not loggers or not self.trainer.is_global_zero:
+            return
+        import matplotlib.pyplot as plt
+
+        from hybriddepth.viz import similarity_figure
+
+        fig = similarity_figure(self.val_similarity.numpy(), self.model.prompts)
+        for logger in loggers:
+            logger.experiment.add_figure("val/similarity", fig, self.global_step)
+        plt.close(fig)
 
     def configure_optimizers(self):
         return build_optimizers(self.model.parameters(), self.config.optim)
@@ -256,6 +285,12 @@ def train_coarse(config: CoarseConfig, resume: bool = False) -> Path:
         text = json.dumps(summary, indent=2) + "\n"
         atomic_write(run_dir / "metrics.json", lambda tmp: Path(tmp).write_text(text))
         if after:
+            plot_similarity_matrix(
+                run_dir / "similarity.png",
+                task.val_similarity.numpy(),
+                task.model.prompts,
+                f"{config.name}: mean cosine s[i, j] over held-out lanes",
+            )
             print(format_ordinal_metrics(before, after, datamodule))
     return run_dir
 
