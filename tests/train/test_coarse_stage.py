@@ -218,6 +218,8 @@ def test_coarse_cli_writes_the_run_resumes_and_feeds_the_fine_stage(world, tmp_p
     assert "already holds a run" in capsys.readouterr().err
     assert main([*args, "--resume", f"run_dir={run_dir}", "optim.epochs=2"]) == 0
     assert json.loads((run_dir / "stage1.json").read_text())["epoch"] == 1
+    untrained = json.loads((run_dir / "metrics.json").read_text())["untrained"]
+    assert untrained["ordinal_accuracy"] is not None  # kept from the first start
     fine = tmp_path / "fine"
     fine_args = ["train", "--config", "hybrid_tiny", *_fine_paths(world), f"run_dir={fine}"]
     assert main([*fine_args, f"model.init_from={run_dir}", "trainer.max_steps=1"]) == 0

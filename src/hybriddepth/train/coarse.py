@@ -36,8 +36,9 @@ from hybriddepth.models.coarse import (
     predicted_farness,
     rank_prompts,
 )
+from hybriddepth.train.data import make_loader
 from hybriddepth.train.run import make_trainer, start_run
-from hybriddepth.train.task import build_optimizers, check_optim
+from hybriddepth.train.task import build_optimizers, check_optim, log_losses
 from hybriddepth.viz import plot_similarity_matrix
 
 INTRAMODAL_VARIANTS = ("two_view", "authors")
@@ -63,23 +64,13 @@ class LanePatchDataModule(L.LightningDataModule):
         )
         self.val_set = LanePatchDataset(d.root, d.val_labels, **common) if d.val_labels else None
 
-    def _loader(self, dataset: LanePatchDataset, train: bool) -> DataLoader:
-        return DataLoader(
-            dataset,
-            batch_size=self.data.batch_size,
-            shuffle=train,
-            drop_last=train and len(dataset) >= self.data.batch_size,
-            num_workers=self.data.num_workers,
-            persistent_workers=self.data.num_workers > 0,
-            pin_memory=torch.cuda.is_available(),
-            collate_fn=collate_lane_patches,
-        )
-
     def train_dataloader(self) -> DataLoader:
-        return self._loader(self.train_set, train=True)
+        return make_loader(self.train_set, self.data, True, collate_lane_patches)
 
     def val_dataloader(self) -> DataLoader | list:
-        return self._loader(self.val_set, train=False) if self.val_set is not None else []
+        if self.val_set is None:
+            return []
+        return make_loader(self.val_set, self.data, False, collate_lane_patches)
 
 
 class CoarseDepthTask(L.LightningModule):
@@ -153,22 +144,9 @@ class CoarseDepthTask(L.LightningModule):
         }
         return out
 
-    def _log_losses(self, stage: str, out: dict[str, torch.Tensor], lanes: int) -> None:
-        on_step = stage == "train"
-        for key in [k for k in ("loss", "language", "intramodal") if k in out]:
-            self.log(
-                f"{stage}/{key}",
-                out[key],
-                prog_bar=key == "loss",
-                on_step=on_step,
-                on_epoch=not on_step,
-                batch_size=lanes,
-                sync_dist=not on_step,
-            )
-
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         out = self.compute_losses(batch)
-        self._log_losses("train", out, len(batch["points"]))
+        log_losses(self, "train", out, ("loss", "language", "intramodal"), len(batch["points"]))
         return out["loss"]
 
     def on_validation_epoch_start(self) -> None:
@@ -178,7 +156,7 @@ class CoarseDepthTask(L.LightningModule):
 
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         out = self.compute_losses(batch)
-        self._log_losses("val", out, len(batch["points"]))
+        log_losses(self, "val", out, ("loss", "language", "intramodal"), len(batch["points"]))
         depths = batch["depths"].cpu().numpy()
         for readout, farness in out["farness"].items():
             self._val_stats[readout] += ordinal_stats(farness.float().cpu().numpy(), depths)
@@ -261,8 +239,9 @@ class ExportStage1(Callback):
             )
 
 
-def _finite(metrics: dict[str, float]) -> dict[str, float | None]:
-    return {k: (v if math.isfinite(v) else None) for k, v in metrics.items()}
+def _finite(metrics: dict[str, float | None]) -> dict[str, float | None]:
+    """JSON-safe metrics: None for NaN (nothing to measure)."""
+    return {k: (v if v is not None and math.isfinite(v) else None) for k, v in metrics.items()}
 
 
 def train_coarse(config: CoarseConfig, resume: bool = False) -> Path:
@@ -273,7 +252,9 @@ def train_coarse(config: CoarseConfig, resume: bool = False) -> Path:
     datamodule = LanePatchDataModule(config.data, task.model.num_patches)
     trainer = make_trainer(config, [ExportStage1(run_dir)])
     before = {}
-    if config.data.val_labels and last is None:
+    if last is not None and (run_dir / "metrics.json").is_file():  # resumed: measured at the start
+        before = json.loads((run_dir / "metrics.json").read_text())["untrained"]
+    elif config.data.val_labels and last is None:
         trainer.validate(task, datamodule=datamodule, verbose=False)
         before = task.val_metrics
     trainer.fit(
@@ -281,7 +262,7 @@ def train_coarse(config: CoarseConfig, resume: bool = False) -> Path:
     )
     after = task.val_metrics
     if trainer.is_global_zero:
-        summary = {"untrained": _finite(before), "trained": _finite(after)}
+        summary = {"untrained": _finite(before), "trained": _finite(after)}  # None: unmeasured
         text = json.dumps(summary, indent=2) + "\n"
         atomic_write(run_dir / "metrics.json", lambda tmp: Path(tmp).write_text(text))
         if after:
@@ -304,6 +285,6 @@ def format_ordinal_metrics(before: dict, after: dict, datamodule: LanePatchDataM
         f"{'':24}{'untrained':>11}{'trained':>11}",
     ]
     for key in METRICS:
-        was = f"{before[key]:.3f}" if key in before else "-"
+        was = f"{before[key]:.3f}" if before.get(key) is not None else "-"
         lines.append(f"{key:24}{was:>11}{after[key]:>11.3f}")
     return "\n".join(lines)

@@ -59,19 +59,25 @@ class KittiDataModule(L.LightningDataModule):
                 **common,
             )
 
-    def _loader(self, dataset, train: bool) -> DataLoader:
-        return DataLoader(
-            dataset,
-            batch_size=self.data.batch_size,
-            shuffle=train,
-            drop_last=train and len(dataset) >= self.data.batch_size,
-            num_workers=self.data.num_workers,
-            persistent_workers=self.data.num_workers > 0,
-            pin_memory=torch.cuda.is_available(),
-        )
-
     def train_dataloader(self) -> DataLoader:
-        return self._loader(self.train_set, train=True)
+        return make_loader(self.train_set, self.data, train=True)
 
     def val_dataloader(self) -> DataLoader | list:
-        return self._loader(self.val_set, train=False) if self.val_set is not None else []
+        if self.val_set is None:
+            return []
+        return make_loader(self.val_set, self.data, train=False)
+
+
+def make_loader(dataset, data, train: bool, collate_fn=None) -> DataLoader:
+    """A loader as a data config (``batch_size``, ``num_workers``) says: shuffled, dropping a last
+    partial batch when training; in order, complete, when validating."""
+    return DataLoader(
+        dataset,
+        batch_size=data.batch_size,
+        shuffle=train,
+        drop_last=train and len(dataset) >= data.batch_size,
+        num_workers=data.num_workers,
+        persistent_workers=data.num_workers > 0,
+        pin_memory=torch.cuda.is_available(),
+        collate_fn=collate_fn,
+    )

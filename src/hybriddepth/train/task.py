@@ -20,6 +20,7 @@ from hybriddepth.train.data import dataset_frame_ids
 from hybriddepth.viz import colorize_disparity
 
 OPTIMIZERS = {"adam": torch.optim.Adam, "adamw": torch.optim.AdamW}
+LOSS_KEYS = ("loss", "photometric", "smoothness", "automask_fraction")
 
 
 class SelfSupervisedDepthTask(L.LightningModule):
@@ -94,22 +95,9 @@ class SelfSupervisedDepthTask(L.LightningModule):
         )
         return losses, disps
 
-    def _log_losses(self, stage: str, losses: dict[str, Any], batch_size: int) -> None:
-        on_step = stage == "train"
-        for key in ("loss", "photometric", "smoothness", "automask_fraction"):
-            self.log(
-                f"{stage}/{key}",
-                losses[key],
-                prog_bar=key == "loss",
-                on_step=on_step,
-                on_epoch=not on_step,
-                batch_size=batch_size,
-                sync_dist=not on_step,
-            )
-
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
         losses, disps = self.compute_losses(batch)
-        self._log_losses("train", losses, len(batch["index"]))
+        log_losses(self, "train", losses, LOSS_KEYS, len(batch["index"]))
         every = self.config.trainer.image_log_every_n_steps
         if every > 0 and self.global_step % every == 0:
             self._log_images(batch, disps, losses)
@@ -118,7 +106,7 @@ class SelfSupervisedDepthTask(L.LightningModule):
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
         losses, disps = self.compute_losses(batch)
         size = len(batch["index"])
-        self._log_losses("val", losses, size)
+        log_losses(self, "val", losses, LOSS_KEYS, size)
         if "depth_gt" not in batch:
             return
         gt = batch["depth_gt"][:, 0].cpu().numpy()
@@ -152,6 +140,24 @@ class SelfSupervisedDepthTask(L.LightningModule):
 
     def configure_optimizers(self):
         return build_optimizers(self.parameters(), self.config.optim)
+
+
+def log_losses(
+    module: L.LightningModule, stage: str, values: dict[str, Any], keys, batch_size: int
+) -> None:
+    """Logs ``values[key]`` as ``<stage>/<key>`` for the keys present: per step when training,
+    per epoch (averaged over devices) when validating; the loss on the progress bar."""
+    on_step = stage == "train"
+    for key in (k for k in keys if k in values):
+        module.log(
+            f"{stage}/{key}",
+            values[key],
+            prog_bar=key == "loss",
+            on_step=on_step,
+            on_epoch=not on_step,
+            batch_size=batch_size,
+            sync_dist=not on_step,
+        )
 
 
 def build_depth_net(model: ModelConfig) -> torch.nn.Module:
