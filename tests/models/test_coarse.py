@@ -232,3 +232,23 @@ def test_similarity_readout_is_minus_the_mean_prompt_similarity():
 def test_unknown_readout_is_a_config_error():
     with pytest.raises(ConfigError, match="readout='mean'"):
         predicted_farness(torch.zeros(1, 2, 3), torch.eye(3), 1.0, readout="mean")
+
+
+@pytest.mark.slow
+def test_full_size_coarse_stage_ranks_in_the_1024_d_text_space():
+    """The paper's towers: patch and prompt features in RN50's 1024-d text space, and the losses
+    reach the fusion of the last level."""
+    from hybriddepth.losses import intramodal_rank_loss, language_rank_loss
+
+    net = create_depth_net("hybrid_rn50_vitb14")
+    model = CoarseDepthSensing.from_depth_net(net)
+    points = torch.stack(
+        [torch.linspace(40, 200, 7), torch.linspace(100, 220, 7)], dim=-1
+    ).unsqueeze(0)
+    feats = model(torch.rand(2, 3, 224, 320), points.repeat(2, 1, 1), torch.tensor([0, 1]))
+    text = model.text_features()
+    assert feats.shape == (2, 7, 1024) and text.shape == (7, 1024)
+    loss = language_rank_loss(feats, text, 1 / 0.07) + intramodal_rank_loss(feats, feats.flip(0))
+    loss.backward()
+    assert net.encoder.proj[3].weight.grad is not None
+    assert net.encoder.dino.model.blocks[0].attn.qkv.weight.grad is not None
