@@ -19,7 +19,7 @@ from safetensors.torch import load_file, safe_open, save_file
 from torch import nn
 
 from hybriddepth.errors import ConfigError, DataError
-from hybriddepth.models import create_depth_net, create_pose_net
+from hybriddepth.models import create_depth_net, create_pose_net, without_weights
 from hybriddepth.models.weights import shapes, state_mismatch
 
 FORMAT = "hybriddepth/1"
@@ -100,10 +100,19 @@ def load_network(path: str | Path, kind: str = "depth") -> tuple[nn.Module, dict
     meta = read_metadata(path)
     if meta["kind"] != kind:
         raise DataError(f"{path}: holds a {meta['kind']} net, expected a {kind} net")
-    create = create_depth_net if kind == "depth" else create_pose_net
-    net = create(meta["name"], **meta["kwargs"])
-    _load_state(net, load_file(str(path)), str(path), f"a {meta['name']} {meta['kwargs']}")
-    return net.eval(), meta
+    return build_network(meta, load_file(str(path)), str(path)), meta
+
+
+def build_network(meta: dict[str, Any], state: dict[str, torch.Tensor], source: str) -> nn.Module:
+    """The net that ``meta`` describes (registry name and options; ``"folded": true`` for the
+    inference form of a Hybrid-depth net) with ``state`` loaded, in eval mode. Options that would
+    fetch published weights are switched off: the weights are the file's."""
+    create = create_depth_net if meta["kind"] == "depth" else create_pose_net
+    net = create(meta["name"], **without_weights(meta["kwargs"]))
+    if meta.get("folded"):
+        net = net.for_inference()
+    _load_state(net, state, source, f"a {meta['name']} {meta['kwargs']}")
+    return net.eval()
 
 
 def resolve_network_file(checkpoint: str | Path, kind: str = "depth") -> Path:

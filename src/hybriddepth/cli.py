@@ -111,6 +111,43 @@ def _write_json(path: str | None, row: dict) -> None:
         print(f"wrote {path}")
 
 
+def _cmd_predict(args: argparse.Namespace) -> int:
+    from hybriddepth.predict import predict_files
+
+    formats = [f.strip() for f in args.save.split(",") if f.strip()]
+    written, failed = predict_files(
+        args.checkpoint,
+        args.inputs,
+        args.out,
+        formats,
+        batch_size=args.batch_size,
+        intrinsics=args.intrinsics,
+        post_process=args.post_process,
+        device=args.device,
+    )
+    print(f"wrote {len(written)} files to {args.out}")
+    if failed:
+        print(f"{len(failed)} input(s) failed: {', '.join(failed)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> None:
+    from hybriddepth.export import export_bundle
+
+    config = export_bundle(args.checkpoint, args.out, onnx=args.onnx)
+    files = ", ".join(config["files"].values())
+    print(
+        f"wrote {args.out}: {files} and config.json ({config['name']}, {config['width']}x{config['height']}, {config['scale']} depth)"
+    )
+
+
+def _cmd_serve(args: argparse.Namespace) -> None:
+    from hybriddepth.serve import serve
+
+    serve(args.checkpoint, host=args.host, port=args.port, device=args.device)
+
+
 def _cmd_demo(args: argparse.Namespace) -> None:
     from hybriddepth.demo import run_demo
 
@@ -226,6 +263,58 @@ def build_parser() -> argparse.ArgumentParser:
                 help="average with the mirrored prediction (as the paper reports)",
             )
 
+    predict = sub.add_parser(
+        "predict", help="depth of images, folders, globs and videos: .npy, 16-bit PNG, colour, .ply"
+    )
+    predict.add_argument(
+        "--checkpoint",
+        required=True,
+        help="a run directory, depth_net.safetensors or an export bundle",
+    )
+    predict.add_argument(
+        "inputs", nargs="+", metavar="INPUT", help="image files, folders, globs, videos"
+    )
+    predict.add_argument("--out", required=True, help="output folder")
+    predict.add_argument(
+        "--save",
+        default="npy,color",
+        help="comma-separated: npy (float32 depth), png16 (uint16, depth*256), color, ply (needs --intrinsics); default npy,color",
+    )
+    predict.add_argument("--batch-size", type=int, default=8)
+    predict.add_argument(
+        "--intrinsics",
+        help='camera JSON for point clouds: a 3x3 K, {"K": ...} or {"fx","fy","cx","cy"}, pixels or normalised',
+    )
+    predict.add_argument(
+        "--post-process", action="store_true", help="average with the mirrored image's prediction"
+    )
+    predict.add_argument("--device", help="cpu, cuda, cuda:1 ... (default: cuda when available)")
+    predict.set_defaults(func=_cmd_predict)
+
+    bundle = sub.add_parser(
+        "export",
+        help="an inference bundle (safetensors + config.json, optionally ONNX) without the text encoder",
+    )
+    bundle.add_argument(
+        "--checkpoint", required=True, help="a run directory or depth_net.safetensors"
+    )
+    bundle.add_argument("--out", required=True, help="bundle folder")
+    bundle.add_argument("--onnx", action="store_true", help="also write model.onnx")
+    bundle.set_defaults(func=_cmd_export)
+
+    serve = sub.add_parser(
+        "serve", help="a local web demo (Gradio): upload an image, see its depth"
+    )
+    serve.add_argument(
+        "--checkpoint", required=True, help="a run directory, depth_net.safetensors or bundle"
+    )
+    serve.add_argument(
+        "--host", default="127.0.0.1", help="address to listen on (default: loopback only)"
+    )
+    serve.add_argument("--port", type=int, default=7860)
+    serve.add_argument("--device", help="cpu, cuda ... (default: cuda when available)")
+    serve.set_defaults(func=_cmd_serve)
+
     demo = sub.add_parser(
         "demo", help="generate the procedural world, train Monodepth2 on it, evaluate, plot"
     )
@@ -259,11 +348,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     elif extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
     try:
-        args.func(args)
+        return args.func(args) or 0
     except HybridDepthError as err:
         print(f"hybrid-depth {args.command}: error: {err}", file=sys.stderr)
         return 2
-    return 0
 
 
 if __name__ == "__main__":

@@ -12,6 +12,13 @@ from hybriddepth.models.registry import (
     create_pose_net,
     list_depth_nets,
     list_pose_nets,
+    without_weights,
 )
 
-__all__ = ["create_depth_net", "create_pose_net", "list_depth_nets", "list_pose_nets"]
+__all__ = [
+    "create_depth_net",
+    "create_pose_net",
+    "list_depth_nets",
+    "list_pose_nets",
+    "without_weights",
+]

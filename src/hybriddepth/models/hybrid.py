@@ -127,6 +127,14 @@ class HybridEncoder(nn.Module):
         return fused
 
 
+def _aligned(levels: list[Tensor], weight: Tensor, mode: str) -> list[Tensor]:
+    """ALIGN on every level, ``weight`` = scale * g: f_d replaces f, or joins it ("concat")."""
+    aligned = [align(f, weight, 1.0) for f in levels]
+    if mode == "concat":
+        return [torch.cat([f, f_d], dim=1) for f, f_d in zip(levels, aligned, strict=True)]
+    return aligned
+
+
 def align(features: Tensor, g: Tensor, scale: float) -> Tensor:
     """Pixel-wise alignment: (B, D, h, w) features, L2-normalised per pixel, against g (N, D)
     -> (B, N, h, w) scaled cosine similarities (a fixed 1x1 convolution with weight scale * g)."""
@@ -235,19 +243,44 @@ class HybridDepthNet(nn.Module):
         check_input_size(images, self.input_multiple, type(self).__name__)
         levels = self.encoder(images)
         if self.align_mode != "none":
-            g = self.prompts()
-            aligned = [align(f, g, self.align_scale) for f in levels]
-            if self.align_mode == "concat":
-                aligned = [
-                    torch.cat([f, f_d], dim=1) for f, f_d in zip(levels, aligned, strict=True)
-                ]
-            levels = aligned
+            levels = _aligned(levels, self.align_scale * self.prompts(), self.align_mode)
         return self.decoder(levels, images.shape[-2:])
+
+    def for_inference(self) -> FoldedHybridDepthNet:
+        """This net with the prompt embeddings folded into ALIGN as a fixed 1x1 convolution and
+        no text tower: what is exported and served (it shares the encoder and decoder)."""
+        with torch.no_grad():
+            weight = None if self.align_mode == "none" else self.align_scale * self.prompts()
+        return FoldedHybridDepthNet(self.encoder, self.decoder, self.align_mode, weight)
 
     def stage1_modules(self) -> dict[str, nn.Module]:
         """The parts a stage-1 (coarse) checkpoint holds: the encoder (towers and fusion), which
         the coarse stage trains, and the frozen text tower it ranks against."""
         return {"encoder": self.encoder, "text": self.prompts.text}
+
+
+class FoldedHybridDepthNet(nn.Module):
+    """Hybrid-depth for inference: encoder, ALIGN as a constant 1x1 convolution (weight
+    ``align_scale * g``, a buffer), decoder. It holds no text tower: the learned prompts are
+    constants once training ends. Built by ``HybridDepthNet.for_inference()``."""
+
+    input_multiple = 32
+    num_scales = NUM_SCALES
+
+    def __init__(
+        self, encoder: HybridEncoder, decoder: DPTDecoder, align_mode: str, weight: Tensor | None
+    ):
+        super().__init__()
+        self.encoder, self.decoder, self.align_mode = encoder, decoder, align_mode
+        if weight is not None:
+            self.register_buffer("align_weight", weight.detach().clone())
+
+    def forward(self, images: Tensor) -> dict[int, Tensor]:
+        check_input_size(images, self.input_multiple, type(self).__name__)
+        levels = self.encoder(images)
+        if self.align_mode != "none":
+            levels = _aligned(levels, self.align_weight, self.align_mode)
+        return self.decoder(levels, images.shape[-2:])
 
 
 def _build(

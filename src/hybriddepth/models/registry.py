@@ -47,6 +47,16 @@ def _create(kind: str, name: str, kwargs: dict[str, Any]) -> nn.Module:
     return builder(**kwargs)
 
 
+# Builder options that fetch or read published weights, and their value for "no weights": a net
+# rebuilt from one of our own files takes its weights from the file, never from these.
+WEIGHT_OPTIONS = {"pretrained": False, "clip_weights": None, "dino_weights": None}
+
+
+def without_weights(kwargs: dict[str, Any]) -> dict[str, Any]:
+    """``kwargs`` with every weight-loading option switched off."""
+    return {k: (WEIGHT_OPTIONS[k] if k in WEIGHT_OPTIONS else v) for k, v in kwargs.items()}
+
+
 def create_depth_net(name: str, **kwargs: Any) -> nn.Module:
     """A registered depth net: [0, 1] images (B, 3, H, W) -> {scale s: disparity (B, 1, H/2^s, W/2^s)}."""
     return _create("depth", name, kwargs)

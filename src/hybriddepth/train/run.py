@@ -32,6 +32,8 @@ def export_networks(
     extra = dict(
         height=data.height,
         width=data.width,
+        # stereo in training fixes the baseline: depth x5.4 is metric (Monodepth2's S and M+S)
+        scale="metric" if data.stereo else "relative",
         min_depth=model.min_depth,
         max_depth=model.max_depth,
         seed=config.seed,
