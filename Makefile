@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export HF_HUB_OFFLINE ?= 1
 
-.PHONY: demo test lint venv
+.PHONY: demo test lint venv browser
 
 venv: $(STAMP)
 
@@ -20,7 +20,11 @@ $(STAMP): pyproject.toml requirements/constraints.txt
 demo: $(STAMP)
 	$(BIN)/hybrid-depth demo --out runs/demo
 
-test: $(STAMP)
+# The web demo's browser test drives Debian's Chromium (/usr/bin/chromium); install it if missing.
+browser:
+	command -v chromium >/dev/null || (apt-get update -qq && apt-get install -y -qq --no-install-recommends chromium)
+
+test: $(STAMP) browser
 	$(BIN)/python -m pytest -n 2 -q
 
 lint: $(STAMP)

@@ -1,0 +1,178 @@
+"""The web demo: its predict function on a real image, its launch settings, and the page driven
+end to end in a headless Chromium."""
+
+from __future__ import annotations
+
+import re
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from hybriddepth.checkpoint import save_network
+from hybriddepth.models import create_depth_net
+from hybriddepth.predict import DepthPredictor
+from hybriddepth.serve import build_app, estimate, serve
+
+IMAGE = Path(__file__).parent / "fixtures" / "real" / "kitti_like_test_image.jpg"
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+TIMEOUT_S = 60
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return save_network(
+        tmp_path_factory.mktemp("serve") / "depth_net.safetensors",
+        create_depth_net("monodepth2_tiny"),
+        "depth",
+        "monodepth2_tiny",
+        {},
+        height=64,
+        width=192,
+        min_depth=0.1,
+        max_depth=100.0,
+    )
+
+
+@pytest.fixture(scope="module")
+def predictor(checkpoint: Path) -> DepthPredictor:
+    return DepthPredictor.from_checkpoint(checkpoint, device="cpu")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_until_up(url: str) -> None:
+    opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))  # loopback, no proxy
+    deadline = time.monotonic() + TIMEOUT_S
+    while True:
+        try:
+            with opener.open(url, timeout=5) as response:
+                if response.status == 200:
+                    return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+        time.sleep(0.2)
+
+
+def test_estimate_on_a_real_image(predictor: DepthPredictor, tmp_path: Path) -> None:
+    image = np.array(Image.open(IMAGE).convert("RGB"))
+    colour, npy_path, summary = estimate(predictor, image, tmp_path)
+
+    assert colour.shape == (*image.shape[:2], 3) and colour.dtype == np.uint8
+    assert colour.std() > 0
+    path = Path(npy_path)
+    assert path.parent.parent == tmp_path and path.suffix == ".npy"
+    depth = np.load(path, allow_pickle=False)
+    assert depth.dtype == np.float32 and depth.shape == image.shape[:2]
+    assert np.isfinite(depth).all() and (depth > 0).all()
+    low, median, high = np.min(depth), np.median(depth), np.max(depth)
+    # a monocular model's depth has no scale
+    assert summary.startswith(
+        f"Depth: min {low:.4g}, median {median:.4g}, max {high:.4g} relative units"
+    )
+
+
+def test_importing_serve_does_not_import_gradio() -> None:
+    code = "import sys, hybriddepth.serve; assert 'gradio' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=TIMEOUT_S)
+
+
+def test_serve_launches_on_loopback_without_share_or_analytics(
+    checkpoint: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import gradio
+
+    launched = {}
+
+    def fake_launch(self: gradio.Blocks, **kwargs) -> None:
+        launched.update(kwargs, analytics_enabled=self.analytics_enabled, title=self.title)
+
+    monkeypatch.setattr(gradio.Blocks, "launch", fake_launch)
+    serve(checkpoint, port=7861, device="cpu")
+
+    assert launched["server_name"] == "127.0.0.1" and launched["server_port"] == 7861
+    assert launched["share"] is False and launched["analytics_enabled"] is False
+    assert launched["title"] == "Hybrid-depth: monodepth2_tiny"
+
+
+# gradio's event monitoring uses pandas options that pandas 3 deprecates
+@pytest.mark.filterwarnings("ignore::DeprecationWarning:gradio.queueing")
+@pytest.mark.slow
+def test_browser_upload_estimate_download(predictor: DepthPredictor, tmp_path: Path) -> None:
+    if not CHROMIUM.is_file():
+        pytest.fail(f"{CHROMIUM} is missing: run `make browser` (installs Debian's chromium)")
+    from playwright.sync_api import expect, sync_playwright
+
+    demo = build_app(predictor)
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}/"
+    try:
+        demo.launch(
+            server_name="127.0.0.1",
+            server_port=port,
+            share=False,
+            prevent_thread_lock=True,
+            quiet=True,
+        )
+        _wait_until_up(url)
+        with sync_playwright() as p:
+            browser = p.chromium.launch(
+                executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
+            )
+            try:
+                page = browser.new_page(viewport={"width": 1280, "height": 900})
+                page.set_default_timeout(TIMEOUT_S * 1000)
+                expect.set_options(timeout=TIMEOUT_S * 1000)
+                page.goto(url)
+                expect(page.locator("h1")).to_have_text(
+                    "Hybrid-depth: monodepth2_tiny (192x64, relative depth)"
+                )
+                page.locator("#input-image input[type=file]").set_input_files(IMAGE)
+                expect(page.locator("#input-image img")).to_be_visible()  # uploaded
+                page.get_by_role("button", name="Estimate depth").click()
+
+                expect(page.locator("#disparity img")).to_be_visible()
+                expect(page.locator("#depth-range textarea")).to_have_value(
+                    re.compile(r"^Depth: min .+, median .+, max .+ relative units")
+                )
+                expect(
+                    page.locator("#depth-file").get_by_role("cell", name="depth.npy")
+                ).to_be_visible()
+                link = page.locator('#depth-file a[download="depth.npy"]')
+                with page.expect_download() as download:
+                    link.click()
+                saved = tmp_path / "downloaded.npy"
+                download.value.save_as(saved)
+                depth = np.load(saved, allow_pickle=False)
+                width, height = Image.open(IMAGE).size
+                assert depth.dtype == np.float32 and depth.shape == (height, width)
+
+                shot = tmp_path / "demo.png"
+                page.screenshot(path=shot, full_page=True)
+            finally:
+                browser.close()
+    finally:
+        demo.close()
+    assert shot.read_bytes().startswith(b"\x89PNG\r\n\x1a\n") and shot.stat().st_size > 20_000
+    pixels = np.asarray(Image.open(shot).convert("RGB"))
+    assert pixels.shape[1] == 1280 and pixels.std() > 10  # a rendered page, not a blank one
