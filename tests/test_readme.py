@@ -1,14 +1,33 @@
-"""The README's Python example runs as written."""
+"""The README's Python examples run as written."""
 
 import re
+import shutil
 from pathlib import Path
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
 
 
-def test_readme_python_example_runs(tmp_path, monkeypatch):
+def test_readme_python_examples_run(tmp_path, monkeypatch):
+    from hybriddepth.checkpoint import save_network
+    from hybriddepth.models import create_depth_net
+
     blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
-    assert blocks, "the README has no Python example"
+    assert len(blocks) >= 2, "the README lost a Python example"
     monkeypatch.chdir(tmp_path)
+    # What the inference example expects: the demo's run and a picture.
+    run = Path("runs/demo/runs/demo")
+    meta = dict(height=64, width=192, min_depth=0.1, max_depth=100.0, scale="metric")
+    save_network(
+        run / "depth_net.safetensors",
+        create_depth_net("monodepth2_tiny"),
+        "depth",
+        "monodepth2_tiny",
+        {},
+        **meta,
+    )
+    shutil.copy(ROOT / "tests/fixtures/real/kitti_like_test_image.jpg", "street.jpg")
     for block in blocks:
-        exec(compile(block, str(README), "exec"), {})
+        namespace = {}
+        exec(compile(block, str(README), "exec"), namespace)
+    assert namespace["result"].depth.shape == (235, 638)

@@ -4,4 +4,20 @@ from hybriddepth.errors import ConfigError, DataError, HybridDepthError
 
 __version__ = "0.1.0"
 
-__all__ = ["ConfigError", "DataError", "HybridDepthError", "__version__"]
+__all__ = [
+    "ConfigError",
+    "DataError",
+    "DepthPredictor",
+    "DepthResult",
+    "HybridDepthError",
+    "__version__",
+]
+
+
+def __getattr__(name: str):
+    # The predictor pulls in torch and the networks: imported on first use, not with the package.
+    if name in ("DepthPredictor", "DepthResult"):
+        from hybriddepth import predict
+
+        return getattr(predict, name)
+    raise AttributeError(f"module 'hybriddepth' has no attribute {name!r}")

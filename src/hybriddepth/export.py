@@ -63,7 +63,7 @@ def export_onnx(net: torch.nn.Module, meta: dict[str, Any], path: str | os.PathL
     ``torch.export``; the example has batch 2, since an example of batch 1 would fix it)."""
     example = torch.rand(2, 3, int(meta["height"]), int(meta["width"]))
     torch.onnx.export(
-        _Disparity(net.eval()),
+        _Disparity(net).eval(),
         (example,),
         str(path),
         input_names=["images"],
