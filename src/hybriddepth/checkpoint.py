@@ -48,11 +48,20 @@ def save_network(
     """Writes ``net``'s weights and how to rebuild it (``kind`` "depth" or "pose", registry ``name``,
     builder ``kwargs``; ``extra`` e.g. the training resolution and depth range)."""
     path = Path(path)
-    metadata = {"format": FORMAT, "kind": kind, "name": name, "kwargs": json.dumps(kwargs)}
-    metadata.update({key: json.dumps(value) for key, value in extra.items()})
+    metadata = encode_metadata(
+        {"format": FORMAT, "kind": kind, "name": name, "kwargs": kwargs, **extra}
+    )
     state = {k: v.detach().contiguous().cpu() for k, v in net.state_dict().items()}
     atomic_write(path, lambda tmp: save_file(state, tmp, metadata=metadata))
     return path
+
+
+_PLAIN_KEYS = ("format", "kind", "name")  # stored as themselves; every other value as JSON
+
+
+def encode_metadata(meta: dict[str, Any]) -> dict[str, str]:
+    """A network's metadata as safetensors stores it (string values), for ``read_metadata``."""
+    return {k: (v if k in _PLAIN_KEYS else json.dumps(v)) for k, v in meta.items()}
 
 
 def read_metadata(path: str | Path) -> dict[str, Any]:
@@ -76,9 +85,7 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
             f"{path}: incomplete hybrid-depth metadata, missing {missing}; re-export the network"
         )
     try:
-        return {
-            k: (v if k in ("format", "kind", "name") else json.loads(v)) for k, v in raw.items()
-        }
+        return {k: (v if k in _PLAIN_KEYS else json.loads(v)) for k, v in raw.items()}
     except json.JSONDecodeError as err:
         raise DataError(
             f"{path}: corrupt hybrid-depth metadata ({err}); re-export the network"

@@ -18,7 +18,7 @@ from typing import Any
 import torch
 from safetensors.torch import save_file
 
-from hybriddepth.checkpoint import atomic_write
+from hybriddepth.checkpoint import atomic_write, encode_metadata
 from hybriddepth.predict import BUNDLE_CONFIG, BUNDLE_ONNX, BUNDLE_WEIGHTS, load_depth_model
 
 ONNX_OPSET = 18
@@ -47,7 +47,7 @@ def export_bundle(
     out.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().contiguous().cpu() for k, v in net.state_dict().items()}
     config = {**meta, "files": {"weights": BUNDLE_WEIGHTS}}
-    metadata = {k: v if isinstance(v, str) else json.dumps(v) for k, v in meta.items()}
+    metadata = encode_metadata(meta)  # the weights file alone loads too
     atomic_write(out / BUNDLE_WEIGHTS, lambda tmp: save_file(state, tmp, metadata=metadata))
     if onnx:
         atomic_write(out / BUNDLE_ONNX, lambda tmp: export_onnx(net, meta, tmp))

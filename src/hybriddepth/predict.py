@@ -242,7 +242,13 @@ def to_tensor(image: ImageLike) -> torch.Tensor:
         raise DataError(f"cannot read an image from a {type(image).__name__}")
     if tensor.dtype == torch.uint8:
         return tensor.float() / 255.0
+    if not tensor.is_floating_point():
+        raise DataError(
+            f"{tensor.dtype} images are not supported: give uint8 (0-255) or float in [0, 1]"
+        )
     tensor = tensor.float()
+    if not torch.isfinite(tensor).all():
+        raise DataError("the image holds NaN or infinite values")
     if tensor.numel() and (tensor.min() < 0 or tensor.max() > 1):
         raise DataError(
             f"float images must be in [0, 1], got values in [{tensor.min():.3g}, {tensor.max():.3g}]"
@@ -258,7 +264,10 @@ def iter_inputs(specs: Sequence[str]) -> Iterator[tuple[str, Image.Image | None,
     and videos, sorted), glob patterns and video files (one item per frame, ``<stem>_<frame>``).
     An input that cannot be read yields ``image=None`` and the problem, and the rest go on."""
     for spec in specs:
-        matches = sorted(glob.glob(spec)) if glob.has_magic(spec) else [spec]
+        # a pattern, unless a file of that very name exists ("frame[1].jpg")
+        matches = (
+            sorted(glob.glob(spec)) if glob.has_magic(spec) and not Path(spec).exists() else [spec]
+        )
         if not matches:
             yield spec, None, "no file matches this pattern"
         for match in matches:
@@ -296,6 +305,9 @@ def _read_video(path: Path) -> Iterator[tuple[str, Image.Image | None, str | Non
         yield str(path), None, f"cannot open the video ({err})"
         return
     with container:
+        if not container.streams.video:
+            yield str(path), None, "the file has no video stream"
+            return
         try:
             for index, frame in enumerate(container.decode(video=0)):
                 yield f"{path.stem}_{index:06d}", frame.to_image(), None
