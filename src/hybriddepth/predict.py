@@ -78,6 +78,8 @@ class DepthPredictor:
 
     def __init__(self, net: torch.nn.Module, meta: dict[str, Any], device: str | None = None):
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        if hasattr(net, "for_inference"):  # Hybrid-depth: prompts folded, the text tower let go
+            net = net.for_inference()
         self.net = net.to(self.device).eval()
         self.meta = meta
         self.name: str = meta["name"]
