@@ -727,3 +727,19 @@ def test_nan_and_non_uint8_integer_images_are_refused(
 ) -> None:
     with pytest.raises(DataError, match=words):
         predictor.infer(image)
+
+
+def test_files_without_a_recorded_scale_are_relative_and_export(tmp_path: Path) -> None:
+    """Depth files written before the scale was recorded predict and export as relative."""
+    old = tmp_path / DEPTH_FILE
+    save_network(
+        old,
+        create_depth_net("monodepth2_tiny"),
+        "depth",
+        "monodepth2_tiny",
+        {},
+        height=64,
+        width=192,
+    )
+    assert DepthPredictor.from_checkpoint(old, device="cpu").scale == "relative"
+    assert export_bundle(old, tmp_path / "bundle")["scale"] == "relative"

@@ -86,7 +86,7 @@ class DepthPredictor:
         self.height, self.width = int(meta["height"]), int(meta["width"])
         self.min_depth = float(meta.get("min_depth", 0.1))
         self.max_depth = float(meta.get("max_depth", 100.0))
-        self.scale: str = meta.get("scale", "relative")
+        self.scale: str = meta["scale"]
         self.depth_factor = STEREO_SCALE_FACTOR if self.scale == "metric" else 1.0
 
     @classmethod
@@ -200,7 +200,7 @@ def _metadata(path: Path) -> dict[str, Any]:
             f"{path}: not a hybrid-depth network file (format {kind!r}); weights of other "
             f"projects need converting: export ours with hybrid-depth train (it writes {DEPTH_FILE})"
         )
-    return read_metadata(path)
+    return {"scale": "relative", **read_metadata(path)}  # files from before scale was recorded
 
 
 def _load_bundle(directory: Path) -> tuple[torch.nn.Module, dict[str, Any]]:
