@@ -24,24 +24,14 @@ HEIGHT, WIDTH = 64, 192
 CONFIG_KEYS = {"name", "kwargs", "height", "width", "scale", "files"}
 
 
-def _save(path: Path, name: str, kwargs: dict | None = None, scale: str = "relative"):
-    """A random-weight depth net and its file."""
-    kwargs = kwargs or {}
-    torch.manual_seed(0)
-    net = create_depth_net(name, **kwargs).eval()
-    save_network(
-        path,
-        net,
-        "depth",
-        name,
-        kwargs,
-        height=HEIGHT,
-        width=WIDTH,
-        min_depth=0.1,
-        max_depth=100.0,
-        scale=scale,
-    )
-    return net, path
+@pytest.fixture(scope="session")
+def save(write_depth_net):
+    """``save(path, name, kwargs=None, **meta) -> (net, path)``."""
+
+    def write(path: Path, name: str, kwargs: dict | None = None, **meta):
+        return write_depth_net(path, name, kwargs, **meta), path
+
+    return write
 
 
 def _images(batch: int, seed: int = 0) -> torch.Tensor:
@@ -49,20 +39,20 @@ def _images(batch: int, seed: int = 0) -> torch.Tensor:
 
 
 @pytest.fixture(scope="module")
-def hybrid(tmp_path_factory: pytest.TempPathFactory) -> tuple[HybridDepthNet, Path, Path]:
+def hybrid(tmp_path_factory: pytest.TempPathFactory, save) -> tuple[HybridDepthNet, Path, Path]:
     """The original hybrid_tiny, its depth-net file and its bundle with ONNX."""
     root = tmp_path_factory.mktemp("hybrid")
-    net, path = _save(root / "run" / DEPTH_FILE, "hybrid_tiny")
+    net, path = save(root / "run" / DEPTH_FILE, "hybrid_tiny")
     export_bundle(path, root / "bundle", onnx=True)
     return net, path, root / "bundle"
 
 
 @pytest.fixture(scope="module")
-def mono(tmp_path_factory: pytest.TempPathFactory) -> tuple[torch.nn.Module, Path, Path]:
+def mono(tmp_path_factory: pytest.TempPathFactory, save) -> tuple[torch.nn.Module, Path, Path]:
     """monodepth2_tiny (stereo-trained: metric), its file and the bundle ``hybrid-depth export
     --onnx`` writes of it."""
     root = tmp_path_factory.mktemp("mono")
-    net, path = _save(root / "run" / DEPTH_FILE, "monodepth2_tiny", scale="metric")
+    net, path = save(root / "run" / DEPTH_FILE, "monodepth2_tiny", scale="metric")
     code = main(
         ["export", "--checkpoint", str(root / "run"), "--out", str(root / "bundle"), "--onnx"]
     )
@@ -127,8 +117,8 @@ def test_the_hybrid_bundle_holds_no_text_encoder(hybrid) -> None:
 
 
 @pytest.mark.parametrize("align", ["replace", "concat", "none"])
-def test_the_folded_bundle_reproduces_the_original_net(tmp_path: Path, align: str) -> None:
-    net, path = _save(tmp_path / DEPTH_FILE, "hybrid_tiny", {"align": align})
+def test_the_folded_bundle_reproduces_the_original_net(tmp_path: Path, align: str, save) -> None:
+    net, path = save(tmp_path / DEPTH_FILE, "hybrid_tiny", {"align": align})
     export_bundle(path, tmp_path / "bundle")
 
     folded, meta = load_depth_model(tmp_path / "bundle")

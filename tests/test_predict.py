@@ -42,32 +42,15 @@ HEIGHT, WIDTH, MIN_DEPTH, MAX_DEPTH = 64, 192, 0.1, 100.0
 TINY_NETS = ("monodepth2_tiny", "hybrid_tiny")
 
 
-def _save_depth_net(path: Path, name: str, scale: str = "relative", **kwargs) -> Path:
-    torch.manual_seed(0)
-    net = create_depth_net(name, **kwargs)
-    return save_network(
-        path,
-        net,
-        "depth",
-        name,
-        kwargs,
-        height=HEIGHT,
-        width=WIDTH,
-        min_depth=MIN_DEPTH,
-        max_depth=MAX_DEPTH,
-        scale=scale,
-    )
-
-
 @pytest.fixture(scope="module")
-def run_dirs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+def run_dirs(tmp_path_factory: pytest.TempPathFactory, write_depth_net) -> dict[str, Path]:
     """Run-like directories holding a random-weight depth_net.safetensors, by model."""
     root = tmp_path_factory.mktemp("runs")
     dirs = {name: root / name for name in TINY_NETS}
     for name, directory in dirs.items():
-        _save_depth_net(directory / DEPTH_FILE, name)
+        write_depth_net(directory / DEPTH_FILE, name)
     dirs["metric"] = root / "metric"
-    _save_depth_net(dirs["metric"] / DEPTH_FILE, "monodepth2_tiny", scale="metric")
+    write_depth_net(dirs["metric"] / DEPTH_FILE, "monodepth2_tiny", scale="metric")
     return dirs
 
 
