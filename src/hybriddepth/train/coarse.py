@@ -122,9 +122,7 @@ class CoarseDepthTask(L.LightningModule):
         views, points, lane_image = batch["views"], batch["points"], batch["lane_image"]
         loss = self.config.loss
         if self.two_views:  # both views in one pass: image b view v is row 2b + v
-            feats = self.model(
-                views.flatten(0, 1), points.repeat(2, 1, 1), lane_image_2(lane_image)
-            )
+            feats = self.model(views.flatten(0, 1), points.repeat(2, 1, 1), interleaved(lane_image))
             feats, feats_other = feats.chunk(2)
         else:
             feats = self.model(views[:, 0], points, lane_image)
@@ -137,11 +135,7 @@ class CoarseDepthTask(L.LightningModule):
             out["intramodal"] = distance_weighted_cosine_loss(feats)
         if "intramodal" in out:
             out["loss"] = out["loss"] + loss.intramodal_weight * out["intramodal"]
-        out["similarity"] = torch.einsum("lid,jd->lij", feats.detach(), text)
-        out["farness"] = {
-            readout: predicted_farness(feats.detach(), text, loss.logit_scale, readout)
-            for readout in READOUTS
-        }
+        out["feats"], out["text"] = feats.detach(), text  # for the held-out metrics
         return out
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
@@ -158,9 +152,11 @@ class CoarseDepthTask(L.LightningModule):
         out = self.compute_losses(batch)
         log_losses(self, "val", out, ("loss", "language", "intramodal"), len(batch["points"]))
         depths = batch["depths"].cpu().numpy()
-        for readout, farness in out["farness"].items():
+        feats, text = out["feats"], out["text"]
+        for readout in READOUTS:
+            farness = predicted_farness(feats, text, self.config.loss.logit_scale, readout)
             self._val_stats[readout] += ordinal_stats(farness.float().cpu().numpy(), depths)
-        self._val_similarity += out["similarity"].sum(0).double().cpu()
+        self._val_similarity += torch.einsum("lid,jd->ij", feats, text).double().cpu()
         self._val_lanes += len(batch["points"])
 
     def on_validation_epoch_end(self) -> None:
@@ -199,7 +195,7 @@ class CoarseDepthTask(L.LightningModule):
         return build_optimizers(self.model.parameters(), self.config.optim)
 
 
-def lane_image_2(lane_image: torch.Tensor) -> torch.Tensor:
+def interleaved(lane_image: torch.Tensor) -> torch.Tensor:
     """Lane -> image row when a batch's two views are interleaved (image b, view v at 2b + v)."""
     return torch.cat([2 * lane_image, 2 * lane_image + 1])
 
