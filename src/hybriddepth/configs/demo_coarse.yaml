@@ -13,7 +13,7 @@ model:
 optim:
   # The paper preset's 1e-4. At 1e-3 stage 1 learns the ranking a little better but inflates the
   # fused features (about 6x their initial norm); under ALIGN-concat the decoder sees them raw,
-  # and one of two otherwise identical demo runs saturated its disparity at 1 early in stage 2.
+  # and one of two demo runs differing only in float rounding saturated its disparity at 1 in stage 2.
   lr: 1.0e-4
   epochs: 3
   lr_step_epochs: 3
