@@ -64,16 +64,27 @@ def encode_metadata(meta: dict[str, Any]) -> dict[str, str]:
     return {k: (v if k in _PLAIN_KEYS else json.dumps(v)) for k, v in meta.items()}
 
 
+def _raw_metadata(path: Path) -> dict[str, str]:
+    """A safetensors file's metadata as stored; a file that is not safetensors stops here."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return f.metadata() or {}
+    except (SafetensorError, OSError, ValueError) as err:
+        raise DataError(f"{path}: not a safetensors file ({err})") from err
+
+
 def read_metadata(path: str | Path) -> dict[str, Any]:
     """The metadata of a network file, JSON values decoded."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: weights file not found")
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            raw = f.metadata() or {}
-    except (SafetensorError, OSError, ValueError) as err:
-        raise DataError(f"{path}: not a safetensors file ({err})") from err
+    raw = _raw_metadata(path)
+    if raw.get("format") == STAGE1_FORMAT:
+        raise DataError(
+            f"{path}: a stage-1 (coarse) checkpoint, which holds the towers but no depth decoder; "
+            "train the fine stage from it (hybrid-depth train ... model.init_from=...) and use "
+            f"that run's {DEPTH_FILE}"
+        )
     if raw.get("format") != FORMAT:
         raise DataError(
             f"{path}: not a hybrid-depth network file (metadata format {raw.get('format')!r}, expected {FORMAT!r}); "
@@ -171,18 +182,14 @@ def load_stage1(net: nn.Module, path: str | Path) -> dict[str, Any]:
             f"{STAGE1_FILE} into its run directory), or set model.init_from=null to train "
             "without the coarse stage (the 'w/o co' row)"
         )
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            raw = f.metadata() or {}
-        state = load_file(str(path))
-    except (SafetensorError, OSError, ValueError) as err:
-        raise DataError(f"{path}: not a safetensors file ({err})") from err
+    raw = _raw_metadata(path)
     if raw.get("format") != STAGE1_FORMAT:
         raise DataError(
             f"{path}: not a stage-1 checkpoint (metadata format {raw.get('format')!r}, expected "
             f"{STAGE1_FORMAT!r}); model.init_from takes the {STAGE1_FILE} of a coarse run"
         )
     contents = json.loads(raw.get("contents", "{}"))
+    state = load_file(str(path))
     if not hasattr(net, "stage1_modules"):
         raise ConfigError(
             f"model.init_from={path}: {type(net).__name__} has no Hybrid-depth encoder to load "

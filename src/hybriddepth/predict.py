@@ -42,7 +42,6 @@ from PIL import Image
 from hybriddepth.checkpoint import (
     DEPTH_FILE,
     FORMAT,
-    STAGE1_FORMAT,
     build_network,
     read_metadata,
 )
@@ -182,25 +181,8 @@ def load_depth_model(path: str | os.PathLike) -> tuple[torch.nn.Module, dict[str
 
 
 def _metadata(path: Path) -> dict[str, Any]:
-    from safetensors import SafetensorError, safe_open
-
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            kind = (f.metadata() or {}).get("format")
-    except (SafetensorError, OSError, ValueError) as err:
-        raise DataError(f"{path}: not a safetensors file ({err}); pass a depth-net file") from err
-    if kind == STAGE1_FORMAT:
-        raise DataError(
-            f"{path}: a stage-1 (coarse) checkpoint, which holds the towers but no depth decoder; "
-            "train the fine stage from it (hybrid-depth train ... model.init_from=...) and "
-            f"predict with that run's {DEPTH_FILE}"
-        )
-    if kind != FORMAT:
-        raise DataError(
-            f"{path}: not a hybrid-depth network file (format {kind!r}); weights of other "
-            f"projects need converting: export ours with hybrid-depth train (it writes {DEPTH_FILE})"
-        )
-    return {"scale": "relative", **read_metadata(path)}  # files from before scale was recorded
+    """A depth file's metadata; files from before the scale was recorded are relative."""
+    return {"scale": "relative", **read_metadata(path)}
 
 
 def _load_bundle(directory: Path) -> tuple[torch.nn.Module, dict[str, Any]]:
