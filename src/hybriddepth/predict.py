@@ -346,12 +346,12 @@ def backproject(depth: np.ndarray, intrinsics: dict[str, float | bool]) -> np.nd
     return np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], axis=-1).astype(np.float32)
 
 
+_PLY_VERTEX = np.dtype([(a, "<f4") for a in "xyz"] + [(c, "u1") for c in ("red", "green", "blue")])
+
+
 def write_ply(path: Path, points: np.ndarray, colors: np.ndarray) -> Path:
     """A binary little-endian PLY of (N, 3) float32 points with (N, 3) uint8 colours."""
-    vertex = np.empty(
-        len(points),
-        dtype=[(a, "<f4") for a in "xyz"] + [(c, "u1") for c in ("red", "green", "blue")],
-    )
+    vertex = np.empty(len(points), dtype=_PLY_VERTEX)
     for i, a in enumerate("xyz"):
         vertex[a] = points[:, i]
     for i, c in enumerate(("red", "green", "blue")):
@@ -377,11 +377,7 @@ def read_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
             line for line in data[:end].decode().splitlines() if line.startswith("element vertex")
         ).split()[-1]
     )
-    vertex = np.frombuffer(
-        data[end:],
-        dtype=[(a, "<f4") for a in "xyz"] + [(c, "u1") for c in ("red", "green", "blue")],
-        count=count,
-    )
+    vertex = np.frombuffer(data[end:], dtype=_PLY_VERTEX, count=count)
     points = np.stack([vertex[a] for a in "xyz"], axis=-1)
     return points, np.stack([vertex[c] for c in ("red", "green", "blue")], axis=-1)
 

@@ -127,12 +127,19 @@ class HybridEncoder(nn.Module):
         return fused
 
 
-def _aligned(levels: list[Tensor], weight: Tensor, mode: str) -> list[Tensor]:
-    """ALIGN on every level, ``weight`` = scale * g: f_d replaces f, or joins it ("concat")."""
-    aligned = [align(f, weight, 1.0) for f in levels]
-    if mode == "concat":
-        return [torch.cat([f, f_d], dim=1) for f, f_d in zip(levels, aligned, strict=True)]
-    return aligned
+def _encode_align_decode(
+    net: nn.Module, images: Tensor, weight: Tensor | None
+) -> dict[int, Tensor]:
+    """The forward of both Hybrid-depth forms: encoder, ALIGN on every level with ``weight`` =
+    scale * g (f_d replaces f, or joins it under "concat"; None: no ALIGN), decoder."""
+    check_input_size(images, net.input_multiple, type(net).__name__)
+    levels = net.encoder(images)
+    if weight is not None:
+        aligned = [align(f, weight, 1.0) for f in levels]
+        if net.align_mode == "concat":
+            aligned = [torch.cat([f, f_d], dim=1) for f, f_d in zip(levels, aligned, strict=True)]
+        levels = aligned
+    return net.decoder(levels, images.shape[-2:])
 
 
 def align(features: Tensor, g: Tensor, scale: float) -> Tensor:
@@ -240,11 +247,8 @@ class HybridDepthNet(nn.Module):
             prompts.tokens.requires_grad_(False)  # unused: nothing may wait for its gradient
 
     def forward(self, images: Tensor) -> dict[int, Tensor]:
-        check_input_size(images, self.input_multiple, type(self).__name__)
-        levels = self.encoder(images)
-        if self.align_mode != "none":
-            levels = _aligned(levels, self.align_scale * self.prompts(), self.align_mode)
-        return self.decoder(levels, images.shape[-2:])
+        weight = None if self.align_mode == "none" else self.align_scale * self.prompts()
+        return _encode_align_decode(self, images, weight)
 
     def for_inference(self) -> FoldedHybridDepthNet:
         """This net with the prompt embeddings folded into ALIGN as a fixed 1x1 convolution and
@@ -276,11 +280,7 @@ class FoldedHybridDepthNet(nn.Module):
             self.register_buffer("align_weight", weight.detach().clone())
 
     def forward(self, images: Tensor) -> dict[int, Tensor]:
-        check_input_size(images, self.input_multiple, type(self).__name__)
-        levels = self.encoder(images)
-        if self.align_mode != "none":
-            levels = _aligned(levels, self.align_weight, self.align_mode)
-        return self.decoder(levels, images.shape[-2:])
+        return _encode_align_decode(self, images, getattr(self, "align_weight", None))
 
 
 def _build(
