@@ -109,7 +109,13 @@ class HybridEncoder(nn.Module):
             )
 
     def forward(self, images: Tensor) -> list[Tensor]:
-        clip_maps = self.clip(images) if self.clip is not None else [None] * 4
+        clip_maps = self.clip(images) if self.clip is not None else None
+        return self.fuse(clip_maps, images)
+
+    def fuse(self, clip_maps: Sequence[Tensor] | None, images: Tensor) -> list[Tensor]:
+        """The 4 fused levels from the CLIP maps (already computed: a multi-frame net builds
+        them around its cost volume) and the DINO tower run on ``images``."""
+        clip_maps = clip_maps if clip_maps is not None else [None] * 4
         dino_maps = self.dino(images) if self.dino is not None else [None] * 4
         fused = []
         for k, (c, d) in enumerate(zip(clip_maps, dino_maps, strict=True)):
@@ -133,13 +139,20 @@ def _encode_align_decode(
     """The forward of both Hybrid-depth forms: encoder, ALIGN on every level with ``weight`` =
     scale * g (f_d replaces f, or joins it under "concat"; None: no ALIGN), decoder."""
     check_input_size(images, net.input_multiple, type(net).__name__)
-    levels = net.encoder(images)
+    return align_decode(net, net.encoder(images), weight, images.shape[-2:])
+
+
+def align_decode(
+    net: nn.Module, levels: list[Tensor], weight: Tensor | None, size: tuple[int, int]
+) -> dict[int, Tensor]:
+    """ALIGN (as ``net.align_mode`` says) on the fused ``levels``, then ``net.decoder`` to
+    disparities at the input ``size``."""
     if weight is not None:
         aligned = [align(f, weight, 1.0) for f in levels]
         if net.align_mode == "concat":
             aligned = [torch.cat([f, f_d], dim=1) for f, f_d in zip(levels, aligned, strict=True)]
         levels = aligned
-    return net.decoder(levels, images.shape[-2:])
+    return net.decoder(levels, size)
 
 
 def align(features: Tensor, g: Tensor, scale: float) -> Tensor:
@@ -247,14 +260,17 @@ class HybridDepthNet(nn.Module):
             prompts.tokens.requires_grad_(False)  # unused: nothing may wait for its gradient
 
     def forward(self, images: Tensor) -> dict[int, Tensor]:
-        weight = None if self.align_mode == "none" else self.align_scale * self.prompts()
-        return _encode_align_decode(self, images, weight)
+        return _encode_align_decode(self, images, self.align_weight())
+
+    def align_weight(self) -> Tensor | None:
+        """ALIGN's 1x1 weight ``align_scale * g`` (N, D); None without ALIGN."""
+        return None if self.align_mode == "none" else self.align_scale * self.prompts()
 
     def for_inference(self) -> FoldedHybridDepthNet:
         """This net with the prompt embeddings folded into ALIGN as a fixed 1x1 convolution and
         no text tower: what is exported and served (it shares the encoder and decoder)."""
         with torch.no_grad():
-            weight = None if self.align_mode == "none" else self.align_scale * self.prompts()
+            weight = self.align_weight()
         return FoldedHybridDepthNet(self.encoder, self.decoder, self.align_mode, weight)
 
     def stage1_modules(self) -> dict[str, nn.Module]:

@@ -102,3 +102,18 @@ class ResnetEncoder(nn.Module):
 
     def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
         return self.body((images - MONODEPTH2_MEAN) / MONODEPTH2_STD)
+
+    def stem(self, images: torch.Tensor) -> list[torch.Tensor]:
+        """The first two maps (strides 2 and 4): conv1-bn-act, then maxpool and ``layer1``.
+        A multi-frame net matches frames on the stride-4 one."""
+        body = self.body
+        first = body.act1(body.bn1(body.conv1((images - MONODEPTH2_MEAN) / MONODEPTH2_STD)))
+        return [first, body.layer1(body.maxpool(first))]
+
+    def trunk(self, stride4: torch.Tensor) -> list[torch.Tensor]:
+        """``layer2`` to ``layer4`` on a stride-4 map -> the last three maps."""
+        features = []
+        for name in ("layer2", "layer3", "layer4"):
+            stride4 = getattr(self.body, name)(stride4)
+            features.append(stride4)
+        return features

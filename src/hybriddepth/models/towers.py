@@ -196,13 +196,23 @@ class ClipVisualTower(_InputNormalisation, nn.Module):
 
         Sizes are floored at each halving, as in any strided ResNet.
         """
+        first = self.stem(images)
+        return [first, *self.trunk(first)]
+
+    def stem(self, images: torch.Tensor) -> torch.Tensor:
+        """The stride-4 part: normalisation, the 3-conv stem and ``layer1`` -> the first map
+        (B, channels[0], H / 4, W / 4). A multi-frame net matches frames on it."""
         x = (images - self.mean) / self.std
-        for name in _STEM:
+        for name in (*_STEM, _STAGES[0]):
             x = getattr(self, name)(x)
+        return x
+
+    def trunk(self, first: torch.Tensor) -> list[torch.Tensor]:
+        """``layer2`` to ``layer4`` on a stride-4 map -> the other three maps."""
         features = []
-        for name in _STAGES:
-            x = getattr(self, name)(x)
-            features.append(x)
+        for name in _STAGES[1:]:
+            first = getattr(self, name)(first)
+            features.append(first)
         return features
 
 
