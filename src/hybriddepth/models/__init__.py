@@ -6,10 +6,11 @@ Depth-net contract: [0, 1] RGB images (B, 3, H, W) -> {scale s: sigmoid disparit
 know which net they run.
 """
 
-from hybriddepth.models import hybrid, monodepth2, pose  # noqa: F401  (registers the nets)
+from hybriddepth.models import hybrid, manydepth, monodepth2, pose  # noqa: F401  (registers the nets)
 from hybriddepth.models.registry import (
     create_depth_net,
     create_pose_net,
+    is_multi_frame,
     list_depth_nets,
     list_pose_nets,
     without_weights,
@@ -18,6 +19,7 @@ from hybriddepth.models.registry import (
 __all__ = [
     "create_depth_net",
     "create_pose_net",
+    "is_multi_frame",
     "list_depth_nets",
     "list_pose_nets",
     "without_weights",

@@ -13,16 +13,32 @@ This module holds that machinery, as the reference computes it, on the host's ge
 - ``cost_volume``: the matching costs with the reference's border masks, counts, missing lookup
   frames (a zero pose) and missing values set to the pixel's maximum cost;
 - ``confidence_mask``, ``lowest_cost_depth`` and ``matching_mask`` (where the cost volume and the
-  teacher disagree by more than 100%, the "motion mask" of the consistency loss).
+  teacher disagree by more than 100%, the "motion mask" of the consistency loss);
+- the multi-frame depth nets: an encoder split into a stride-4 **stem**, run on the current and
+  the lookup frames, and a **trunk** that continues from the stem's map joined with the cost
+  volume by the reduce convolution. ``manydepth_r18`` is the reference (ResNet-18, cost volume
+  after ``layer1``); ``manydepth_hybrid`` is the Hybrid-depth net with the cost volume on CLIP's
+  stride-4 ``layer1`` map, DINO and the fusion on the current frame (the authors' variant keeps
+  DINO frozen: ``freeze_dino``).
+
+A multi-frame net honours the depth-net contract, ``net(images) -> {scale: disparity}``, with an
+empty cost volume (the reference's "zero cost volume"); ``net(images, lookups, poses, K, inv_K)``
+matches the lookup frames, and ``forward_matching`` also returns what the training needs.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
 
 from hybriddepth.errors import ConfigError
-from hybriddepth.geometry import backproject, project
+from hybriddepth.geometry import backproject, project, transformation_from_parameters
+from hybriddepth.models.hybrid import HybridDepthNet, align_decode, hybrid_rn50_vitb14, hybrid_tiny
+from hybriddepth.models.monodepth2 import NUM_SCALES, DepthDecoder, check_input_size
+from hybriddepth.models.registry import register_multi_frame_depth_net
+from hybriddepth.models.resnet import ResnetEncoder
 
 BINNINGS = ("linear", "inverse")
 NUM_DEPTH_BINS = 96
@@ -153,3 +169,286 @@ def matching_mask(teacher_depth: Tensor, matching_depth: Tensor) -> Tensor:
     return ((matching_depth - teacher_depth) / teacher_depth < 1.0) & (
         (teacher_depth - matching_depth) / matching_depth < 1.0
     )
+
+
+def lookup_frame_ids(num_matching_frames: int) -> tuple[int, ...]:
+    """The previous frames a multi-frame net matches: -1, -2, ..., -n."""
+    if num_matching_frames < 1:
+        raise ConfigError(f"num_matching_frames={num_matching_frames}: at least 1 is needed")
+    return tuple(range(-1, -1 - num_matching_frames, -1))
+
+
+def lookup_poses(
+    pose_net: nn.Module,
+    current: Tensor,
+    lookups: Tensor,
+    present: Tensor | None = None,
+    first: Tensor | None = None,
+) -> Tensor:
+    """Current camera -> lookup camera transforms (B, L, 4, 4) for lookups -1, -2, ..., -L.
+
+    As the reference: the pose net sees each consecutive pair in temporal order (frame -k, then
+    -k+1), its transform is inverted and chained onto the previous one. ``first`` (B, 4, 4) is the
+    transform to frame -1 when it is known (the training loss computes it already); lookups that
+    are not ``present`` (B, L) get an all-zero pose, which the cost volume skips.
+    """
+    poses, previous, later = [], None, current
+    for i in range(lookups.shape[1]):
+        earlier = lookups[:, i]
+        if i == 0 and first is not None:
+            step = first
+        else:
+            axisangle, translation = pose_net(torch.cat([earlier, later], dim=1))
+            step = transformation_from_parameters(axisangle, translation, invert=True)
+        previous = step if previous is None else step @ previous
+        poses.append(previous)
+        later = earlier
+    stacked = torch.stack(poses, dim=1)
+    if present is not None:
+        stacked = stacked * present[..., None, None].to(stacked.dtype)
+    return stacked
+
+
+MATCHING_MODES = ("previous", "zero_cost_volume", "static_camera")
+
+
+def infer_with_lookups(
+    net: MultiFrameDepthNet,
+    pose_net: nn.Module,
+    images: Tensor,
+    lookups: Tensor,
+    K: Tensor,
+    inv_K: Tensor,
+    present: Tensor | None = None,
+    mode: str = "previous",
+) -> dict[int, Tensor]:
+    """A multi-frame net's disparities at test time, with the reference's evaluation options.
+
+    Args:
+        images: (B, 3, H, W) current frames; lookups: (B, L, 3, H, W) frames -1, ..., -L.
+        K, inv_K: (B, 4, 4) intrinsics in pixels of the stride-4 grid.
+        present: (B, L) False where a lookup frame does not exist (it is skipped: zero pose).
+        mode: "previous" (match the lookups), "zero_cost_volume" (all poses zero: single-frame
+            mode) or "static_camera" (the current frame as every lookup).
+    """
+    if mode not in MATCHING_MODES:
+        raise ConfigError(f"matching mode {mode!r}: choose one of {MATCHING_MODES}")
+    if mode == "static_camera":
+        lookups, present = images[:, None].expand_as(lookups).contiguous(), None
+    poses = lookup_poses(pose_net, images, lookups, present)
+    if mode == "zero_cost_volume":
+        poses = torch.zeros_like(poses)
+    return net(images, lookups, poses, K, inv_K)
+
+
+class Matching(NamedTuple):
+    """What a multi-frame net's matching tells the training, both (B, h, w) on the matching grid."""
+
+    lowest_cost_depth: Tensor  # the depth bin of each pixel's lowest cost
+    confidence: Tensor  # 1 where every bin was measured (the cost volume is kept there), else 0
+
+
+class MultiFrameDepthNet(nn.Module):
+    """A depth net that matches previous frames in a cost volume on its stride-4 features.
+
+    Subclasses give ``stem(images) -> [maps..., stride-4 map]`` and ``decode(stem_maps, matched,
+    images) -> {scale: disparity}``, where ``matched`` is the reduce convolution's output (the
+    stride-4 map joined with the masked cost volume). The cost volume and the lookup frames' stem
+    run without gradients, as in the reference; its depth range is ``tracker``'s.
+    """
+
+    input_multiple = 32
+    num_scales = NUM_SCALES
+    matching_stride = 4
+
+    def __init__(self, matching_channels: int, num_depth_bins: int, binning: str):
+        super().__init__()
+        depth_bins(0.1, 10.0, num_depth_bins, binning)  # checks the options
+        self.num_depth_bins, self.binning = num_depth_bins, binning
+        self.tracker = DepthBinTracker()
+        self.reduce = nn.Sequential(
+            nn.Conv2d(matching_channels + num_depth_bins, matching_channels, 3, padding=1),
+            nn.ReLU(inplace=True),
+        )
+
+    def stem(self, images: Tensor) -> list[Tensor]:
+        raise NotImplementedError
+
+    def decode(self, stem_maps: list[Tensor], matched: Tensor, images: Tensor) -> dict[int, Tensor]:
+        raise NotImplementedError
+
+    def bins(self) -> Tensor:
+        """The cost volume's depths, from the tracked range."""
+        return self.tracker.bins(self.num_depth_bins, self.binning)
+
+    def forward(
+        self,
+        images: Tensor,
+        lookups: Tensor | None = None,
+        poses: Tensor | None = None,
+        K: Tensor | None = None,
+        inv_K: Tensor | None = None,
+    ) -> dict[int, Tensor]:
+        """{scale: disparity} of ``images``; see ``forward_matching`` for the arguments."""
+        return self.forward_matching(images, lookups, poses, K, inv_K)[0]
+
+    def forward_matching(
+        self,
+        images: Tensor,
+        lookups: Tensor | None = None,
+        poses: Tensor | None = None,
+        K: Tensor | None = None,
+        inv_K: Tensor | None = None,
+    ) -> tuple[dict[int, Tensor], Matching]:
+        """Disparities and the matching, from the current frames and their lookup frames.
+
+        Args:
+            images: (B, 3, H, W) current frames in [0, 1].
+            lookups: (B, L, 3, H, W) previous frames, or None for an empty cost volume.
+            poses: (B, L, 4, 4) current camera -> lookup camera; all-zero marks a missing frame.
+            K, inv_K: (B, 4, 4) intrinsics in pixels of the stride-4 grid (H/4, W/4).
+        """
+        check_input_size(images, self.input_multiple, type(self).__name__)
+        stem_maps = self.stem(images)
+        current = stem_maps[-1]
+        batch, _, height, width = current.shape
+        bins = self.bins().to(current.device)
+        with torch.no_grad():
+            if lookups is None:
+                cost = current.new_zeros(batch, self.num_depth_bins, height, width)
+                missing = torch.ones_like(cost)
+            else:
+                if poses is None or K is None or inv_K is None:
+                    raise ValueError("lookup frames need their poses, K and inv_K")
+                flat = self.stem(lookups.flatten(0, 1))[-1]
+                cost, missing = cost_volume(
+                    current, flat.unflatten(0, lookups.shape[:2]), poses, K, inv_K, bins
+                )
+            confidence = confidence_mask(cost, missing)
+        lowest = lowest_cost_depth(cost, bins)
+        matched = self.reduce(torch.cat([current, cost * confidence[:, None]], dim=1))
+        return self.decode(stem_maps, matched, images), Matching(lowest, confidence)
+
+
+class ManyDepthResnet(MultiFrameDepthNet):
+    """The reference ManyDepth net: a ResNet whose ``layer2`` reads the stride-4 features joined
+    with the cost volume, and Monodepth2's decoder (skips: the current frame's stem maps)."""
+
+    def __init__(self, encoder: ResnetEncoder, decoder_channels, num_depth_bins: int, binning: str):
+        super().__init__(encoder.channels[1], num_depth_bins, binning)
+        self.encoder = encoder
+        self.decoder = DepthDecoder(encoder.channels, decoder_channels)
+
+    def stem(self, images: Tensor) -> list[Tensor]:
+        return self.encoder.stem(images)
+
+    def decode(self, stem_maps: list[Tensor], matched: Tensor, images: Tensor) -> dict[int, Tensor]:
+        return self.decoder([*stem_maps, *self.encoder.trunk(matched)])
+
+
+class ManyDepthHybridNet(MultiFrameDepthNet):
+    """Hybrid-depth as ManyDepth's encoder: CLIP's stem and ``layer1`` (stride 4) are matched,
+    ``layer2``-``layer4`` read the reduce convolution's output, the first level keeps the current
+    frame's ``layer1`` map (as the reference's skip), DINO runs on the current frame, and fusion,
+    ALIGN and the DPT decoder are the single-frame net's (``hybrid``, whose encoder and text
+    tower a stage-1 checkpoint fills)."""
+
+    def __init__(
+        self, hybrid: HybridDepthNet, num_depth_bins: int, binning: str, freeze_dino: bool
+    ):
+        clip = hybrid.encoder.clip
+        if clip is None:
+            raise ConfigError("manydepth_hybrid matches CLIP's stride-4 features: keep use_clip")
+        super().__init__(clip.channels[0], num_depth_bins, binning)
+        self.hybrid = hybrid
+        self.freeze_dino = freeze_dino
+        if freeze_dino and hybrid.encoder.dino is not None:
+            hybrid.encoder.dino.requires_grad_(False)
+
+    def stem(self, images: Tensor) -> list[Tensor]:
+        return [self.hybrid.encoder.clip.stem(images)]
+
+    def decode(self, stem_maps: list[Tensor], matched: Tensor, images: Tensor) -> dict[int, Tensor]:
+        encoder = self.hybrid.encoder
+        levels = encoder.fuse([stem_maps[0], *encoder.clip.trunk(matched)], images)
+        return align_decode(self.hybrid, levels, self.hybrid.align_weight(), images.shape[-2:])
+
+    def stage1_modules(self) -> dict[str, nn.Module]:
+        return self.hybrid.stage1_modules()
+
+    def train(self, mode: bool = True) -> ManyDepthHybridNet:
+        super().train(mode)
+        if self.freeze_dino and self.hybrid.encoder.dino is not None:
+            self.hybrid.encoder.dino.eval()  # frozen: no dropout, as at test time
+        return self
+
+
+@register_multi_frame_depth_net
+def manydepth_r18(
+    pretrained: bool | str = False, num_depth_bins: int = NUM_DEPTH_BINS, binning: str = "linear"
+) -> nn.Module:
+    """ManyDepth (Watson et al. 2021) with its ResNet-18 matching encoder."""
+    encoder = ResnetEncoder("resnet18", pretrained)
+    return ManyDepthResnet(encoder, (16, 32, 64, 128, 256), num_depth_bins, binning)
+
+
+@register_multi_frame_depth_net
+def manydepth_tiny(num_depth_bins: int = NUM_DEPTH_BINS, binning: str = "linear") -> nn.Module:
+    """A tiny ManyDepth (the tiny Monodepth2's encoder and decoder) for tests and quick demos."""
+    encoder = ResnetEncoder("resnet18", False, layers=(1, 1, 1, 1), channels=(8, 16, 32, 64))
+    return ManyDepthResnet(encoder, (8, 8, 16, 16, 32), num_depth_bins, binning)
+
+
+@register_multi_frame_depth_net
+def manydepth_hybrid(
+    num_tokens: int = 256,
+    align: str = "replace",
+    fusion: str = "project",
+    clip_resize: str = "bilinear",
+    use_dino: bool = True,
+    normalise_inputs: bool = True,
+    text_trainable: str = "none",
+    clip_weights: str | None = None,
+    dino_weights: str | None = None,
+    decoder_features: int = 256,
+    freeze_dino: bool = False,
+    num_depth_bins: int = NUM_DEPTH_BINS,
+    binning: str = "linear",
+) -> nn.Module:
+    """ManyDepth w/ Hybrid-depth: CLIP RN50 + DINOv2 ViT-B/14, the cost volume on CLIP's
+    stride-4 map (the options are ``hybrid_rn50_vitb14``'s; ``freeze_dino`` is the authors')."""
+    hybrid = hybrid_rn50_vitb14(
+        num_tokens=num_tokens,
+        align=align,
+        fusion=fusion,
+        clip_resize=clip_resize,
+        use_dino=use_dino,
+        normalise_inputs=normalise_inputs,
+        text_trainable=text_trainable,
+        clip_weights=clip_weights,
+        dino_weights=dino_weights,
+        decoder_features=decoder_features,
+    )
+    return ManyDepthHybridNet(hybrid, num_depth_bins, binning, freeze_dino)
+
+
+@register_multi_frame_depth_net
+def manydepth_hybrid_tiny(
+    num_tokens: int = 16,
+    align: str = "replace",
+    fusion: str = "project",
+    use_dino: bool = True,
+    decoder_features: int = 16,
+    freeze_dino: bool = False,
+    num_depth_bins: int = NUM_DEPTH_BINS,
+    binning: str = "linear",
+) -> nn.Module:
+    """A tiny ManyDepth w/ Hybrid-depth (``hybrid_tiny``'s towers) for tests and quick demos."""
+    hybrid = hybrid_tiny(
+        num_tokens=num_tokens,
+        align=align,
+        fusion=fusion,
+        use_dino=use_dino,
+        decoder_features=decoder_features,
+    )
+    return ManyDepthHybridNet(hybrid, num_depth_bins, binning, freeze_dino)

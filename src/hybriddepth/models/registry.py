@@ -31,6 +31,18 @@ def _register(kind: str) -> Callable[[Callable[..., nn.Module]], Callable[..., n
 
 register_depth_net = _register("depth")
 register_pose_net = _register("pose")
+_MULTI_FRAME: set[str] = set()
+
+
+def register_multi_frame_depth_net(builder: Callable[..., nn.Module]) -> Callable[..., nn.Module]:
+    """Registers a depth net that also takes previous frames (``hybriddepth.models.manydepth``)."""
+    _MULTI_FRAME.add(builder.__name__)
+    return register_depth_net(builder)
+
+
+def is_multi_frame(name: str) -> bool:
+    """Whether the registered depth net ``name`` matches previous frames (a ManyDepth net)."""
+    return name in _MULTI_FRAME
 
 
 def _create(kind: str, name: str, kwargs: dict[str, Any]) -> nn.Module:
