@@ -18,6 +18,7 @@ from hybriddepth.losses import (
     edge_aware_smoothness,
     intramodal_rank_loss,
     language_rank_loss,
+    manydepth_loss,
     min_reprojection,
     monodepth2_loss,
     photometric_error,
@@ -202,6 +203,68 @@ def test_monodepth2_loss_without_automask_uses_every_pixel():
     # Identity pose: the warp is the source itself, and the loss its photometric error.
     expected = photometric_error(out["warped"][0], target).mean()
     torch.testing.assert_close(out["photometric"], expected)
+
+
+def _identity_setup(generator: torch.Generator):
+    target = smooth_texture(generator)
+    K = torch.tensor([[[16.0, 0, 15.5, 0], [0, 16.0, 7.5, 0], [0, 0, 1, 0], [0, 0, 0, 1]]])
+    common = dict(
+        target=target,
+        sources=[smooth_texture(generator)],
+        poses=[torch.eye(4)[None]],
+        K=K,
+        inv_K=torch.linalg.inv(K),
+        target_pyramid={0: target},
+    )
+    return target, common
+
+
+def test_manydepth_multi_frame_loss_masks_reprojection_and_pulls_to_the_teacher_elsewhere():
+    target, common = _identity_setup(torch.Generator().manual_seed(7))
+    mask = torch.zeros(1, 1, 16, 32)
+    mask[..., :, 8:] = 1  # the cost volume is trusted on the right three quarters
+    disp = torch.full((1, 1, 16, 32), 0.5, requires_grad=True)
+    teacher = torch.full((1, 1, 16, 32), 2.0, requires_grad=True)
+    out = manydepth_loss({0: disp}, mask=mask, teacher_depths={0: teacher}, **common)
+    # identity pose: the warp is the source, its error the photometric error, averaged over the
+    # mask only (not over every pixel, as Monodepth2's loss averages)
+    error = photometric_error(common["sources"][0], target)
+    torch.testing.assert_close(out["photometric"], (error * mask).sum() / mask.sum())
+    depth = 1 / (1 / 100 + (1 / 0.1 - 1 / 100) * 0.5)
+    torch.testing.assert_close(out["consistency"], torch.tensor(abs(depth - 2.0) * 0.25))
+    assert out["smoothness"].item() == 0.0  # constant disparity
+    torch.testing.assert_close(out["loss"], out["photometric"] + out["consistency"])
+    assert out["reprojection_fraction"].item() == 0.75
+    out["loss"].backward()
+    assert disp.grad.abs().sum() > 0 and teacher.grad is None  # the teacher is a fixed target
+
+
+def test_manydepth_teacher_loss_drops_auto_masked_pixels_and_averages_over_the_rest():
+    generator = torch.Generator().manual_seed(8)
+    target, common = _identity_setup(generator)
+    disps = {0: torch.full((1, 1, 16, 32), 0.5)}
+    plain = manydepth_loss(disps, automask=False, **common)
+    error = photometric_error(common["sources"][0], target)
+    torch.testing.assert_close(plain["photometric"], error.mean())
+    assert plain["reprojection_fraction"].item() == 1.0 and plain["consistency"].item() == 0
+    # identity pose: every warp equals its unwarped source, so the tie-breaker decides: about
+    # half of the pixels are kept, and their mean error is what the loss averages
+    big = torch.Generator().manual_seed(9)
+    target = smooth_texture(big, 64, 128)
+    K = common["K"] * torch.tensor([4.0, 4.0, 1.0, 1.0])[:, None]
+    masked = manydepth_loss(
+        {0: torch.full((1, 1, 64, 128), 0.5)},
+        target,
+        [target.flip(-1)],
+        [torch.eye(4)[None]],
+        K,
+        torch.linalg.inv(K),
+        {0: target},
+        generator=torch.Generator().manual_seed(0),
+    )
+    assert 0.45 < masked["reprojection_fraction"].item() < 0.55
+    kept = photometric_error(target.flip(-1), target)
+    assert kept.min() < masked["photometric"] < kept.max()
 
 
 def test_monodepth2_loss_rejects_missing_scale_zero_and_unpaired_poses():

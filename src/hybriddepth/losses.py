@@ -18,11 +18,13 @@ from torch import Tensor
 from hybriddepth.geometry import disp_to_depth, warp
 
 __all__ = [
+    "ManyDepthLoss",
     "Monodepth2Loss",
     "distance_weighted_cosine_loss",
     "edge_aware_smoothness",
     "intramodal_rank_loss",
     "language_rank_loss",
+    "manydepth_loss",
     "min_reprojection",
     "monodepth2_loss",
     "photometric_error",
@@ -211,6 +213,104 @@ def monodepth2_loss(
         smoothness=torch.stack([t.smoothness for t in terms.values()]).mean(),
         automask_fraction=terms[0].warp_chosen.float().mean(),
         warped={i: image.detach() for i, image in enumerate(terms[0].warped)},
+    )
+
+
+class ManyDepthLoss(TypedDict):
+    """What :func:`manydepth_loss` returns. Scalars are 0-d tensors."""
+
+    loss: Tensor  # total to minimise (differentiable)
+    photometric: Tensor  # masked mean of the min-reprojection error, mean over scales
+    consistency: (
+        Tensor  # |depth - teacher depth| where the reprojection is masked, mean over scales
+    )
+    smoothness: Tensor  # unweighted edge-aware smoothness, mean over scales
+    reprojection_fraction: (
+        Tensor  # fraction of pixels whose reprojection counts, scale 0 (detached)
+    )
+    depth: dict[int, Tensor]  # scale -> (B, 1, H, W) depth at the full resolution
+    warped: dict[int, Tensor]  # source index -> (B, 3, H, W) warped at scale 0 (detached)
+
+
+def manydepth_loss(
+    disps: Mapping[int, Tensor],
+    target: Tensor,
+    sources: Sequence[Tensor],
+    poses: Sequence[Tensor],
+    K: Tensor,
+    inv_K: Tensor,
+    target_pyramid: Mapping[int, Tensor],
+    min_depth: float = 0.1,
+    max_depth: float = 100.0,
+    mask: Tensor | None = None,
+    teacher_depths: Mapping[int, Tensor] | None = None,
+    automask: bool = True,
+    smoothness_weight: float = 1e-3,
+    generator: torch.Generator | None = None,
+) -> ManyDepthLoss:
+    """ManyDepth's loss, for its single-frame teacher and for its multi-frame net.
+
+    At each scale the disparity is upsampled to (H, W) and turned into depth, every source is
+    warped into the target and the per-pixel minimum error over sources is taken. Unlike
+    Monodepth2's, the reprojection is then **averaged over the pixels it applies to**:
+
+    - teacher (``mask`` None): where the warp beats every unwarped source (auto-masking; with a
+      tiny N(0, 1e-5^2) tie-breaker on the unwarped error), or everywhere without ``automask``;
+    - multi-frame net: where ``mask`` (B, 1, H, W) is 1 (the reference: where the cost volume is
+      trusted and no matching augmentation was applied; no auto-masking). Elsewhere the
+      consistency term ``mean(|depth - teacher depth| * (1 - mask))`` pulls the depth to
+      ``teacher_depths[scale]`` (full-resolution depths, detached here).
+
+    Per scale: reprojection + consistency + ``smoothness_weight * smoothness / 2**s``; the total
+    is the mean over scales. Arguments otherwise as :func:`monodepth2_loss`.
+    """
+    if 0 not in disps:
+        raise ValueError(f"disps must contain scale 0, got scales {sorted(disps)}")
+    if not sources or len(sources) != len(poses):
+        raise ValueError(
+            f"need one pose per source, got {len(sources)} sources, {len(poses)} poses"
+        )
+    identity = None
+    if mask is None and automask:
+        errors = [photometric_error(source, target) for source in sources]
+        identity = torch.cat(errors, dim=1).min(dim=1, keepdim=True).values
+    totals, photometric, consistency, smoothness, depths = [], [], [], [], {}
+    fraction, warped_0 = None, []
+    for scale, disp in sorted(disps.items()):
+        _, depth = disp_to_depth(_upsample(disp, target), min_depth, max_depth)
+        depths[scale] = depth
+        warped = [warp(src, depth, T, K, inv_K) for src, T in zip(sources, poses, strict=True)]
+        errors = [photometric_error(image, target) for image in warped]
+        reprojection = torch.cat(errors, dim=1).min(dim=1, keepdim=True).values
+        if mask is not None:
+            use = mask.to(reprojection.dtype)
+        elif identity is not None:
+            noise = torch.randn(
+                identity.shape, generator=generator, dtype=identity.dtype, device=identity.device
+            )
+            use = (reprojection <= identity + noise * _TIE_BREAK_STD).to(reprojection.dtype)
+        else:
+            use = torch.ones_like(reprojection)
+        photometric.append((reprojection * use).sum() / (use.sum() + _EPS))
+        if teacher_depths is not None:
+            gap = (depth - teacher_depths[scale].detach()).abs()
+            consistency.append((gap * (1 - use)).mean())
+        else:
+            consistency.append(reprojection.new_zeros(()))
+        smoothness.append(edge_aware_smoothness(disp, target_pyramid[scale]))
+        totals.append(
+            photometric[-1] + consistency[-1] + smoothness_weight * smoothness[-1] / 2**scale
+        )
+        if scale == 0:
+            fraction, warped_0 = use.detach().mean(), warped
+    return ManyDepthLoss(
+        loss=torch.stack(totals).mean(),
+        photometric=torch.stack(photometric).mean(),
+        consistency=torch.stack(consistency).mean(),
+        smoothness=torch.stack(smoothness).mean(),
+        reprojection_fraction=fraction,
+        depth=depths,
+        warped={i: image.detach() for i, image in enumerate(warped_0)},
     )
 
 
