@@ -55,6 +55,9 @@ def test_every_coarse_preset_loads_and_names_a_hybrid_net(preset):
 
 # Options that leave the encoder and text tower (what a stage-1 checkpoint holds) unchanged.
 _FINE_ONLY_OPTIONS = {"align", "num_tokens", "normalise_inputs", "text_trainable"}
+_FINE_ONLY_OPTIONS |= {"freeze_dino", "num_depth_bins", "binning"}  # the multi-frame nets'
+# A multi-frame Hybrid-depth net holds the single-frame net whose stage 1 it loads.
+_SINGLE_FRAME = {"manydepth_hybrid": "hybrid_rn50_vitb14", "manydepth_hybrid_tiny": "hybrid_tiny"}
 
 
 @pytest.mark.parametrize("preset", FINE_PRESETS)
@@ -66,7 +69,8 @@ def test_fine_presets_start_from_a_coarse_run_of_the_same_encoder(preset):
     assert name, config.model.init_from
     coarse = load_config(name, kind=CoarseConfig)
     assert coarse.name == name
-    assert coarse.model.depth_net == config.model.depth_net
+    net = config.model.depth_net
+    assert coarse.model.depth_net == _SINGLE_FRAME.get(net, net)
 
     def encoder_args(args):
         return {k: v for k, v in args.items() if k not in _FINE_ONLY_OPTIONS}

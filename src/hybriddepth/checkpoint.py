@@ -25,6 +25,7 @@ from hybriddepth.models.weights import shapes, state_mismatch
 FORMAT = "hybriddepth/1"
 STAGE1_FORMAT = "hybriddepth-stage1/1"
 DEPTH_FILE, POSE_FILE = "depth_net.safetensors", "pose_net.safetensors"
+TEACHER_FILE = "teacher_net.safetensors"  # a multi-frame run's single-frame teacher
 STAGE1_FILE = "stage1.safetensors"  # beside it, stage1.json says what it holds
 
 
@@ -119,6 +120,20 @@ def load_network(path: str | Path, kind: str = "depth") -> tuple[nn.Module, dict
     if meta["kind"] != kind:
         raise DataError(f"{path}: holds a {meta['kind']} net, expected a {kind} net")
     return build_network(meta, load_file(str(path)), str(path)), meta
+
+
+def load_network_into(net: nn.Module, path: str | Path, kind: str, name: str) -> dict[str, Any]:
+    """Loads the weights of network file ``path`` into ``net``, built as the registry's ``name``;
+    a file of another kind, net or shape stops with both named. Returns the file's metadata."""
+    path = Path(path)
+    meta = read_metadata(path)
+    if meta["kind"] != kind or meta["name"] != name:
+        raise DataError(
+            f"{path}: holds the {meta['kind']} net {meta['name']!r}, not the {kind} net {name!r} "
+            "it should start; configure that net (with its options) or give a file of this one"
+        )
+    _load_state(net, load_file(str(path)), str(path), f"this {name}")
+    return meta
 
 
 def build_network(meta: dict[str, Any], state: dict[str, torch.Tensor], source: str) -> nn.Module:

@@ -54,6 +54,10 @@ class ModelConfig:
     min_depth: float = 0.1  # m, disparity 1
     max_depth: float = 100.0  # m, disparity 0
     init_from: str | None = None  # a stage-1 checkpoint (hybrid-depth coarse) to start from
+    teacher_net: str = "monodepth2_r18"  # multi-frame nets: the single-frame teacher
+    teacher_args: dict[str, Any] = field(default_factory=lambda: {"pretrained": True})
+    teacher_from: str | None = None  # a single-frame run (or its depth file) to start the teacher
+    # and, if it has one, the pose net from (the reference's --mono_weights_folder)
 
 
 @dataclass
@@ -70,6 +74,19 @@ class OptimConfig:
     epochs: int = 20
     lr_step_epochs: int = 15  # StepLR step size in epochs
     lr_gamma: float = 0.1  # StepLR decay factor
+
+
+@dataclass
+class MultiFrameConfig:
+    """ManyDepth's training of a multi-frame depth net (the reference's values)."""
+
+    num_matching_frames: int = 1  # previous frames matched in the cost volume (-1 .. -n)
+    freeze_epoch: int = 15  # teacher and pose net stop training from this epoch on (0: never train)
+    restart_optimizer_at_freeze: bool = True  # the reference's fresh Adam and StepLR at freezing
+    motion_masking: bool = True  # consistency loss where cost volume and teacher disagree
+    matching_augmentation: bool = True  # static-camera and zero-pose lookups when training
+    static_camera_prob: float = 0.25  # lookups replaced by the current frame
+    zero_pose_prob: float = 0.25  # lookup poses zeroed (no cost volume)
 
 
 @dataclass
@@ -106,6 +123,7 @@ class RunConfig(_Run):
     loss: LossConfig = field(default_factory=LossConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    multi: MultiFrameConfig = field(default_factory=MultiFrameConfig)  # multi-frame nets only
 
 
 @dataclass
@@ -228,7 +246,11 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-_OPAQUE = {"depth_args", "pose_args"}  # net options replace each other whole (they differ per net)
+_OPAQUE = {
+    "depth_args",
+    "pose_args",
+    "teacher_args",
+}  # net options replace each other whole (they differ per net)
 
 
 def parse_override(text: str) -> dict[str, Any]:

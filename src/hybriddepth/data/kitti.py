@@ -422,7 +422,7 @@ class _LidarSource(NamedTuple):
 
 class _Sample(NamedTuple):
     entry: SplitEntry
-    images: tuple[str, ...]  # one per frame id, in order
+    images: tuple[str | None, ...]  # one per frame id, in order; None: an absent optional frame
     intrinsics: np.ndarray  # normalised (3, 3), one array shared per calibration group and side
     lidar: _LidarSource | None  # None unless depth is loaded
 
@@ -538,6 +538,8 @@ class _KittiDataset(Dataset, abc.ABC):
     - ``"stereo_T"``: (4, 4) float32, when ``"s"`` is in ``frame_ids`` (see ``STEREO_BASELINE``).
     - ``"depth_gt"``: (1, *depth_shape) float32 LiDAR depth in metres (0 = none), if requested.
     - ``"index"``: int; ``"flipped"``: bool.
+    - ``"frame_present"``: (F,) bool, with ``optional_frames``: False where an optional frame is
+      not on disk (its images are black, as the reference ManyDepth fills them).
 
     Args:
         data_path: dataset root.
@@ -552,6 +554,8 @@ class _KittiDataset(Dataset, abc.ABC):
         jitter_prob: probability of a colour jitter when training.
         img_ext: "png" or "jpg"; None detects per frame what is on disk (png first).
         depth_shape: (H, W) the LiDAR depth is resized to (nearest).
+        optional_frames: frame ids that may be missing (a multi-frame net's previous frames at the
+            start of a drive); they are not reported as problems.
 
     Raises:
         DataError: at construction, naming every split line whose files (frame, neighbours, stereo
@@ -573,12 +577,23 @@ class _KittiDataset(Dataset, abc.ABC):
         jitter_prob: float = 0.5,
         img_ext: str | None = None,
         depth_shape: tuple[int, int] = (375, 1242),
+        optional_frames: Sequence[int] = (),
     ) -> None:
         _check_sizes(height, width, num_scales)
         self.data_path = Path(data_path)
         self.height = height
         self.width = width
         self.frame_ids = _check_frame_ids(frame_ids)
+        self.optional_frames = tuple(optional_frames)
+        if self.optional_frames and (
+            0 in self.optional_frames
+            or 0 not in self.frame_ids
+            or not set(self.optional_frames) <= set(self.frame_ids)
+        ):
+            raise ConfigError(
+                f"optional_frames {self.optional_frames} must be among frame_ids "
+                f"{self.frame_ids}, which must hold the target frame 0 (never optional)"
+            )
         self.num_scales = num_scales
         self.is_train = is_train
         self.load_depth = load_depth
@@ -656,10 +671,10 @@ class _KittiDataset(Dataset, abc.ABC):
             frame, side = _frame_and_side(entry, frame_id)
             folder, stem = self._image_dir(entry, side), self._frame_stem(frame)
             path = index.find(folder, stem, self._extensions)
-            if path is None:
+            if path is None and frame_id not in self.optional_frames:
                 pattern = "|".join(self._extensions)
                 missing.append(f"{folder / stem}{pattern} (frame {frame_id!r})")
-            images.append(str(path))
+            images.append(None if path is None else str(path))
         return tuple(images), missing
 
     @staticmethod
@@ -679,11 +694,18 @@ class _KittiDataset(Dataset, abc.ABC):
     def __len__(self) -> int:
         return len(self._samples)
 
+    def frames_present(self) -> np.ndarray:
+        """(N, F) bool: which of each sample's frames are on disk (only optional ones may not be)."""
+        return np.array([[path is not None for path in s.images] for s in self._samples], bool)
+
     def __getitem__(self, index: int) -> dict[str, Any]:
         sample = self._samples[index]
         flipped = self.is_train and random.random() < self.flip_prob
         jitter = self.is_train and random.random() < self.jitter_prob
-        images = [read_rgb(path) for path in sample.images]
+        present = [path is not None for path in sample.images]
+        loaded = [read_rgb(path) if path is not None else None for path in sample.images]
+        size = loaded[self.frame_ids.index(0)].size  # the target is never optional
+        images = [image if image is not None else Image.new("RGB", size) for image in loaded]
         if flipped:
             images = [image.transpose(Image.Transpose.FLIP_LEFT_RIGHT) for image in images]
         color = self._pyramid(images)
@@ -701,6 +723,8 @@ class _KittiDataset(Dataset, abc.ABC):
             "index": index,
             "flipped": flipped,
         }
+        if self.optional_frames:
+            item["frame_present"] = torch.tensor(present)
         if "s" in self.frame_ids:
             item["stereo_T"] = _stereo_transform(sample.entry.side, flipped)
         if sample.lidar is not None:

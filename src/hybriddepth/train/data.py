@@ -38,14 +38,26 @@ def dataset_frame_ids(data: DataConfig) -> tuple[int | str, ...]:
 class KittiDataModule(L.LightningDataModule):
     """Training and validation sets of KITTI raw drives (or the procedural world, which is one)."""
 
-    def __init__(self, data: DataConfig):
+    def __init__(
+        self,
+        data: DataConfig,
+        frame_ids: tuple[int | str, ...] | None = None,
+        optional_frames: tuple[int, ...] = (),
+    ):
         super().__init__()
         self.data = data
-        self.frame_ids = dataset_frame_ids(data)
+        self.frame_ids = frame_ids or dataset_frame_ids(data)
+        self.optional_frames = optional_frames
 
     def setup(self, stage: str | None = None) -> None:
         d = self.data
-        common = dict(height=d.height, width=d.width, frame_ids=self.frame_ids, img_ext=d.img_ext)
+        common = dict(
+            height=d.height,
+            width=d.width,
+            frame_ids=self.frame_ids,
+            img_ext=d.img_ext,
+            optional_frames=self.optional_frames,
+        )
         self.train_set = KittiRawDataset(
             d.data_path, read_split_file(resolve_split(d.train_split)), is_train=True, **common
         )

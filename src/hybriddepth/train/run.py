@@ -9,10 +9,12 @@ import lightning as L
 from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
-from hybriddepth.checkpoint import DEPTH_FILE, POSE_FILE, save_network
+from hybriddepth.checkpoint import DEPTH_FILE, POSE_FILE, TEACHER_FILE, save_network
 from hybriddepth.config import CoarseConfig, RunConfig, config_to_dict, save_config
 from hybriddepth.errors import ConfigError
+from hybriddepth.models import is_multi_frame
 from hybriddepth.train.data import KittiDataModule
+from hybriddepth.train.multiframe import MultiFrameDepthTask
 from hybriddepth.train.task import SelfSupervisedDepthTask
 
 
@@ -24,10 +26,17 @@ logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(_hide_adver
 
 
 def export_networks(
-    directory: Path, config: RunConfig, depth_net, pose_net=None, epoch: int = -1, step: int = 0
+    directory: Path,
+    config: RunConfig,
+    depth_net,
+    pose_net=None,
+    epoch: int = -1,
+    step: int = 0,
+    teacher=None,
 ) -> None:
-    """Writes ``depth_net.safetensors`` (and ``pose_net.safetensors``) into ``directory``, each
-    with its registry name and options, the training resolution, depth range and seed."""
+    """Writes ``depth_net.safetensors`` (and ``pose_net.safetensors``, and a multi-frame net's
+    ``teacher_net.safetensors``) into ``directory``, each with its registry name and options, the
+    training resolution, depth range and seed."""
     model, data = config.model, config.data
     extra = dict(
         height=data.height,
@@ -40,12 +49,32 @@ def export_networks(
         epoch=epoch,
         step=step,
     )
+    matching = (
+        {"matching_frames": config.multi.num_matching_frames}
+        if is_multi_frame(model.depth_net)
+        else {}
+    )
     save_network(
-        directory / DEPTH_FILE, depth_net, "depth", model.depth_net, model.depth_args, **extra
+        directory / DEPTH_FILE,
+        depth_net,
+        "depth",
+        model.depth_net,
+        model.depth_args,
+        **extra,
+        **matching,
     )
     if pose_net is not None:
         save_network(
             directory / POSE_FILE, pose_net, "pose", model.pose_net, model.pose_args, **extra
+        )
+    if teacher is not None:
+        save_network(
+            directory / TEACHER_FILE,
+            teacher,
+            "depth",
+            model.teacher_net,
+            model.teacher_args,
+            **extra,
         )
 
 
@@ -65,6 +94,7 @@ class ExportNetworks(Callback):
                 task.pose_net,
                 trainer.current_epoch,
                 trainer.global_step,
+                getattr(task, "teacher", None),
             )
 
 
@@ -130,11 +160,12 @@ def train(config: RunConfig, resume: bool = False) -> Path:
     ``depth_net.safetensors`` / ``pose_net.safetensors``. ``resume`` continues from ``last.ckpt``.
     """
     last = start_run(config, resume)
-    task = SelfSupervisedDepthTask(config_to_dict(config))
+    multi_frame = is_multi_frame(config.model.depth_net)
+    task = (MultiFrameDepthTask if multi_frame else SelfSupervisedDepthTask)(config_to_dict(config))
     trainer = make_trainer(config, [ExportNetworks(config.directory)])
     trainer.fit(
         task,
-        datamodule=KittiDataModule(config.data),
+        datamodule=KittiDataModule(config.data, task.loaded_ids, task.optional_frames),
         ckpt_path=str(last) if last else None,
         weights_only=True,
     )

@@ -30,6 +30,8 @@ class SelfSupervisedDepthTask(L.LightningModule):
     colour-augmented frames; the losses compare the original ones.
     """
 
+    loss_keys = LOSS_KEYS  # what ``compute_losses`` returns that is logged
+
     def __init__(self, config: dict[str, Any]):
         super().__init__()
         self.save_hyperparameters(
@@ -38,6 +40,8 @@ class SelfSupervisedDepthTask(L.LightningModule):
         self.config: RunConfig = config_from_dict(config)
         model, data = self.config.model, self.config.data
         self.frame_ids = dataset_frame_ids(data)
+        self.loaded_ids = self.frame_ids  # the frames a sample loads: the loss's, and lookups
+        self.optional_frames: tuple[int, ...] = ()  # of those, the ones that may be missing
         self.depth_net = build_depth_net(model)
         temporal = [f for f in self.frame_ids[1:] if f != "s"]
         self.pose_net = create_pose_net(model.pose_net, **model.pose_args) if temporal else None
@@ -97,7 +101,7 @@ class SelfSupervisedDepthTask(L.LightningModule):
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
         losses, disps = self.compute_losses(batch)
-        log_losses(self, "train", losses, LOSS_KEYS, len(batch["index"]))
+        log_losses(self, "train", losses, self.loss_keys, len(batch["index"]))
         every = self.config.trainer.image_log_every_n_steps
         if every > 0 and self.global_step % every == 0:
             self._log_images(batch, disps, losses)
@@ -106,7 +110,7 @@ class SelfSupervisedDepthTask(L.LightningModule):
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
         losses, disps = self.compute_losses(batch)
         size = len(batch["index"])
-        log_losses(self, "val", losses, LOSS_KEYS, size)
+        log_losses(self, "val", losses, self.loss_keys, size)
         if "depth_gt" not in batch:
             return
         gt = batch["depth_gt"][:, 0].cpu().numpy()
@@ -175,12 +179,23 @@ def check_optim(optim: OptimConfig) -> None:
         )
 
 
-def build_optimizers(parameters, optim: OptimConfig) -> dict[str, Any]:
-    """The configured optimiser over the trainable ``parameters``, with StepLR per epoch."""
+def build_optimizers(
+    parameters, optim: OptimConfig, restart_epoch: int | None = None
+) -> dict[str, Any]:
+    """The configured optimiser over the trainable ``parameters``, with StepLR per epoch; with
+    ``restart_epoch`` the step schedule starts again from the full rate at that epoch."""
     check_optim(optim)
     trainable = [p for p in parameters if p.requires_grad]
     optimizer = OPTIMIZERS[optim.optimizer](trainable, lr=optim.lr, weight_decay=optim.weight_decay)
-    scheduler = torch.optim.lr_scheduler.StepLR(
-        optimizer, step_size=optim.lr_step_epochs, gamma=optim.lr_gamma
-    )
+    if restart_epoch is None:
+        scheduler = torch.optim.lr_scheduler.StepLR(
+            optimizer, step_size=optim.lr_step_epochs, gamma=optim.lr_gamma
+        )
+    else:
+
+        def factor(epoch: int) -> float:
+            since = epoch - restart_epoch if epoch >= restart_epoch else epoch
+            return optim.lr_gamma ** (since // optim.lr_step_epochs)
+
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
     return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}

@@ -1,0 +1,165 @@
+"""ManyDepth training through the real entry point on the tiny procedural world: the teacher and
+pose net freeze at their epoch, the tracked bin range, the optimiser restart, the matching
+augmentations, more than one matching frame, and bad configs."""
+
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from hybriddepth.checkpoint import read_metadata
+from hybriddepth.cli import main
+from hybriddepth.config import config_to_dict, load_config
+from hybriddepth.data.synthetic import generate_world, resolve_config
+from hybriddepth.errors import ConfigError
+from hybriddepth.train.multiframe import MultiFrameDepthTask
+from hybriddepth.train.run import train
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("world")
+    generate_world(out, resolve_config("tiny", seed=2, frames=8), progress=False)
+    return out
+
+
+def _paths(world: Path) -> list[str]:
+    return [
+        f"data.data_path={world / 'kitti'}",
+        f"data.train_split={world / 'splits/synthetic/train_files.txt'}",
+        f"data.val_split={world / 'splits/synthetic/val_files.txt'}",
+    ]
+
+
+def _checkpoint(path: Path) -> dict:
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def _group(state: dict, prefix: str) -> dict:
+    return {k: v for k, v in state["state_dict"].items() if k.startswith(prefix)}
+
+
+def test_the_teacher_and_pose_net_freeze_and_the_schedule_restarts(world, tmp_path):
+    run = tmp_path / "run"
+    args = ["train", "--config", "manydepth_tiny", *_paths(world), f"run_dir={run}"]
+    assert main([*args, "optim.epochs=3", "optim.lr_step_epochs=1", "multi.freeze_epoch=2"]) == 0
+    for name in ("depth_net", "pose_net", "teacher_net"):
+        assert (run / f"{name}.safetensors").is_file(), name
+    meta = read_metadata(run / "depth_net.safetensors")
+    assert meta["name"] == "manydepth_tiny" and meta["matching_frames"] == 1
+    assert read_metadata(run / "teacher_net.safetensors")["name"] == "monodepth2_tiny"
+    epochs = [_checkpoint(run / f"checkpoints/epoch{e:02d}.ckpt") for e in range(3)]
+    # trained in epochs 0 and 1, frozen from epoch 2: the teacher's and pose net's weights stop
+    # (their BatchNorm statistics still move, as in the reference); the multi-frame net trains on
+    for prefix in ("teacher.", "pose_net."):
+        first, later = _group(epochs[1], prefix), _group(epochs[2], prefix)
+        weights = [k for k in first if k.endswith(".weight") and "bn" not in k]
+        assert weights and all(torch.equal(first[k], later[k]) for k in weights), prefix
+        start = _group(epochs[0], prefix)
+        assert any(not torch.equal(start[k], first[k]) for k in weights)  # epoch 1 trained
+    depth = [_group(e, "depth_net.") for e in epochs]
+    assert not torch.equal(
+        depth[1]["depth_net.reduce.0.weight"], depth[2]["depth_net.reduce.0.weight"]
+    )
+    # the bin range follows the teacher while it trains, then stays
+    ranges = [
+        (
+            e["state_dict"]["depth_net.tracker.min_depth"].item(),
+            e["state_dict"]["depth_net.tracker.max_depth"].item(),
+        )
+        for e in epochs
+    ]
+    assert ranges[0] != (0.1, 10.0) and ranges[1] != ranges[0] and ranges[2] == ranges[1]
+    saved = load_file(str(run / "depth_net.safetensors"))
+    assert saved["tracker.max_depth"].item() == ranges[2][1]
+    # StepLR x0.1 each epoch, started again at the freeze epoch (the reference's new optimiser)
+    rows = (run / "csv/version_0/metrics.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    rates = [
+        float(r.split(",")[header.index("lr-Adam")])
+        for r in rows[1:]
+        if r.split(",")[header.index("lr-Adam")]
+    ]
+    assert rates == pytest.approx([1e-3, 1e-4, 1e-3])
+    # Adam's moments start afresh at the freeze: after epochs 0, 1 and 2 its step counts are
+    # n, 2n and n (not 3n)
+    steps = [
+        max(float(s["step"]) for s in e["optimizer_states"][0]["state"].values()) for e in epochs
+    ]
+    assert steps[0] > 0 and steps[1] == 2 * steps[0] and steps[2] == steps[0]
+    assert (
+        main(
+            [*args, "--resume", "optim.epochs=4", "optim.lr_step_epochs=1", "multi.freeze_epoch=2"]
+        )
+        == 0
+    )
+    resumed = _checkpoint(run / "checkpoints/epoch03.ckpt")
+    assert resumed["state_dict"]["depth_net.tracker.max_depth"].item() == ranges[2][1]
+
+
+def test_a_teacher_frozen_from_the_start_keeps_the_initial_range(world, tmp_path):
+    # The reference initialises its tracker only when the teacher trains, so this fails there.
+    config = load_config(
+        "manydepth_tiny",
+        [*_paths(world), f"run_dir={tmp_path / 'run'}", "multi.freeze_epoch=0", "optim.epochs=1"],
+    )
+    run = train(config)
+    saved = load_file(str(run / "depth_net.safetensors"))
+    assert (saved["tracker.min_depth"].item(), saved["tracker.max_depth"].item()) == (0.1, 10.0)
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["model.depth_net=manydepth_hybrid_tiny", "model.depth_args={align: concat}"],
+        ["multi.num_matching_frames=2", "multi.matching_augmentation=false"],
+        ["multi.motion_masking=false", "multi.static_camera_prob=1.0", "multi.zero_pose_prob=0.0"],
+    ],
+)
+def test_training_steps_of_the_variants(world, tmp_path, overrides):
+    config = load_config(
+        "manydepth_tiny",
+        [*_paths(world), f"run_dir={tmp_path / 'run'}", "trainer.max_steps=2", *overrides],
+    )
+    run = train(config)
+    assert (run / "depth_net.safetensors").is_file()
+    frames = read_metadata(run / "depth_net.safetensors")["matching_frames"]
+    assert frames == config.multi.num_matching_frames
+
+
+def test_the_augmentations_replace_lookups_or_zero_their_poses(world):
+    config = load_config("manydepth_tiny", _paths(world))
+    task = MultiFrameDepthTask(config_to_dict(config))
+    lookups, poses = torch.rand(2, 1, 3, 64, 192), torch.rand(2, 1, 4, 4) + 1
+    batch = {"color": {0: torch.rand(2, 3, 3, 64, 192)}}
+    task.train()
+    task.config.multi.static_camera_prob, task.config.multi.zero_pose_prob = 1.0, 0.0
+    mask = task._augment(batch, lookups, poses)
+    assert mask.flatten().tolist() == [1.0, 1.0]
+    assert torch.equal(lookups[:, 0], batch["color"][0][:, 0])  # the un-augmented current frame
+    task.config.multi.static_camera_prob, task.config.multi.zero_pose_prob = 0.0, 1.0
+    mask = task._augment(batch, lookups, poses)
+    assert mask.flatten().tolist() == [1.0, 1.0] and float(poses.abs().max()) == 0
+    task.eval()  # never when validating
+    assert float(task._augment(batch, lookups, poses).max()) == 0
+
+
+def test_bad_multi_frame_configs_are_refused(world):
+    def task(*overrides):
+        return MultiFrameDepthTask(
+            config_to_dict(load_config("manydepth_tiny", [*_paths(world), *overrides]))
+        )
+
+    with pytest.raises(ConfigError, match="single-frame net"):
+        task("model.depth_net=monodepth2_tiny")
+    with pytest.raises(ConfigError, match="previous frame -1"):
+        task("data.frame_ids=[0, 1]")
+    with pytest.raises(ConfigError, match="teacher must be a single-frame net"):
+        task("model.teacher_net=manydepth_tiny")
+    with pytest.raises(ConfigError, match="at most 1"):
+        task("multi.static_camera_prob=0.6", "multi.zero_pose_prob=0.6")
+    with pytest.raises(ConfigError, match="freeze_epoch"):
+        task("multi.freeze_epoch=-1")
+    with pytest.raises(ConfigError, match="unknown config key"):
+        load_config("manydepth_tiny", ["multi.freeze_epochs=3"])
