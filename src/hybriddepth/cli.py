@@ -7,7 +7,7 @@ import sys
 import warnings
 from collections.abc import Sequence
 
-from hybriddepth.errors import HybridDepthError
+from hybriddepth.errors import ConfigError, HybridDepthError
 
 
 def _cmd_synth(args: argparse.Namespace) -> None:
@@ -70,6 +70,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
         post_process=args.post_process,
         batch_size=args.batch_size,
         device=args.device,
+        mode=args.mode,
     )
     extra = {
         "model": row["model"],
@@ -78,6 +79,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
         "post-processed": row["post_process"],
         "protocol": row["protocol"],
     }
+    if "mode" in row:
+        extra["multi-frame mode"] = row["mode"]
+    if "frames_without_previous" in row:
+        extra["frames without a previous frame"] = row["frames_without_previous"]
     if row["ratio_median"] is not None:
         extra["scale ratio median / std"] = f"{row['ratio_median']:.3f} / {row['ratio_std']:.3f}"
     print(format_metrics_table(row["metrics"], extra))
@@ -149,12 +154,14 @@ def _cmd_serve(args: argparse.Namespace) -> None:
 
 
 def _cmd_demo(args: argparse.Namespace) -> None:
-    from hybriddepth.demo import run_demo
+    from hybriddepth.demo import FULL_PRESETS, run_demo
 
+    if args.full and args.config:
+        raise ConfigError("--full picks the presets itself: give --full or --config")
     run_demo(
         args.out,
         args.world_preset,
-        args.config,
+        FULL_PRESETS if args.full else args.config,
         args.seed,
         args.drives,
         args.frames,
@@ -262,6 +269,13 @@ def build_parser() -> argparse.ArgumentParser:
                 action="store_true",
                 help="average with the mirrored prediction (as the paper reports)",
             )
+            ev.add_argument(
+                "--mode",
+                default="previous",
+                help="multi-frame (ManyDepth) runs: match the previous frame (default), "
+                "zero_cost_volume (single-frame mode), static_camera (the current frame as "
+                "the previous one), or teacher (the run's single-frame teacher)",
+            )
 
     predict = sub.add_parser(
         "predict", help="depth of images, folders, globs and videos: .npy, 16-bit PNG, colour, .ply"
@@ -325,7 +339,13 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument(
         "--config",
         action="append",
-        help="a training preset, one model each; repeat for several (default: demo and demo_hybrid)",
+        help="a training preset, one model each; repeat for several (default: demo, "
+        "demo_hybrid and demo_hybrid_wo_co)",
+    )
+    demo.add_argument(
+        "--full",
+        action="store_true",
+        help="also the ManyDepth rows: demo_manydepth and demo_manydepth_hybrid (longer)",
     )
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="training config overrides")

@@ -19,6 +19,8 @@ import torch
 from safetensors.torch import save_file
 
 from hybriddepth.checkpoint import atomic_write, encode_metadata
+from hybriddepth.errors import ConfigError
+from hybriddepth.models import is_multi_frame
 from hybriddepth.predict import BUNDLE_CONFIG, BUNDLE_ONNX, BUNDLE_WEIGHTS, load_depth_model
 
 ONNX_OPSET = 18
@@ -41,6 +43,13 @@ def export_bundle(
     """Writes the bundle of ``checkpoint`` (a depth-net file, run directory or bundle) into
     ``out``; returns its config."""
     net, meta = load_depth_model(checkpoint)
+    if is_multi_frame(meta["name"]):
+        raise ConfigError(
+            f"{checkpoint}: {meta['name']} is a multi-frame (ManyDepth) net, which needs its "
+            "run's pose net at inference; bundles hold single-frame nets. Use the run directory "
+            "with DepthPredictor or hybrid-depth predict, or export the run's teacher_net"
+            ".safetensors"
+        )
     if hasattr(net, "for_inference"):
         net, meta = net.for_inference().eval(), {**meta, "folded": True}
     out = Path(out)

@@ -21,6 +21,11 @@ Files written by ``predict`` (``--save``):
 - ``<name>_color.png``: the colour-mapped disparity (near = bright);
 - ``<name>.ply``: a coloured point cloud (binary PLY, x right, y down, z forward, in the depth's
   unit), from intrinsics given as JSON (see ``read_intrinsics``).
+
+A multi-frame (ManyDepth) run also matches each image's previous frame (``infer(previous=...)``;
+``predict`` takes the inputs of one folder or video as a sequence), with the poses of the run's
+pose net and the camera's intrinsics (KITTI's by default). Without a previous frame it predicts
+from the current frame alone, as at the start of a sequence.
 """
 
 from __future__ import annotations
@@ -32,7 +37,7 @@ import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -42,13 +47,18 @@ from PIL import Image
 from hybriddepth.checkpoint import (
     DEPTH_FILE,
     FORMAT,
+    POSE_FILE,
     build_network,
+    load_network,
     read_metadata,
 )
 from hybriddepth.data.io import read_rgb
+from hybriddepth.data.kitti import DEFAULT_INTRINSICS
 from hybriddepth.errors import ConfigError, DataError
 from hybriddepth.eval.protocol import STEREO_SCALE_FACTOR, post_process_disparity
 from hybriddepth.geometry import disp_to_depth
+from hybriddepth.models import is_multi_frame
+from hybriddepth.models.manydepth import infer_with_lookups
 
 ImageLike = Image.Image | np.ndarray | torch.Tensor | str | os.PathLike
 BUNDLE_CONFIG, BUNDLE_WEIGHTS, BUNDLE_ONNX = "config.json", "model.safetensors", "model.onnx"
@@ -72,14 +82,26 @@ class DepthPredictor:
     """A depth net ready for inference on images of any size.
 
     Build with ``from_checkpoint``; ``infer`` takes one image (PIL, numpy HxWx3 uint8 or float
-    in [0, 1], a (3, H, W) tensor, a path) or a list of them, or a (B, 3, H, W) tensor.
+    in [0, 1], a (3, H, W) tensor, a path) or a list of them, or a (B, 3, H, W) tensor. A
+    multi-frame net comes with its run's pose net (``pose_net``).
     """
 
-    def __init__(self, net: torch.nn.Module, meta: dict[str, Any], device: str | None = None):
+    def __init__(
+        self,
+        net: torch.nn.Module,
+        meta: dict[str, Any],
+        device: str | None = None,
+        pose_net: torch.nn.Module | None = None,
+    ):
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         if hasattr(net, "for_inference"):  # Hybrid-depth: prompts folded, the text tower let go
             net = net.for_inference()
         self.net = net.to(self.device).eval()
+        self.multi_frame = is_multi_frame(meta["name"])
+        if self.multi_frame and pose_net is None:
+            raise ConfigError(f"{meta['name']} is a multi-frame net: give its run's pose net")
+        self.pose_net = None if pose_net is None else pose_net.to(self.device).eval()
+        self.num_lookups = int(meta.get("matching_frames", 1)) if self.multi_frame else 0
         self.meta = meta
         self.name: str = meta["name"]
         self.height, self.width = int(meta["height"]), int(meta["width"])
@@ -90,9 +112,19 @@ class DepthPredictor:
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, device: str | None = None) -> DepthPredictor:
-        """From a depth-net file, a training run directory or an export bundle directory."""
+        """From a depth-net file, a training run directory or an export bundle directory (a
+        multi-frame net: its run directory, or its file with the run's pose net beside it)."""
         net, meta = load_depth_model(path)
-        return cls(net, meta, device)
+        pose_net = None
+        if is_multi_frame(meta["name"]):
+            pose_file = (Path(path) if Path(path).is_dir() else Path(path).parent) / POSE_FILE
+            if not pose_file.is_file():
+                raise DataError(
+                    f"{pose_file} not found: {meta['name']} matches previous frames with the "
+                    "poses of its run's pose net; pass the run directory"
+                )
+            pose_net, _ = load_network(pose_file, "pose")
+        return cls(net, meta, device, pose_net)
 
     def __repr__(self) -> str:
         return (
@@ -104,23 +136,61 @@ class DepthPredictor:
         images: ImageLike | Sequence[ImageLike],
         post_process: bool = False,
         batch_size: int = 8,
+        previous: ImageLike | Sequence[ImageLike | None] | None = None,
+        intrinsics: dict[str, float | bool] | None = None,
     ) -> DepthResult | list[DepthResult]:
         """Depth of one image (a ``DepthResult``) or of several (a list), ``batch_size`` at a
-        time; ``post_process`` averages with the prediction of the mirrored image."""
+        time; ``post_process`` averages with the prediction of the mirrored image.
+
+        Multi-frame nets only: ``previous`` is the frame before the image (for several images,
+        one per image, None where there is none), and ``intrinsics`` the camera's (as
+        ``read_intrinsics`` returns them; KITTI's normalised ones by default). A net that
+        matches n > 1 frames takes, per image, a list of up to n previous frames, latest first
+        (fewer at a sequence's start: the missing ones are skipped, as in evaluation).
+        """
         single = not isinstance(images, (list, tuple)) and not (
             isinstance(images, torch.Tensor) and images.ndim == 4
         )
         batch = [images] if single else list(images)
+        before = self._previous_frames(previous, len(batch), single)
+        if self.multi_frame and post_process:
+            raise ConfigError(
+                "post-processing (the flipped prediction) is not defined for a multi-frame net"
+            )
         results = []
         for start in range(0, len(batch), batch_size):
             tensors = [to_tensor(image) for image in batch[start : start + batch_size]]
-            results.extend(self._infer_tensors(tensors, post_process))
+            lookups = [
+                [to_tensor(frame) for frame in frames]
+                for frames in before[start : start + batch_size]
+            ]
+            results.extend(self._infer_tensors(tensors, post_process, lookups, intrinsics))
         return results[0] if single else results
 
-    @torch.inference_mode()
-    def _infer_tensors(self, tensors: list[torch.Tensor], post_process: bool) -> list[DepthResult]:
+    def _previous_frames(self, previous, count: int, single: bool) -> list[list]:
+        """``previous`` as one list of lookup frames per image (empty: none)."""
+        if previous is None:
+            return [[] for _ in range(count)]
+        if not self.multi_frame:
+            raise ConfigError(f"{self.name} is a single-frame net: it takes no previous frame")
+        per_image = [previous] if single else list(previous)
+        if len(per_image) != count:
+            raise ConfigError(f"give one previous frame per image: {len(per_image)} for {count}")
+        out = []
+        for frames in per_image:
+            frames = [] if frames is None else frames
+            frames = list(frames) if isinstance(frames, (list, tuple)) else [frames]
+            if len(frames) > self.num_lookups:
+                raise ConfigError(
+                    f"{self.name} matches {self.num_lookups} previous frame(s) per image, "
+                    f"got {len(frames)}"
+                )
+            out.append(frames)
+        return out
+
+    def _resize(self, tensors: list[torch.Tensor]) -> torch.Tensor:
         size = (self.height, self.width)
-        x = torch.stack(
+        return torch.stack(
             [
                 F.interpolate(t[None], size=size, mode="bilinear", antialias=True)[0]
                 if tuple(t.shape[-2:]) != size
@@ -128,7 +198,59 @@ class DepthPredictor:
                 for t in tensors
             ]
         ).to(self.device)
-        disp = self.net(x)[0]
+
+    def _matching_intrinsics(
+        self, intrinsics: dict[str, float | bool] | None, sizes: list[tuple[int, int]]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, 4, 4) K and its inverse in pixels of the net's stride-4 grid, per image."""
+        grid_w, grid_h = self.width // 4, self.height // 4
+        matrices = []
+        for height, width in sizes:
+            if intrinsics is None:
+                fx, fy = DEFAULT_INTRINSICS[0, 0], DEFAULT_INTRINSICS[1, 1]
+                cx, cy = DEFAULT_INTRINSICS[0, 2], DEFAULT_INTRINSICS[1, 2]
+            else:
+                fx, fy, cx, cy = (intrinsics[k] for k in ("fx", "fy", "cx", "cy"))
+                if not intrinsics["normalized"]:
+                    fx, cx, fy, cy = fx / width, cx / width, fy / height, cy / height
+            K = torch.eye(4, dtype=torch.float64)
+            K[0, 0], K[0, 2], K[1, 1], K[1, 2] = fx * grid_w, cx * grid_w, fy * grid_h, cy * grid_h
+            matrices.append(K)
+        K = torch.stack(matrices)
+        return K.float().to(self.device), torch.linalg.inv(K).float().to(self.device)
+
+    @torch.inference_mode()
+    def _infer_tensors(
+        self,
+        tensors: list[torch.Tensor],
+        post_process: bool,
+        lookups: list[list[torch.Tensor]] | None = None,
+        intrinsics: dict[str, float | bool] | None = None,
+    ) -> list[DepthResult]:
+        x = self._resize(tensors)
+        if not self.multi_frame:
+            disp = self.net(x)[0]
+        else:
+            lookups = lookups or [[] for _ in tensors]
+            n = self.num_lookups
+            present = torch.tensor(
+                [[i < len(frames) for i in range(n)] for frames in lookups], device=self.device
+            )
+            frame = x.shape[1:]  # absent lookups are black, as in evaluation
+            frames = torch.stack(
+                [
+                    torch.cat(
+                        [
+                            self._resize(f) if f else x.new_zeros(0, *frame),
+                            x.new_zeros(n - len(f), *frame),
+                        ]
+                    )
+                    for f in lookups
+                ]
+            )
+            sizes = [tuple(t.shape[-2:]) for t in tensors]
+            K, inv_K = self._matching_intrinsics(intrinsics, sizes)
+            disp = infer_with_lookups(self.net, self.pose_net, x, frames, K, inv_K, present)[0]
         if post_process:
             disp = post_process_disparity(disp, self.net(x.flip(-1))[0].flip(-1))
         results = []
@@ -243,17 +365,24 @@ def to_tensor(image: ImageLike) -> torch.Tensor:
 # --- hybrid-depth predict: inputs, outputs ---------------------------------------------------
 
 
-def iter_inputs(specs: Sequence[str]) -> Iterator[tuple[str, Image.Image | None, str | None]]:
-    """``(name, image, problem)`` for every image behind ``specs``: files, folders (their images
-    and videos, sorted), glob patterns and video files (one item per frame, ``<stem>_<frame>``).
-    An input that cannot be read yields ``image=None`` and the problem, and the rest go on."""
+class InputImage(NamedTuple):
+    name: str  # the output files' stem
+    image: Image.Image | None  # None: unreadable
+    problem: str | None  # why it is unreadable
+    sequence: str  # the video, or the folder of a still image: consecutive items of one sequence
+
+
+def iter_inputs(specs: Sequence[str]) -> Iterator[InputImage]:
+    """An ``InputImage`` for every image behind ``specs``: files, folders (their images and
+    videos, sorted), glob patterns and video files (one item per frame, ``<stem>_<frame>``).
+    An input that cannot be read comes with ``image=None`` and the problem, and the rest go on."""
     for spec in specs:
         # a pattern, unless a file of that very name exists ("frame[1].jpg")
         matches = (
             sorted(glob.glob(spec)) if glob.has_magic(spec) and not Path(spec).exists() else [spec]
         )
         if not matches:
-            yield spec, None, "no file matches this pattern"
+            yield InputImage(spec, None, "no file matches this pattern", spec)
         for match in matches:
             path = Path(match)
             if path.is_dir():
@@ -261,42 +390,42 @@ def iter_inputs(specs: Sequence[str]) -> Iterator[tuple[str, Image.Image | None,
                     p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES + VIDEO_SUFFIXES
                 )
                 if not files:
-                    yield str(path), None, "folder without images or videos"
+                    yield InputImage(str(path), None, "folder without images or videos", str(path))
                 for file in files:
                     yield from _read_file(file)
             elif not path.exists():
-                yield str(path), None, "not found"
+                yield InputImage(str(path), None, "not found", str(path.parent))
             else:
                 yield from _read_file(path)
 
 
-def _read_file(path: Path) -> Iterator[tuple[str, Image.Image | None, str | None]]:
+def _read_file(path: Path) -> Iterator[InputImage]:
     if path.suffix.lower() in VIDEO_SUFFIXES:
         yield from _read_video(path)
         return
     try:
-        yield path.stem, read_rgb(path), None
+        yield InputImage(path.stem, read_rgb(path), None, str(path.parent))
     except DataError as err:
-        yield str(path), None, str(err)
+        yield InputImage(str(path), None, str(err), str(path.parent))
 
 
-def _read_video(path: Path) -> Iterator[tuple[str, Image.Image | None, str | None]]:
+def _read_video(path: Path) -> Iterator[InputImage]:
     import av
 
     try:
         container = av.open(str(path))
     except av.error.FFmpegError as err:
-        yield str(path), None, f"cannot open the video ({err})"
+        yield InputImage(str(path), None, f"cannot open the video ({err})", str(path))
         return
     with container:
         if not container.streams.video:
-            yield str(path), None, "the file has no video stream"
+            yield InputImage(str(path), None, "the file has no video stream", str(path))
             return
         try:
             for index, frame in enumerate(container.decode(video=0)):
-                yield f"{path.stem}_{index:06d}", frame.to_image(), None
+                yield InputImage(f"{path.stem}_{index:06d}", frame.to_image(), None, str(path))
         except av.error.FFmpegError as err:
-            yield str(path), None, f"the video breaks off ({err})"
+            yield InputImage(str(path), None, f"the video breaks off ({err})", str(path))
 
 
 def read_intrinsics(path: str | os.PathLike) -> dict[str, float | bool]:
@@ -427,7 +556,10 @@ def predict_files(
     progress: bool = True,
 ) -> tuple[list[Path], list[str]]:
     """``hybrid-depth predict``: writes ``formats`` for every input image or video frame into
-    ``out``; returns the files written and the inputs that failed (each also warned about)."""
+    ``out``; returns the files written and the inputs that failed (each also warned about).
+
+    A multi-frame net is given, for each image, the images before it in the same folder or video
+    (none for the first, or after an unreadable one)."""
     from tqdm import tqdm
 
     unknown = sorted(set(formats) - set(SAVE_FORMATS))
@@ -441,25 +573,30 @@ def predict_files(
     out.mkdir(parents=True, exist_ok=True)
     written, failed, used = [], [], set()
 
-    def flush(pending: list[tuple[str, Image.Image]]) -> None:
-        results = predictor.infer([image for _, image in pending], post_process, batch_size)
-        for (name, image), result in zip(pending, results, strict=True):
+    def flush(pending: list[tuple[str, Image.Image, list | None]]) -> None:
+        images = [image for _, image, _ in pending]
+        previous = [frames for _, _, frames in pending] if predictor.multi_frame else None
+        results = predictor.infer(images, post_process, batch_size, previous, camera)
+        for (name, image, _), result in zip(pending, results, strict=True):
             written.extend(save_result(out, name, image, result, formats, camera))
         pending.clear()
 
-    pending: list[tuple[str, Image.Image]] = []
-    for name, image, problem in tqdm(
-        iter_inputs(inputs), desc="predicting", unit="image", disable=not progress
-    ):
-        if image is None:
-            tqdm.write(f"warning: skipped {name}: {problem}", file=sys.stderr)
-            failed.append(name)
+    pending: list[tuple[str, Image.Image, list | None]] = []
+    history: dict[str, list[Image.Image]] = {}  # per sequence, its latest frames, latest first
+    for item in tqdm(iter_inputs(inputs), desc="predicting", unit="image", disable=not progress):
+        if item.image is None:
+            tqdm.write(f"warning: skipped {item.name}: {item.problem}", file=sys.stderr)
+            failed.append(item.name)
+            history.pop(item.sequence, None)
             continue
-        unique, k = name, 1
+        unique, k = item.name, 1
         while unique in used:
-            unique, k = f"{name}_{k}", k + 1
+            unique, k = f"{item.name}_{k}", k + 1
         used.add(unique)
-        pending.append((unique, image))
+        before = history.get(item.sequence, [])
+        previous = before or None
+        history[item.sequence] = [item.image, *before][: predictor.num_lookups]
+        pending.append((unique, item.image, previous))
         if len(pending) == batch_size:
             flush(pending)
     if pending:

@@ -4,6 +4,7 @@ computes them."""
 from hybriddepth.eval.evaluate import (
     evaluate_checkpoint,
     evaluate_pose_checkpoint,
+    load_evaluated_network,
     predict_disparities,
 )
 from hybriddepth.eval.metrics import (
@@ -45,6 +46,7 @@ __all__ = [
     "format_metrics_table",
     "garg_crop",
     "get_protocol",
+    "load_evaluated_network",
     "post_process_disparity",
     "predict_disparities",
     "prepare_prediction",

@@ -4,14 +4,19 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from hybriddepth.checkpoint import load_network, resolve_network_file
+from hybriddepth.checkpoint import (
+    POSE_FILE,
+    TEACHER_FILE,
+    load_network,
+    resolve_network_file,
+)
 from hybriddepth.data.kitti import (
     KittiOdomDataset,
     KittiRawDataset,
@@ -20,10 +25,15 @@ from hybriddepth.data.kitti import (
     read_poses_file,
     read_split_file,
 )
-from hybriddepth.errors import DataError
+from hybriddepth.errors import ConfigError, DataError
 from hybriddepth.eval.pose import evaluate_pose_snippets
 from hybriddepth.eval.protocol import evaluate_depth_maps, get_protocol, post_process_disparity
 from hybriddepth.geometry import transformation_from_parameters
+from hybriddepth.models import is_multi_frame
+from hybriddepth.models.manydepth import MATCHING_MODES, infer_with_lookups, lookup_frame_ids
+
+MATCHING_SCALE = 2  # a multi-frame net's cost volume is on the stride-4 grid
+EVAL_MODES = (*MATCHING_MODES, "teacher")  # "teacher": a multi-frame run's single-frame teacher
 
 
 def _device(device: str | None) -> torch.device:
@@ -39,16 +49,37 @@ def predict_disparities(
     device: str | None = None,
     num_workers: int = 0,
     progress: bool = True,
+    pose_net: torch.nn.Module | None = None,
+    mode: str = "previous",
 ) -> list[np.ndarray]:
     """Scale-0 sigmoid disparities (h, w) of every sample, optionally post-processed (the average
-    with the prediction of the mirrored image, blended at the borders)."""
+    with the prediction of the mirrored image, blended at the borders).
+
+    With ``pose_net``, ``net`` is a multi-frame net and the dataset's frames after the first are
+    its lookups (-1, -2, ...), matched as ``mode`` says (see ``infer_with_lookups``).
+    """
     device = _device(device)
     net = net.to(device).eval()
+    if pose_net is not None:
+        pose_net = pose_net.to(device).eval()
     out: list[np.ndarray] = []
     loader = DataLoader(dataset, batch_size=batch_size, num_workers=num_workers)
     for batch in tqdm(loader, desc="predicting", unit="batch", disable=not progress):
         images = batch["color"][0][:, 0].to(device)
-        disp = net(images)[0][:, 0]
+        if pose_net is None:
+            disp = net(images)[0][:, 0]
+        else:
+            present = batch.get("frame_present")
+            disp = infer_with_lookups(
+                net,
+                pose_net,
+                images,
+                batch["color"][0][:, 1:].to(device),
+                batch["K"][:, MATCHING_SCALE].to(device),
+                batch["inv_K"][:, MATCHING_SCALE].to(device),
+                None if present is None else present[:, 1:].to(device),
+                mode,
+            )[0][:, 0]
         if post_process:
             disp = post_process_disparity(disp, net(images.flip(-1))[0][:, 0].flip(-1))
         out.extend(disp.float().cpu().numpy())
@@ -83,26 +114,47 @@ def evaluate_checkpoint(
     device: str | None = None,
     num_workers: int = 0,
     progress: bool = True,
+    mode: str = "previous",
 ) -> dict[str, Any]:
     """Eigen-protocol evaluation of a depth-net file (or run directory) on a split.
 
+    A multi-frame net (ManyDepth) is given each frame's previous frames and the poses its run's
+    pose net finds (``pose_net.safetensors`` beside the depth file); ``mode`` picks the
+    reference's options: "previous", "zero_cost_volume", "static_camera", or "teacher" (the
+    run's single-frame teacher). A frame without a previous one (a drive's first) is matched
+    with nothing (a zero pose, as the reference's training treats it); the row counts them.
+
     Returns a results row: the metrics, the scale-ratio statistics and what the row is (model,
-    checkpoint, split, resolution, post-processing, protocol, seed).
+    checkpoint, split, resolution, post-processing, protocol, seed, mode).
     """
-    path = resolve_network_file(checkpoint, "depth")
-    net, meta = load_network(path, "depth")
+    evaluated = load_evaluated_network(checkpoint, mode)
+    net, meta, path = evaluated.net, evaluated.meta, evaluated.path
+    multi_frame = evaluated.pose_net is not None
+    if multi_frame and post_process:
+        raise ConfigError(
+            "post-processing (the flipped prediction) is not defined for a multi-frame net, "
+            "as in the reference; evaluate without --post-process (or the teacher with it)"
+        )
     split_file = Path(split_file)
     entries = read_split_file(split_file)
     _check_gt_matches(Path(gt_path), split_file, entries)
-    dataset = KittiRawDataset(data_path, entries, meta["height"], meta["width"], frame_ids=(0,))
+    dataset = evaluated.dataset(data_path, entries)
     disps = predict_disparities(
-        net, dataset, batch_size, post_process, device, num_workers, progress
+        net,
+        dataset,
+        batch_size,
+        post_process,
+        device,
+        num_workers,
+        progress,
+        evaluated.pose_net,
+        mode,
     )
     chosen = dataclasses.replace(
         get_protocol(protocol), model_min_depth=meta["min_depth"], model_max_depth=meta["max_depth"]
     )
     result = evaluate_depth_maps(disps, load_ground_truth(gt_path), chosen)
-    return {
+    row = {
         "model": meta["name"],
         "checkpoint": str(path),
         "split": str(split_file),
@@ -111,6 +163,66 @@ def evaluate_checkpoint(
         "seed": meta.get("seed"),
         **result.to_dict(),
     }
+    if multi_frame or mode == "teacher":
+        row["mode"] = mode
+    if multi_frame:
+        row["frames_without_previous"] = int((~dataset.frames_present()[:, 1]).sum())
+    return row
+
+
+class EvaluatedNetwork(NamedTuple):
+    """A depth net as an evaluation runs it: a multi-frame one with its run's pose net."""
+
+    net: torch.nn.Module
+    meta: dict[str, Any]
+    path: Path  # the depth file
+    pose_net: torch.nn.Module | None  # multi-frame nets only
+    lookups: tuple[int, ...]  # the previous frames it matches: -1, ..., -n (none: ())
+
+    def dataset(self, data_path: str | Path, entries) -> KittiRawDataset:
+        """The evaluation samples: each frame, and its previous frames (absent at a drive's
+        start) for a multi-frame net."""
+        return KittiRawDataset(
+            data_path,
+            entries,
+            self.meta["height"],
+            self.meta["width"],
+            frame_ids=(0, *self.lookups),
+            optional_frames=self.lookups,
+        )
+
+
+def load_evaluated_network(checkpoint: str | Path, mode: str = "previous") -> EvaluatedNetwork:
+    """The depth net of a run directory or depth file, as ``mode`` evaluates it (see
+    ``evaluate_checkpoint``)."""
+    if mode not in EVAL_MODES:
+        raise ConfigError(f"evaluation mode {mode!r}: choose one of {EVAL_MODES}")
+    path = resolve_network_file(checkpoint, "depth")
+    net, meta = load_network(path, "depth")
+    multi_frame = is_multi_frame(meta["name"])
+    if mode != "previous" and not multi_frame:
+        raise ConfigError(
+            f"{path}: {meta['name']} is a single-frame net; the {mode} mode is for multi-frame "
+            "(ManyDepth) runs"
+        )
+    if mode == "teacher":
+        path = _beside(path.parent / TEACHER_FILE, "its single-frame teacher")
+        net, meta = load_network(path, "depth")
+        return EvaluatedNetwork(net, meta, path, None, ())
+    if not multi_frame:
+        return EvaluatedNetwork(net, meta, path, None, ())
+    pose_net, _ = load_network(_beside(path.parent / POSE_FILE, "the pose net"), "pose")
+    lookups = lookup_frame_ids(int(meta.get("matching_frames", 1)))
+    return EvaluatedNetwork(net, meta, path, pose_net, lookups)
+
+
+def _beside(path: Path, what: str) -> Path:
+    if not path.is_file():
+        raise DataError(
+            f"{path} not found: a multi-frame run's depth file is evaluated with {what} of the "
+            "same run beside it; pass the run directory"
+        )
+    return path
 
 
 @torch.no_grad()
