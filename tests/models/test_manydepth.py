@@ -306,3 +306,25 @@ def test_the_evaluation_modes_match_as_the_reference_does():
     assert torch.equal(absent[0][0], zero[0][0]) and torch.equal(absent[0][1], previous[0][1])
     with pytest.raises(ConfigError, match="matching mode"):
         infer_with_lookups(net, _FixedPose(), images, lookups, K, inv_K, mode="future")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, stem_channels", [("manydepth_r18", 64), ("manydepth_hybrid", 256)])
+def test_full_size_multi_frame_nets_match_the_previous_frame_at_640x192(name, stem_channels):
+    from hybriddepth.models import create_depth_net
+
+    torch.manual_seed(0)
+    net = create_depth_net(name).eval()
+    assert net.reduce[0].in_channels == stem_channels + 96
+    assert net.reduce[0].out_channels == stem_channels
+    images, lookups = torch.rand(1, 3, 192, 640), torch.rand(1, 1, 3, 192, 640)
+    K, inv_K = _intrinsics(1, 48, 160)
+    pose = torch.eye(4)[None, None].clone()
+    pose[..., 2, 3] = -0.2
+    with torch.no_grad():
+        disps, matching = net.forward_matching(images, lookups, pose, K, inv_K)
+    assert {s: tuple(d.shape) for s, d in disps.items()} == {
+        s: (1, 1, 192 // 2**s, 640 // 2**s) for s in range(4)
+    }
+    assert matching.confidence.shape == matching.lowest_cost_depth.shape == (1, 48, 160)
+    assert 0 < float(matching.confidence.mean()) < 1
