@@ -1,8 +1,9 @@
 """The demo on the procedural world: generate it, train on it coarse to fine, evaluate, show it.
 
 ``hybrid-depth demo --out OUT`` trains Monodepth2-R18, the tiny Hybrid-depth net coarse to fine
-(stage 1 on the world's TuSimple lanes, then stage 2) and the same net without stage 1 ("w/o co"),
-and writes:
+(stage 1 on the world's TuSimple lanes, then stage 2) and the same net without stage 1 ("w/o co");
+``--full`` adds the ManyDepth rows (the reference R18 and the tiny hybrid net, each evaluated
+with the previous frame and as its single-frame teacher). It writes:
 
 - ``OUT/world/``: the procedural world (KITTI raw/odometry + TuSimple layouts);
 - ``OUT/gt_depths.npz``: Eigen-style LiDAR ground truth of the held-out test drive;
@@ -25,12 +26,18 @@ from pathlib import Path
 
 import numpy as np
 
-from hybriddepth.checkpoint import DEPTH_FILE, load_network
+from hybriddepth.checkpoint import DEPTH_FILE
 from hybriddepth.config import CoarseConfig, RunConfig, coarse_run_name, load_config
 from hybriddepth.data import kitti, tusimple
 from hybriddepth.data.io import read_rgb, read_uint16_png
 from hybriddepth.data.synthetic import generate_world, resolve_config
-from hybriddepth.eval import evaluate_checkpoint, format_metrics_table, predict_disparities
+from hybriddepth.eval import (
+    evaluate_checkpoint,
+    format_metrics_table,
+    load_evaluated_network,
+    predict_disparities,
+)
+from hybriddepth.models import create_pose_net, is_multi_frame
 from hybriddepth.train.coarse import train_coarse
 from hybriddepth.train.run import export_networks, train
 from hybriddepth.train.task import build_depth_net
@@ -38,6 +45,8 @@ from hybriddepth.viz import plot_predictions, plot_training_curves, save_world_p
 
 # The Monodepth2 baseline, the hybrid net coarse to fine, the hybrid net without stage 1.
 DEMO_PRESETS = ("demo", "demo_hybrid", "demo_hybrid_wo_co")
+# --full: ManyDepth, the reference and with the hybrid encoder (coarse to fine).
+FULL_PRESETS = (*DEMO_PRESETS, "demo_manydepth", "demo_manydepth_hybrid")
 METRIC_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 
 
@@ -115,7 +124,7 @@ def demo_coarse_config(out: Path, world: Path, preset: str, overrides: list[str]
 def row_label(config: RunConfig) -> str:
     """A results row's name: the depth net, and for Hybrid-depth whether stage 1 came first."""
     name = config.model.depth_net
-    if not name.startswith("hybrid_"):
+    if "hybrid" not in name:
         return name
     return f"{name} ({'coarse-to-fine' if config.model.init_from else 'w/o co'})"
 
@@ -163,6 +172,9 @@ def run_demo(
             if stage1 not in coarse:
                 coarse_config = demo_coarse_config(out, world, stage1, list(overrides))
                 coarse[stage1] = _run_coarse(coarse_config, seed)
+        teacher = config.model.teacher_from
+        if teacher and teacher.startswith("runs/"):  # a run of this demo (trained before it)
+            config.model.teacher_from = str(out / teacher)
         label = row_label(config)
         print(
             f"[3/5] training {preset}: {label} ({config.optim.epochs} epochs at "
@@ -173,15 +185,29 @@ def run_demo(
         run_dir = train(config)
         runs[label] = run_dir
 
+        multi_frame = is_multi_frame(config.model.depth_net)
+        # A multi-frame net is not post-processed (as in the reference), nor then its teacher.
         print(
-            f"[4/5] evaluating {label} on the held-out test drive (Eigen protocol, post-processed)"
+            f"[4/5] evaluating {label} on the held-out test drive (Eigen protocol, "
+            f"{'with the previous frame' if multi_frame else 'post-processed'})"
         )
-        evaluations = {label: (run_dir, "eigen"), f"{label} (untrained)": (untrained, "eigen")}
+        evaluations = {
+            label: (run_dir, "eigen", "previous"),
+            f"{label} (untrained)": (untrained, "eigen", "previous"),
+        }
+        if multi_frame:
+            evaluations[f"{label} (its single-frame teacher)"] = (run_dir, "eigen", "teacher")
         if config.data.stereo:  # trained on a known baseline: metric depth, no median scaling
-            evaluations[f"{label} (metric, stereo x5.4)"] = (run_dir, "eigen_stereo")
-        for name, (network, protocol) in evaluations.items():
+            evaluations[f"{label} (metric, stereo x5.4)"] = (run_dir, "eigen_stereo", "previous")
+        for name, (network, protocol, mode) in evaluations.items():
             row = evaluate_checkpoint(
-                network, world / "kitti", split, gt_path, protocol=protocol, post_process=True
+                network,
+                world / "kitti",
+                split,
+                gt_path,
+                protocol=protocol,
+                post_process=not multi_frame,
+                mode=mode,
             )
             ratio = "-" if row["ratio_median"] is None else f"{row['ratio_median']:.3f}"
             print(
@@ -253,11 +279,13 @@ def _plot_predictions(
 ) -> Path:
     predictions = {}
     for label, network in networks.items():
-        net, meta = load_network(network, "depth")
-        dataset = kitti.KittiRawDataset(
-            data_path, entries, meta["height"], meta["width"], frame_ids=(0,)
+        evaluated = load_evaluated_network(network)
+        predictions[label] = predict_disparities(
+            evaluated.net,
+            evaluated.dataset(data_path, entries),
+            progress=False,
+            pose_net=evaluated.pose_net,
         )
-        predictions[label] = predict_disparities(net, dataset, progress=False)
     images = [_image(data_path, entry) for entry in entries]
     depths = [_rendered_depth(data_path, entry) for entry in entries]
     titles = [f"{e.folder.split('/')[-1]} frame {e.frame}" for e in entries]
@@ -269,4 +297,9 @@ def _save_initial_network(config: RunConfig, directory: Path) -> None:
     import lightning as L
 
     L.seed_everything(config.seed, verbose=False)
-    export_networks(directory, config, build_depth_net(config.model))
+    model = config.model
+    depth_net = build_depth_net(model)
+    pose_net = None
+    if is_multi_frame(model.depth_net):  # evaluated with its (untrained) pose net
+        pose_net = create_pose_net(model.pose_net, **model.pose_args)
+    export_networks(directory, config, depth_net, pose_net)

@@ -30,9 +30,13 @@ from hybriddepth.eval.pose import evaluate_pose_snippets
 from hybriddepth.eval.protocol import evaluate_depth_maps, get_protocol, post_process_disparity
 from hybriddepth.geometry import transformation_from_parameters
 from hybriddepth.models import is_multi_frame
-from hybriddepth.models.manydepth import MATCHING_MODES, infer_with_lookups, lookup_frame_ids
+from hybriddepth.models.manydepth import (
+    MATCHING_MODES,
+    MATCHING_SCALE,
+    infer_with_lookups,
+    lookup_frame_ids,
+)
 
-MATCHING_SCALE = 2  # a multi-frame net's cost volume is on the stride-4 grid
 EVAL_MODES = (*MATCHING_MODES, "teacher")  # "teacher": a multi-frame run's single-frame teacher
 
 

@@ -42,6 +42,7 @@ from hybriddepth.models.resnet import ResnetEncoder
 
 BINNINGS = ("linear", "inverse")
 NUM_DEPTH_BINS = 96
+MATCHING_SCALE = 2  # the image pyramid's scale of the cost volume's grid (stride 4): its K
 BORDER = 2.0  # pixels of the matching grid masked at every border (ResNet's zero padding)
 MISSING_COST = 100.0  # stands for "no cost" when the lowest cost is looked for
 

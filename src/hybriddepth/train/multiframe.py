@@ -33,10 +33,14 @@ from hybriddepth.checkpoint import POSE_FILE, load_network_into, resolve_network
 from hybriddepth.errors import ConfigError
 from hybriddepth.losses import manydepth_loss
 from hybriddepth.models import create_depth_net, is_multi_frame
-from hybriddepth.models.manydepth import lookup_frame_ids, lookup_poses, matching_mask
+from hybriddepth.models.manydepth import (
+    MATCHING_SCALE,
+    lookup_frame_ids,
+    lookup_poses,
+    matching_mask,
+)
 from hybriddepth.train.task import SelfSupervisedDepthTask, build_optimizers
 
-MATCHING_SCALE = 2  # the cost volume's grid: stride 4
 LOSS_KEYS = (
     "loss",
     "photometric",
