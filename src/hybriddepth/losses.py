@@ -181,12 +181,7 @@ def monodepth2_loss(
     Returns:
         A :class:`Monodepth2Loss`.
     """
-    if 0 not in disps:
-        raise ValueError(f"disps must contain scale 0, got scales {sorted(disps)}")
-    if not sources or len(sources) != len(poses):
-        raise ValueError(
-            f"need one pose per source, got {len(sources)} sources, {len(poses)} poses"
-        )
+    _check_inputs(disps, sources, poses)
     # The unwarped sources do not depend on the disparity, so their error is shared by all
     # scales; only the tie-breaking noise is drawn afresh per scale, as in Monodepth2.
     identity = None
@@ -264,12 +259,7 @@ def manydepth_loss(
     Per scale: reprojection + consistency + ``smoothness_weight * smoothness / 2**s``; the total
     is the mean over scales. Arguments otherwise as :func:`monodepth2_loss`.
     """
-    if 0 not in disps:
-        raise ValueError(f"disps must contain scale 0, got scales {sorted(disps)}")
-    if not sources or len(sources) != len(poses):
-        raise ValueError(
-            f"need one pose per source, got {len(sources)} sources, {len(poses)} poses"
-        )
+    _check_inputs(disps, sources, poses)
     identity = None
     if mask is None and automask:
         errors = [photometric_error(source, target) for source in sources]
@@ -319,6 +309,15 @@ class _ScaleTerms(NamedTuple):
     smoothness: Tensor  # scalar, unweighted
     warp_chosen: Tensor  # (B, H, W) bool
     warped: list[Tensor]  # per source, (B, 3, H, W)
+
+
+def _check_inputs(disps: Mapping[int, Tensor], sources: Sequence, poses: Sequence) -> None:
+    if 0 not in disps:
+        raise ValueError(f"disps must contain scale 0, got scales {sorted(disps)}")
+    if not sources or len(sources) != len(poses):
+        raise ValueError(
+            f"need one pose per source, got {len(sources)} sources, {len(poses)} poses"
+        )
 
 
 def _upsample(disp: Tensor, like: Tensor) -> Tensor:

@@ -11,25 +11,9 @@ from safetensors.torch import load_file
 from hybriddepth.checkpoint import read_metadata
 from hybriddepth.cli import main
 from hybriddepth.config import config_to_dict, load_config
-from hybriddepth.data.synthetic import generate_world, resolve_config
 from hybriddepth.errors import ConfigError
 from hybriddepth.train.multiframe import MultiFrameDepthTask
 from hybriddepth.train.run import train
-
-
-@pytest.fixture(scope="module")
-def world(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("world")
-    generate_world(out, resolve_config("tiny", seed=2, frames=8), progress=False)
-    return out
-
-
-def _paths(world: Path) -> list[str]:
-    return [
-        f"data.data_path={world / 'kitti'}",
-        f"data.train_split={world / 'splits/synthetic/train_files.txt'}",
-        f"data.val_split={world / 'splits/synthetic/val_files.txt'}",
-    ]
 
 
 def _checkpoint(path: Path) -> dict:
@@ -40,9 +24,9 @@ def _group(state: dict, prefix: str) -> dict:
     return {k: v for k, v in state["state_dict"].items() if k.startswith(prefix)}
 
 
-def test_the_teacher_and_pose_net_freeze_and_the_schedule_restarts(world, tmp_path):
+def test_the_teacher_and_pose_net_freeze_and_the_schedule_restarts(world_paths, tmp_path):
     run = tmp_path / "run"
-    args = ["train", "--config", "manydepth_tiny", *_paths(world), f"run_dir={run}"]
+    args = ["train", "--config", "manydepth_tiny", *world_paths, f"run_dir={run}"]
     assert main([*args, "optim.epochs=3", "optim.lr_step_epochs=1", "multi.freeze_epoch=2"]) == 0
     for name in ("depth_net", "pose_net", "teacher_net"):
         assert (run / f"{name}.safetensors").is_file(), name
@@ -98,11 +82,11 @@ def test_the_teacher_and_pose_net_freeze_and_the_schedule_restarts(world, tmp_pa
     assert resumed["state_dict"]["depth_net.tracker.max_depth"].item() == ranges[2][1]
 
 
-def test_a_teacher_frozen_from_the_start_keeps_the_initial_range(world, tmp_path):
+def test_a_teacher_frozen_from_the_start_keeps_the_initial_range(world_paths, tmp_path):
     # The reference initialises its tracker only when the teacher trains, so this fails there.
     config = load_config(
         "manydepth_tiny",
-        [*_paths(world), f"run_dir={tmp_path / 'run'}", "multi.freeze_epoch=0", "optim.epochs=1"],
+        [*world_paths, f"run_dir={tmp_path / 'run'}", "multi.freeze_epoch=0", "optim.epochs=1"],
     )
     run = train(config)
     saved = load_file(str(run / "depth_net.safetensors"))
@@ -117,10 +101,10 @@ def test_a_teacher_frozen_from_the_start_keeps_the_initial_range(world, tmp_path
         ["multi.motion_masking=false", "multi.static_camera_prob=1.0", "multi.zero_pose_prob=0.0"],
     ],
 )
-def test_training_steps_of_the_variants(world, tmp_path, overrides):
+def test_training_steps_of_the_variants(world_paths, tmp_path, overrides):
     config = load_config(
         "manydepth_tiny",
-        [*_paths(world), f"run_dir={tmp_path / 'run'}", "trainer.max_steps=2", *overrides],
+        [*world_paths, f"run_dir={tmp_path / 'run'}", "trainer.max_steps=2", *overrides],
     )
     run = train(config)
     assert (run / "depth_net.safetensors").is_file()
@@ -128,8 +112,8 @@ def test_training_steps_of_the_variants(world, tmp_path, overrides):
     assert frames == config.multi.num_matching_frames
 
 
-def test_the_augmentations_replace_lookups_or_zero_their_poses(world):
-    config = load_config("manydepth_tiny", _paths(world))
+def test_the_augmentations_replace_lookups_or_zero_their_poses(world_paths):
+    config = load_config("manydepth_tiny", world_paths)
     task = MultiFrameDepthTask(config_to_dict(config))
     lookups, poses = torch.rand(2, 1, 3, 64, 192), torch.rand(2, 1, 4, 4) + 1
     batch = {"color": {0: torch.rand(2, 3, 3, 64, 192)}}
@@ -145,10 +129,10 @@ def test_the_augmentations_replace_lookups_or_zero_their_poses(world):
     assert float(task._augment(batch, lookups, poses).max()) == 0
 
 
-def test_bad_multi_frame_configs_are_refused(world):
+def test_bad_multi_frame_configs_are_refused(world_paths):
     def task(*overrides):
         return MultiFrameDepthTask(
-            config_to_dict(load_config("manydepth_tiny", [*_paths(world), *overrides]))
+            config_to_dict(load_config("manydepth_tiny", [*world_paths, *overrides]))
         )
 
     with pytest.raises(ConfigError, match="single-frame net"):

@@ -2,7 +2,6 @@
 stereo, evaluation, the demo in a reduced form."""
 
 import json
-from pathlib import Path
 
 import pytest
 import yaml
@@ -10,30 +9,14 @@ import yaml
 from hybriddepth.cli import main
 from hybriddepth.config import load_config
 from hybriddepth.data.kitti import export_ground_truth
-from hybriddepth.data.synthetic import generate_world, resolve_config
 from hybriddepth.errors import ConfigError, DataError
 from hybriddepth.eval import evaluate_checkpoint
 from hybriddepth.train.task import SelfSupervisedDepthTask
 
 
-@pytest.fixture(scope="module")
-def world(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("world")
-    generate_world(out, resolve_config("tiny", seed=1, stereo=True), progress=False)
-    return out
-
-
-def _paths(world: Path) -> list[str]:
-    return [
-        f"data.data_path={world / 'kitti'}",
-        f"data.train_split={world / 'splits/synthetic/train_files.txt'}",
-        f"data.val_split={world / 'splits/synthetic/val_files.txt'}",
-    ]
-
-
-def test_train_cli_writes_run_directory_and_resumes(world, tmp_path):
+def test_train_cli_writes_run_directory_and_resumes(world_paths, tmp_path):
     run = tmp_path / "run"
-    args = ["train", "--config", "tiny", *_paths(world), f"run_dir={run}"]
+    args = ["train", "--config", "tiny", *world_paths, f"run_dir={run}"]
     assert main(args) == 0
     assert (run / "config.yaml").read_text().startswith("# hybrid-depth ")
     saved = yaml.safe_load((run / "config.yaml").read_text())
@@ -53,13 +36,13 @@ def test_train_cli_writes_run_directory_and_resumes(world, tmp_path):
     assert rows and any(line.startswith("1,") for line in rows[1:])  # epoch 1 ran after the resume
 
 
-def test_stereo_and_mixed_training_steps(world, tmp_path):
+def test_stereo_and_mixed_training_steps(world_paths, tmp_path):
     for name, extra in (
         ("ms", ["data.stereo=true"]),
         ("s", ["data.stereo=true", "data.frame_ids=[0]"]),
     ):
         config = load_config(
-            "tiny", [*_paths(world), f"run_dir={tmp_path / name}", "trainer.max_steps=1", *extra]
+            "tiny", [*world_paths, f"run_dir={tmp_path / name}", "trainer.max_steps=1", *extra]
         )
         from hybriddepth.train import train
 
@@ -68,29 +51,29 @@ def test_stereo_and_mixed_training_steps(world, tmp_path):
         assert ((run / "pose_net.safetensors").is_file()) == (name == "ms")
 
 
-def test_bad_training_configs_are_refused(world):
+def test_bad_training_configs_are_refused(world_paths):
     with pytest.raises(ConfigError, match="multiples of 32"):
-        SelfSupervisedDepthTask(_config(world, "data.height=50"))
+        SelfSupervisedDepthTask(_config(world_paths, "data.height=50"))
     with pytest.raises(ConfigError, match="unknown depth net 'monodepth3'"):
-        SelfSupervisedDepthTask(_config(world, "model.depth_net=monodepth3"))
+        SelfSupervisedDepthTask(_config(world_paths, "model.depth_net=monodepth3"))
     with pytest.raises(ConfigError, match="must start with 0"):
-        SelfSupervisedDepthTask(_config(world, "data.frame_ids=[-1,0,1]"))
+        SelfSupervisedDepthTask(_config(world_paths, "data.frame_ids=[-1,0,1]"))
     with pytest.raises(ConfigError, match="nothing to learn"):
-        SelfSupervisedDepthTask(_config(world, "data.frame_ids=[0]"))
+        SelfSupervisedDepthTask(_config(world_paths, "data.frame_ids=[0]"))
     with pytest.raises(ConfigError, match=r"optim\.optimizer .sgd."):
-        SelfSupervisedDepthTask(_config(world, "optim.optimizer=sgd"))
+        SelfSupervisedDepthTask(_config(world_paths, "optim.optimizer=sgd"))
 
 
-def _config(world: Path, *overrides: str) -> dict:
+def _config(world_paths: list[str], *overrides: str) -> dict:
     from hybriddepth.config import config_to_dict
 
-    return config_to_dict(load_config("tiny", [*_paths(world), *overrides]))
+    return config_to_dict(load_config("tiny", [*world_paths, *overrides]))
 
 
-def test_evaluate_cli_and_gt_that_does_not_match_the_split(world, tmp_path):
+def test_evaluate_cli_and_gt_that_does_not_match_the_split(world, world_paths, tmp_path):
     run = tmp_path / "run"
     assert (
-        main(["train", "--config", "tiny", *_paths(world), f"run_dir={run}", "trainer.max_steps=1"])
+        main(["train", "--config", "tiny", *world_paths, f"run_dir={run}", "trainer.max_steps=1"])
         == 0
     )
     split = world / "splits/synthetic/test_files.txt"
@@ -165,7 +148,7 @@ def test_demo_reduced(tmp_path):
     assert summary["models"] == metrics["models"]
 
 
-def test_hybrid_training_step_trains_all_but_the_text_encoder(world):
+def test_hybrid_training_step_trains_all_but_the_text_encoder(world, world_paths):
     """Monodepth2 w/ Hybrid-depth through the same task: the text encoder stays bit-identical
     while tokens, towers, fusion, decoder and pose net all receive gradients."""
     import torch
@@ -173,7 +156,7 @@ def test_hybrid_training_step_trains_all_but_the_text_encoder(world):
 
     from hybriddepth.data.kitti import KittiRawDataset, read_split_file
 
-    config = _config(world, "model.depth_net=hybrid_tiny", "model.depth_args={}")
+    config = _config(world_paths, "model.depth_net=hybrid_tiny", "model.depth_args={}")
     task = SelfSupervisedDepthTask(config)
     entries = read_split_file(world / "splits/synthetic/train_files.txt")[:2]
     batch = default_collate(

@@ -28,6 +28,8 @@ matches the lookup frames, and ``forward_matching`` also returns what the traini
 
 from __future__ import annotations
 
+import abc
+import inspect
 from typing import NamedTuple
 
 import torch
@@ -249,7 +251,7 @@ class Matching(NamedTuple):
     confidence: Tensor  # 1 where every bin was measured (the cost volume is kept there), else 0
 
 
-class MultiFrameDepthNet(nn.Module):
+class MultiFrameDepthNet(nn.Module, abc.ABC):
     """A depth net that matches previous frames in a cost volume on its stride-4 features.
 
     Subclasses give ``stem(images) -> [maps..., stride-4 map]`` and ``decode(stem_maps, matched,
@@ -272,11 +274,13 @@ class MultiFrameDepthNet(nn.Module):
             nn.ReLU(inplace=True),
         )
 
+    @abc.abstractmethod
     def stem(self, images: Tensor) -> list[Tensor]:
-        raise NotImplementedError
+        """The encoder up to stride 4: its maps, the stride-4 one (which is matched) last."""
 
+    @abc.abstractmethod
     def decode(self, stem_maps: list[Tensor], matched: Tensor, images: Tensor) -> dict[int, Tensor]:
-        raise NotImplementedError
+        """The rest of the net: the trunk on ``matched``, then the decoder -> disparities."""
 
     def bins(self) -> Tensor:
         """The cost volume's depths, from the tracked range."""
@@ -400,56 +404,38 @@ def manydepth_tiny(num_depth_bins: int = NUM_DEPTH_BINS, binning: str = "linear"
     return ManyDepthResnet(encoder, (8, 8, 16, 16, 32), num_depth_bins, binning)
 
 
-@register_multi_frame_depth_net
-def manydepth_hybrid(
-    num_tokens: int = 256,
-    align: str = "replace",
-    fusion: str = "project",
-    clip_resize: str = "bilinear",
-    use_dino: bool = True,
-    normalise_inputs: bool = True,
-    text_trainable: str = "none",
-    clip_weights: str | None = None,
-    dino_weights: str | None = None,
-    decoder_features: int = 256,
-    freeze_dino: bool = False,
-    num_depth_bins: int = NUM_DEPTH_BINS,
-    binning: str = "linear",
-) -> nn.Module:
-    """ManyDepth w/ Hybrid-depth: CLIP RN50 + DINOv2 ViT-B/14, the cost volume on CLIP's
-    stride-4 map (the options are ``hybrid_rn50_vitb14``'s; ``freeze_dino`` is the authors')."""
-    hybrid = hybrid_rn50_vitb14(
-        num_tokens=num_tokens,
-        align=align,
-        fusion=fusion,
-        clip_resize=clip_resize,
-        use_dino=use_dino,
-        normalise_inputs=normalise_inputs,
-        text_trainable=text_trainable,
-        clip_weights=clip_weights,
-        dino_weights=dino_weights,
-        decoder_features=decoder_features,
-    )
-    return ManyDepthHybridNet(hybrid, num_depth_bins, binning, freeze_dino)
+def _multi_frame_hybrid(name: str, single_frame, doc: str):
+    """A registered multi-frame builder ``name`` around the Hybrid-depth builder
+    ``single_frame``: its options (but ``use_clip``: CLIP is what is matched) and the matching
+    ones, so that the two nets take the same options under the same names."""
+
+    def build(
+        freeze_dino: bool = False,
+        num_depth_bins: int = NUM_DEPTH_BINS,
+        binning: str = "linear",
+        **options,
+    ) -> nn.Module:
+        return ManyDepthHybridNet(single_frame(**options), num_depth_bins, binning, freeze_dino)
+
+    own = list(inspect.signature(build).parameters.values())[:-1]
+    shared = [
+        p for p in inspect.signature(single_frame).parameters.values() if p.name != "use_clip"
+    ]
+    build.__signature__ = inspect.Signature(shared + own)  # what the registry checks options by
+    build.__name__ = build.__qualname__ = name
+    build.__doc__ = doc
+    return register_multi_frame_depth_net(build)
 
 
-@register_multi_frame_depth_net
-def manydepth_hybrid_tiny(
-    num_tokens: int = 16,
-    align: str = "replace",
-    fusion: str = "project",
-    use_dino: bool = True,
-    decoder_features: int = 16,
-    freeze_dino: bool = False,
-    num_depth_bins: int = NUM_DEPTH_BINS,
-    binning: str = "linear",
-) -> nn.Module:
-    """A tiny ManyDepth w/ Hybrid-depth (``hybrid_tiny``'s towers) for tests and quick demos."""
-    hybrid = hybrid_tiny(
-        num_tokens=num_tokens,
-        align=align,
-        fusion=fusion,
-        use_dino=use_dino,
-        decoder_features=decoder_features,
-    )
-    return ManyDepthHybridNet(hybrid, num_depth_bins, binning, freeze_dino)
+manydepth_hybrid = _multi_frame_hybrid(
+    "manydepth_hybrid",
+    hybrid_rn50_vitb14,
+    """ManyDepth w/ Hybrid-depth: CLIP RN50 + DINOv2 ViT-B/14 with the cost volume on CLIP's
+    stride-4 map; ``hybrid_rn50_vitb14``'s options, and ``freeze_dino`` (the authors'),
+    ``num_depth_bins``, ``binning``.""",
+)
+manydepth_hybrid_tiny = _multi_frame_hybrid(
+    "manydepth_hybrid_tiny",
+    hybrid_tiny,
+    "A tiny ManyDepth w/ Hybrid-depth (``hybrid_tiny``'s towers) for tests and quick demos.",
+)
