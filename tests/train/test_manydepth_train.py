@@ -147,3 +147,21 @@ def test_bad_multi_frame_configs_are_refused(world_paths):
         task("multi.freeze_epoch=-1")
     with pytest.raises(ConfigError, match="unknown config key"):
         load_config("manydepth_tiny", ["multi.freeze_epochs=3"])
+
+
+def test_plain_ddp_is_refused_before_training_when_the_teacher_will_freeze(world_paths, tmp_path):
+    # Lightning's DDP relaunches the command line in each process: run the real CLI.
+    import subprocess
+    import sys
+
+    command = [sys.executable, "-m", "hybriddepth.cli", "train", "--config", "manydepth_tiny"]
+    overrides = ["trainer.devices=2", "trainer.strategy=ddp", "multi.freeze_epoch=1"]
+    done = subprocess.run(
+        [*command, *world_paths, f"run_dir={tmp_path / 'run'}", "optim.epochs=2", *overrides],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 2, done.stderr[-2000:]
+    assert "trainer.strategy=ddp_find_unused_parameters_true" in done.stderr
+    assert not (tmp_path / "run/depth_net.safetensors").exists()

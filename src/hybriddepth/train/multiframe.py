@@ -106,7 +106,19 @@ class MultiFrameDepthTask(SelfSupervisedDepthTask):
         self.pose_net.requires_grad_(trains)
 
     def on_fit_start(self) -> None:
-        self._set_teacher_training(self.current_epoch < self.config.multi.freeze_epoch)
+        freeze = self.config.multi.freeze_epoch
+        wrapped = self.trainer.strategy.model
+        if (
+            isinstance(wrapped, torch.nn.parallel.DistributedDataParallel)
+            and not wrapped.find_unused_parameters
+            and freeze < self.trainer.max_epochs
+        ):
+            raise ConfigError(
+                f"DDP with multi.freeze_epoch={freeze}: once frozen, the teacher and pose net get "
+                "no gradients, which plain DDP refuses; train with "
+                "trainer.strategy=ddp_find_unused_parameters_true"
+            )
+        self._set_teacher_training(self.current_epoch < freeze)
 
     def on_train_epoch_start(self) -> None:
         multi = self.config.multi
