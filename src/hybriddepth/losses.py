@@ -190,9 +190,9 @@ def monodepth2_loss(
 
     terms = {}
     for scale, disp in sorted(disps.items()):
-        _, depth = disp_to_depth(_upsample(disp, target), min_depth, max_depth)
-        warped = [warp(src, depth, T, K, inv_K) for src, T in zip(sources, poses, strict=True)]
-        reprojection = torch.cat([photometric_error(image, target) for image in warped], dim=1)
+        _, warped, reprojection = _reproject(
+            disp, target, sources, poses, K, inv_K, min_depth, max_depth
+        )
         per_pixel, warp_chosen = min_reprojection(reprojection, identity, generator)
         terms[scale] = _ScaleTerms(
             photometric=per_pixel.mean(),
@@ -216,13 +216,9 @@ class ManyDepthLoss(TypedDict):
 
     loss: Tensor  # total to minimise (differentiable)
     photometric: Tensor  # masked mean of the min-reprojection error, mean over scales
-    consistency: (
-        Tensor  # |depth - teacher depth| where the reprojection is masked, mean over scales
-    )
+    consistency: Tensor  # |depth - teacher's| off the mask, mean over scales
     smoothness: Tensor  # unweighted edge-aware smoothness, mean over scales
-    reprojection_fraction: (
-        Tensor  # fraction of pixels whose reprojection counts, scale 0 (detached)
-    )
+    reprojection_fraction: Tensor  # share of pixels in the mask, scale 0 (detached)
     depth: dict[int, Tensor]  # scale -> (B, 1, H, W) depth at the full resolution
     warped: dict[int, Tensor]  # source index -> (B, 3, H, W) warped at scale 0 (detached)
 
@@ -267,11 +263,11 @@ def manydepth_loss(
     totals, photometric, consistency, smoothness, depths = [], [], [], [], {}
     fraction, warped_0 = None, []
     for scale, disp in sorted(disps.items()):
-        _, depth = disp_to_depth(_upsample(disp, target), min_depth, max_depth)
+        depth, warped, errors = _reproject(
+            disp, target, sources, poses, K, inv_K, min_depth, max_depth
+        )
         depths[scale] = depth
-        warped = [warp(src, depth, T, K, inv_K) for src, T in zip(sources, poses, strict=True)]
-        errors = [photometric_error(image, target) for image in warped]
-        reprojection = torch.cat(errors, dim=1).min(dim=1, keepdim=True).values
+        reprojection = errors.min(dim=1, keepdim=True).values
         if mask is not None:
             use = mask.to(reprojection.dtype)
         elif identity is not None:
@@ -309,6 +305,23 @@ class _ScaleTerms(NamedTuple):
     smoothness: Tensor  # scalar, unweighted
     warp_chosen: Tensor  # (B, H, W) bool
     warped: list[Tensor]  # per source, (B, 3, H, W)
+
+
+def _reproject(
+    disp: Tensor,
+    target: Tensor,
+    sources: Sequence[Tensor],
+    poses: Sequence[Tensor],
+    K: Tensor,
+    inv_K: Tensor,
+    min_depth: float,
+    max_depth: float,
+) -> tuple[Tensor, list[Tensor], Tensor]:
+    """One scale's view synthesis: the disparity upsampled to the target's size as depth
+    (B, 1, H, W), every source warped by it, and their photometric errors (B, S, H, W)."""
+    _, depth = disp_to_depth(_upsample(disp, target), min_depth, max_depth)
+    warped = [warp(src, depth, T, K, inv_K) for src, T in zip(sources, poses, strict=True)]
+    return depth, warped, torch.cat([photometric_error(w, target) for w in warped], dim=1)
 
 
 def _check_inputs(disps: Mapping[int, Tensor], sources: Sequence, poses: Sequence) -> None:

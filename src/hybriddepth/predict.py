@@ -58,7 +58,7 @@ from hybriddepth.errors import ConfigError, DataError
 from hybriddepth.eval.protocol import STEREO_SCALE_FACTOR, post_process_disparity
 from hybriddepth.geometry import disp_to_depth
 from hybriddepth.models import is_multi_frame
-from hybriddepth.models.manydepth import infer_with_lookups
+from hybriddepth.models.manydepth import MATCHING_SCALE, infer_with_lookups
 
 ImageLike = Image.Image | np.ndarray | torch.Tensor | str | os.PathLike
 BUNDLE_CONFIG, BUNDLE_WEIGHTS, BUNDLE_ONNX = "config.json", "model.safetensors", "model.onnx"
@@ -173,6 +173,10 @@ class DepthPredictor:
             return [[] for _ in range(count)]
         if not self.multi_frame:
             raise ConfigError(f"{self.name} is a single-frame net: it takes no previous frame")
+        if not single and not isinstance(previous, (list, tuple)):
+            raise ConfigError(
+                "for several images, give previous as a list: one frame (or None) each"
+            )
         per_image = [previous] if single else list(previous)
         if len(per_image) != count:
             raise ConfigError(f"give one previous frame per image: {len(per_image)} for {count}")
@@ -203,7 +207,7 @@ class DepthPredictor:
         self, intrinsics: dict[str, float | bool] | None, sizes: list[tuple[int, int]]
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, 4, 4) K and its inverse in pixels of the net's stride-4 grid, per image."""
-        grid_w, grid_h = self.width // 4, self.height // 4
+        grid_w, grid_h = self.width // 2**MATCHING_SCALE, self.height // 2**MATCHING_SCALE
         matrices = []
         for height, width in sizes:
             if intrinsics is None:

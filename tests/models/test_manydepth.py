@@ -36,15 +36,16 @@ def test_linear_and_inverse_bins():
 
 def test_the_tracker_follows_the_teacher_with_the_reference_average():
     tracker = DepthBinTracker()
-    assert (float(tracker.min_depth), float(tracker.max_depth)) == (0.1, 10.0)
+    assert (float(tracker.min_depth), float(tracker.max_depth)) == pytest.approx((0.1, 10.0))
+    assert tracker.min_depth.dtype == torch.float32  # every device, MPS included, has float32
     depth = torch.full((2, 1, 4, 6), 5.0)
     depth[0, 0, 0, 0], depth[1, 0, 0, 0] = 3.0, 1.0  # per-image minima 3 and 1: mean 2
     depth[0, 0, 1, 1] = 7.0  # per-image maxima 7 and 5: mean 6
     tracker.update(depth)
     assert float(tracker.min_depth) == pytest.approx(0.99 * 0.1 + 0.01 * 2 * 0.9)
     assert float(tracker.max_depth) == pytest.approx(0.99 * 10 + 0.01 * 6 * 1.1)
-    tracker.update(torch.full((1, 1, 2, 2), 0.05))  # below the floor: the floor counts
-    assert float(tracker.min_depth) == pytest.approx(0.99 * (0.99 * 0.1 + 0.01 * 1.8) + 0.01 * 0.1)
+    tracker.update(torch.full((1, 1, 2, 2), 0.05), floor=0.2)  # below the floor: the floor counts
+    assert float(tracker.min_depth) == pytest.approx(0.99 * (0.99 * 0.1 + 0.01 * 1.8) + 0.01 * 0.2)
     # the range is part of the state: checkpoints keep it
     restored = DepthBinTracker()
     restored.load_state_dict(tracker.state_dict())
@@ -207,7 +208,8 @@ def test_a_multi_frame_net_honours_the_depth_net_contract(name):
     assert matching.confidence.shape == (2, 16, 48) and float(matching.confidence.max()) == 0
     assert torch.all(matching.lowest_cost_depth == net.bins()[0])
     keys = net.state_dict()
-    assert keys["tracker.min_depth"].item() == 0.1 and keys["tracker.max_depth"].item() == 10.0
+    assert keys["tracker.min_depth"].item() == pytest.approx(0.1)
+    assert keys["tracker.max_depth"].item() == pytest.approx(10.0)
 
 
 def test_the_tracked_bin_range_is_saved_and_restored_with_the_net(tmp_path):
@@ -220,7 +222,7 @@ def test_the_tracked_bin_range_is_saved_and_restored_with_the_net(tmp_path):
         tmp_path / "net.safetensors", net, "depth", "manydepth_tiny", {"binning": "inverse"}
     )
     loaded, _ = load_network(path)
-    assert loaded.tracker.min_depth.item() == net.tracker.min_depth.item() != 0.1
+    assert loaded.tracker.min_depth.item() == net.tracker.min_depth.item() != pytest.approx(0.1)
     assert torch.equal(loaded.bins(), net.bins())
     assert loaded.bins()[0] > 0.1  # the moved range, inverse-spaced
     with pytest.raises(ConfigError, match="binning"):
@@ -328,3 +330,15 @@ def test_full_size_multi_frame_nets_match_the_previous_frame_at_640x192(name, st
     }
     assert matching.confidence.shape == matching.lowest_cost_depth.shape == (1, 48, 160)
     assert 0 < float(matching.confidence.mean()) < 1
+
+
+def test_the_cost_volume_stays_float32_under_bf16_autocast(frames):
+    # under autocast the bins and the geometry would otherwise be rounded to bf16
+    bins = depth_bins(1.0, 80.0, 96, "inverse")
+    current, previous = frames["current"].bfloat16(), frames["previous"].bfloat16()
+    args = (frames["pose"][None, None], frames["K"][None], frames["inv_K"][None], bins)
+    exact = cost_volume(current[None].float(), previous[None, None].float(), *args)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        mixed = cost_volume(current[None], previous[None, None], *args)
+    assert mixed[0].dtype == torch.float32
+    assert torch.equal(mixed[0], exact[0]) and torch.equal(mixed[1], exact[1])

@@ -54,7 +54,11 @@ def test_the_teacher_and_pose_net_freeze_and_the_schedule_restarts(world_paths, 
         )
         for e in epochs
     ]
-    assert ranges[0] != (0.1, 10.0) and ranges[1] != ranges[0] and ranges[2] == ranges[1]
+    assert (
+        ranges[0] != pytest.approx((0.1, 10.0))
+        and ranges[1] != ranges[0]
+        and ranges[2] == ranges[1]
+    )
     saved = load_file(str(run / "depth_net.safetensors"))
     assert saved["tracker.max_depth"].item() == ranges[2][1]
     # StepLR x0.1 each epoch, started again at the freeze epoch (the reference's new optimiser)
@@ -72,6 +76,8 @@ def test_the_teacher_and_pose_net_freeze_and_the_schedule_restarts(world_paths, 
         max(float(s["step"]) for s in e["optimizer_states"][0]["state"].values()) for e in epochs
     ]
     assert steps[0] > 0 and steps[1] == 2 * steps[0] and steps[2] == steps[0]
+    # the checkpoint says the restart happened, so resuming inside epoch 2 would not repeat it
+    assert [e["optimizer_restarted"] for e in epochs] == [False, False, True]
     assert (
         main(
             [*args, "--resume", "optim.epochs=4", "optim.lr_step_epochs=1", "multi.freeze_epoch=2"]
@@ -82,15 +88,31 @@ def test_the_teacher_and_pose_net_freeze_and_the_schedule_restarts(world_paths, 
     assert resumed["state_dict"]["depth_net.tracker.max_depth"].item() == ranges[2][1]
 
 
-def test_a_teacher_frozen_from_the_start_keeps_the_initial_range(world_paths, tmp_path):
+def test_a_teacher_frozen_from_the_start_keeps_its_weights_and_the_initial_range(
+    world_paths, tmp_path, write_depth_net
+):
     # The reference initialises its tracker only when the teacher trains, so this fails there.
-    config = load_config(
-        "manydepth_tiny",
-        [*world_paths, f"run_dir={tmp_path / 'run'}", "multi.freeze_epoch=0", "optim.epochs=1"],
-    )
-    run = train(config)
+    teacher = tmp_path / "mono" / "depth_net.safetensors"
+    write_depth_net(teacher, "monodepth2_tiny")
+    overrides = [*world_paths, f"run_dir={tmp_path / 'run'}", "multi.freeze_epoch=0"]
+    run = train(load_config("manydepth_tiny", [*overrides, f"model.teacher_from={teacher.parent}"]))
     saved = load_file(str(run / "depth_net.safetensors"))
-    assert (saved["tracker.min_depth"].item(), saved["tracker.max_depth"].item()) == (0.1, 10.0)
+    assert saved["tracker.min_depth"].item() == pytest.approx(0.1)
+    assert saved["tracker.max_depth"].item() == pytest.approx(10.0)
+    given, kept = load_file(str(teacher)), load_file(str(run / "teacher_net.safetensors"))
+    weights = [k for k in given if k.endswith("conv.weight") or k.endswith("conv1.weight")]
+    assert weights and all(torch.equal(given[k], kept[k]) for k in weights)
+    # a resume takes the teacher from the checkpoint: the file it started from may be gone
+    teacher.unlink()
+    resumed = train(
+        load_config(
+            "manydepth_tiny", [*overrides, "optim.epochs=2", f"model.teacher_from={teacher.parent}"]
+        ),
+        resume=True,
+    )
+    assert (resumed / "checkpoints/epoch01.ckpt").is_file()
+    with pytest.raises(ConfigError, match=r"model\.teacher_from"):
+        MultiFrameDepthTask(config_to_dict(load_config("manydepth_tiny", overrides)))
 
 
 @pytest.mark.parametrize(

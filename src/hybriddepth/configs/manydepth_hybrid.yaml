@@ -3,7 +3,9 @@
 # decoder; started from the stage-1 checkpoint (`hybrid-depth coarse --config coarse` first).
 # The paper's stage-2 schedule (AdamW 1e-4, batch 16, 10 epochs, StepLR) with ManyDepth's
 # machinery and its R18 teacher and pose net; the paper gives no freeze epoch, so the teacher
-# and pose freeze at 8 of 10, the reference's three quarters (15 of 20).
+# and pose freeze at 8 of 10, the reference's three quarters (15 of 20). The paper's StepLR
+# decays at 8 as it does for Monodepth2 w/ Hybrid-depth: the reference's restart of the optimiser
+# at the freeze (which would keep the rate at 1e-4) is off.
 base: manydepth_r18
 name: manydepth_hybrid
 data:
@@ -14,6 +16,7 @@ model:
   init_from: runs/coarse/stage1.safetensors
 multi:
   freeze_epoch: 8
+  restart_optimizer_at_freeze: false
 optim:
   optimizer: adamw
   lr: 1.0e-4

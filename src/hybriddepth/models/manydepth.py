@@ -44,51 +44,56 @@ from hybriddepth.models.resnet import ResnetEncoder
 
 BINNINGS = ("linear", "inverse")
 NUM_DEPTH_BINS = 96
-MATCHING_SCALE = 2  # the image pyramid's scale of the cost volume's grid (stride 4): its K
+MATCHING_SCALE = 2  # the image pyramid's scale of the cost volume's grid (stride 2**2 = 4)
 BORDER = 2.0  # pixels of the matching grid masked at every border (ResNet's zero padding)
 MISSING_COST = 100.0  # stands for "no cost" when the lowest cost is looked for
 
 
 def depth_bins(
-    min_depth: float, max_depth: float, num_bins: int = NUM_DEPTH_BINS, binning: str = "linear"
+    min_depth: float | Tensor,
+    max_depth: float | Tensor,
+    num_bins: int = NUM_DEPTH_BINS,
+    binning: str = "linear",
 ) -> Tensor:
     """``num_bins`` increasing depths from ``min_depth`` to ``max_depth``, evenly spaced in depth
-    ("linear") or in inverse depth ("inverse")."""
+    ("linear") or in inverse depth ("inverse"); on the device of tensor bounds (0-d)."""
     if binning not in BINNINGS:
         raise ConfigError(f"depth binning {binning!r}: choose one of {BINNINGS}")
-    if not 0 < min_depth < max_depth:
+    if not isinstance(min_depth, Tensor) and not 0 < min_depth < max_depth:
         raise ConfigError(
             f"depth bins need 0 < min_depth < max_depth, got {min_depth}, {max_depth}"
         )
+    low, high = (torch.as_tensor(d, dtype=torch.float64) for d in (min_depth, max_depth))
+    steps = torch.linspace(0.0, 1.0, num_bins, dtype=torch.float64, device=low.device)
     if binning == "linear":
-        return torch.linspace(min_depth, max_depth, num_bins, dtype=torch.float64).float()
-    inverse = torch.linspace(1 / max_depth, 1 / min_depth, num_bins, dtype=torch.float64)
-    return (1 / inverse).flip(0).float()
+        return (low + (high - low) * steps).float()
+    return (1 / (1 / high + (1 / low - 1 / high) * steps)).flip(0).float()
 
 
 class DepthBinTracker(nn.Module):
     """The cost volume's depth range, adapted to the teacher's predictions during training.
 
-    ``update(depth)`` takes the teacher's (B, 1, H, W) depth: the batch mean of each image's
-    minimum and maximum, widened by 10% (the minimum no lower than ``floor``), enters a moving
-    average with weight 0.01. The range starts at [0.1, 10] as in the reference.
+    ``update(depth, floor)`` takes the teacher's (B, 1, H, W) depth: the batch mean of each
+    image's minimum and maximum, widened by 10% (the minimum no lower than ``floor``, the
+    training's minimum depth), enters a moving average with weight 0.01. The range starts at
+    [0.1, 10] as in the reference. Float32 buffers (every device has them); no host sync.
     """
 
-    def __init__(self, min_depth: float = 0.1, max_depth: float = 10.0, floor: float = 0.1):
+    def __init__(self, min_depth: float = 0.1, max_depth: float = 10.0):
         super().__init__()
-        self.floor = floor
-        self.register_buffer("min_depth", torch.tensor(float(min_depth), dtype=torch.float64))
-        self.register_buffer("max_depth", torch.tensor(float(max_depth), dtype=torch.float64))
+        self.register_buffer("min_depth", torch.tensor(float(min_depth)))
+        self.register_buffer("max_depth", torch.tensor(float(max_depth)))
 
     @torch.no_grad()
-    def update(self, depth: Tensor) -> None:
-        batch_min = float(depth.detach().amin(dim=(-2, -1)).mean())
-        batch_max = float(depth.detach().amax(dim=(-2, -1)).mean())
-        self.min_depth.mul_(0.99).add_(0.01 * max(self.floor, batch_min * 0.9))
+    def update(self, depth: Tensor, floor: float = 0.1) -> None:
+        depth = depth.detach().float()
+        batch_min = depth.amin(dim=(-2, -1)).mean()
+        batch_max = depth.amax(dim=(-2, -1)).mean()
+        self.min_depth.mul_(0.99).add_(0.01 * torch.clamp(batch_min * 0.9, min=floor))
         self.max_depth.mul_(0.99).add_(0.01 * batch_max * 1.1)
 
     def bins(self, num_bins: int = NUM_DEPTH_BINS, binning: str = "linear") -> Tensor:
-        return depth_bins(float(self.min_depth), float(self.max_depth), num_bins, binning)
+        return depth_bins(self.min_depth, self.max_depth, num_bins, binning)
 
 
 def cost_volume(
@@ -105,16 +110,24 @@ def cost_volume(
         bins: (D,) hypothesised depths.
 
     Returns:
-        ``(cost, missing)``, both (B, D, h, w): the mean over lookup frames of the mean absolute
-        feature difference, where the warped point lands at least 2 pixels inside the lookup grid
-        and the current pixel lies 2 pixels inside its grid; ``missing`` marks the pixels and
-        depths no lookup frame measured, whose cost is set to the pixel's largest cost.
+        ``(cost, missing)``, both (B, D, h, w), float32 (also under autocast): the mean over
+        lookup frames of the mean absolute feature difference, where the warped point lands in
+        [2, w - 2] x [2, h - 2] of the lookup grid (the reference's bounds) and the current
+        pixel lies 2 pixels inside its grid; ``missing`` marks the pixels and depths no lookup
+        frame measured, whose cost is set to the pixel's largest cost.
     """
+    with torch.autocast(current.device.type, enabled=False):  # geometry and costs in float32
+        return _cost_volume(current.float(), lookups.float(), poses.float(), K, inv_K, bins)
+
+
+def _cost_volume(current, lookups, poses, K, inv_K, bins) -> tuple[Tensor, Tensor]:
     batch, num_lookups, _, height, width = lookups.shape
     num_bins = len(bins)
     depths = bins.to(current)[:, None, None, None].expand(num_bins, 1, height, width)
+    K, inv_K = K.float(), inv_K.float()
+    edge = int(BORDER)
     inner = torch.zeros(height, width, device=current.device, dtype=current.dtype)
-    inner[2:-2, 2:-2] = 1.0
+    inner[edge:-edge, edge:-edge] = 1.0
     volumes, masks = [], []
     for b in range(batch):
         total = current.new_zeros(num_bins, height, width)
@@ -262,7 +275,6 @@ class MultiFrameDepthNet(nn.Module, abc.ABC):
 
     input_multiple = 32
     num_scales = NUM_SCALES
-    matching_stride = 4
 
     def __init__(self, matching_channels: int, num_depth_bins: int, binning: str):
         super().__init__()

@@ -12,7 +12,8 @@ Each step, as the reference (Watson et al., CVPR 2021) does it:
 4. the multi-frame net matches the lookups; its reprojection loss counts where every depth bin
    was measured and the lowest-cost depth agrees with the teacher's within 100% (the motion
    mask), and elsewhere the consistency loss pulls its depth to the teacher's;
-5. while the teacher trains, the cost volume's depth range follows the teacher's depths.
+5. while the teacher trains, the cost volume's depth range follows the teacher's depths, floored
+   at ``model.min_depth`` (on training batches only; the reference's also on validation ones).
 
 From ``multi.freeze_epoch`` on, the teacher and the pose net are frozen (no gradients; their
 BatchNorm keeps training statistics, as in the reference), and with
@@ -83,22 +84,32 @@ class MultiFrameDepthTask(SelfSupervisedDepthTask):
             raise ConfigError("multi.static_camera_prob + multi.zero_pose_prob must be at most 1")
         if multi.freeze_epoch < 0:
             raise ConfigError(f"multi.freeze_epoch={multi.freeze_epoch}: give an epoch >= 0")
+        if multi.freeze_epoch == 0 and not model.teacher_from:
+            raise ConfigError(
+                "multi.freeze_epoch=0 never trains the teacher and pose net: start them from a "
+                "trained single-frame run with model.teacher_from=<run directory>"
+            )
         self.lookup_ids = lookup_frame_ids(multi.num_matching_frames)
         # Lookups the loss does not use may be missing (at a drive's start): black, zero pose.
         self.optional_frames = tuple(i for i in self.lookup_ids if i not in self.frame_ids)
         self.loaded_ids = (*self.frame_ids, *self.optional_frames)
         self.teacher = create_depth_net(model.teacher_net, **model.teacher_args)
-        if model.teacher_from:
-            self._start_teacher_from(model)
         self.teacher_trains = True
+        self.optimizer_restarted = False  # the reference's new optimiser at the freeze epoch
 
-    def _start_teacher_from(self, model) -> None:
+    def _start_teacher_from(self, source: str) -> None:
         """The teacher (and the pose net, when the run has one) from a single-frame run."""
-        depth_file = resolve_network_file(model.teacher_from, "depth")
+        model = self.config.model
+        depth_file = resolve_network_file(source, "depth")
         load_network_into(self.teacher, depth_file, "depth", model.teacher_net)
         pose_file = depth_file.parent / POSE_FILE
         if pose_file.is_file():
             load_network_into(self.pose_net, pose_file, "pose", model.pose_net)
+            self.print(f"teacher and pose net start from {depth_file.parent}")
+        else:
+            self.print(
+                f"teacher starts from {depth_file}; the pose net from scratch (no {POSE_FILE})"
+            )
 
     def _set_teacher_training(self, trains: bool) -> None:
         self.teacher_trains = trains
@@ -118,16 +129,25 @@ class MultiFrameDepthTask(SelfSupervisedDepthTask):
                 "no gradients, which plain DDP refuses; train with "
                 "trainer.strategy=ddp_find_unused_parameters_true"
             )
-        self._set_teacher_training(self.current_epoch < freeze)
+        if self.config.model.teacher_from and self.trainer.ckpt_path is None:
+            self._start_teacher_from(self.config.model.teacher_from)  # (a resume restores it)
 
     def on_train_epoch_start(self) -> None:
         multi = self.config.multi
-        frozen = self.current_epoch >= multi.freeze_epoch
-        if frozen and self.teacher_trains:
+        at_freeze = self.current_epoch == multi.freeze_epoch
+        if at_freeze:
             self.print(f"epoch {self.current_epoch}: freezing the teacher and the pose net")
-        self._set_teacher_training(not frozen)
-        if multi.restart_optimizer_at_freeze and 0 < multi.freeze_epoch == self.current_epoch:
+        self._set_teacher_training(self.current_epoch < multi.freeze_epoch)
+        restart = multi.restart_optimizer_at_freeze and multi.freeze_epoch > 0
+        if restart and at_freeze and not self.optimizer_restarted:  # once, not again on a resume
             self.optimizers(use_pl_optimizer=False).state.clear()  # fresh moments, as a new Adam
+            self.optimizer_restarted = True
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        checkpoint["optimizer_restarted"] = self.optimizer_restarted
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        self.optimizer_restarted = bool(checkpoint.get("optimizer_restarted", False))
 
     def configure_optimizers(self):
         multi = self.config.multi
@@ -225,8 +245,8 @@ class MultiFrameDepthTask(SelfSupervisedDepthTask):
         losses["teacher_photometric"] = teacher["photometric"].detach()
         if self.teacher_trains:
             losses["loss"] = losses["loss"] + teacher["loss"]
-            if self.training:
-                self.depth_net.tracker.update(teacher["depth"][0])
-        losses["min_depth_bin"] = float(self.depth_net.tracker.min_depth)
-        losses["max_depth_bin"] = float(self.depth_net.tracker.max_depth)
+            if self.training:  # (the reference also updates it on its validation batches)
+                self.depth_net.tracker.update(teacher["depth"][0], model.min_depth)
+        losses["min_depth_bin"] = self.depth_net.tracker.min_depth
+        losses["max_depth_bin"] = self.depth_net.tracker.max_depth
         return losses, disps
