@@ -102,6 +102,7 @@ class TrainerConfig:
     log_every_n_steps: int = 50
     image_log_every_n_steps: int = 250  # TensorBoard image panels
     progress_bar: bool = True
+    max_nonfinite_steps: int = 5  # skipped non-finite steps in a row before the run stops
 
 
 class _Run:

@@ -15,3 +15,7 @@ class DataError(HybridDepthError, ValueError):
 
 class ConfigError(HybridDepthError, ValueError):
     """A configuration value or command-line option is invalid."""
+
+
+class TrainingError(HybridDepthError, RuntimeError):
+    """Training cannot go on (e.g. non-finite gradients step after step); a checkpoint is kept."""

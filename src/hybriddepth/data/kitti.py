@@ -694,6 +694,10 @@ class _KittiDataset(Dataset, abc.ABC):
     def __len__(self) -> int:
         return len(self._samples)
 
+    def describe(self, index: int) -> str:
+        """Sample ``index`` as its split line, for messages."""
+        return str(self._samples[index].entry)
+
     def frames_present(self) -> np.ndarray:
         """(N, F) bool: which of each sample's frames are on disk (only optional ones may not be)."""
         return np.array([[path is not None for path in s.images] for s in self._samples], bool)

@@ -84,6 +84,10 @@ class LanePatchDataset(Dataset):
     def __len__(self) -> int:
         return len(self.samples)
 
+    def describe(self, index: int) -> str:
+        """Sample ``index`` as its image's ``raw_file``, for messages."""
+        return self.images.labels[self.samples[index]].raw_file
+
     def __getitem__(self, index: int) -> dict[str, Any]:
         """Returns ``"views"`` float32 (2, 3, H, W) in [0, 1], ``"points"`` float32 (L, N, 2) of
         (x, y) in input pixels, ``"depths"`` float32 (L, N) in metres (NaN where unknown) and

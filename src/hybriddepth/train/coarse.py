@@ -37,7 +37,7 @@ from hybriddepth.models.coarse import (
     rank_prompts,
 )
 from hybriddepth.train.data import make_loader
-from hybriddepth.train.run import make_trainer, start_run
+from hybriddepth.train.run import fit, make_trainer, start_run
 from hybriddepth.train.task import build_optimizers, check_optim, log_losses
 from hybriddepth.viz import plot_similarity_matrix
 
@@ -253,9 +253,7 @@ def train_coarse(config: CoarseConfig, resume: bool = False) -> Path:
     elif config.data.val_labels and last is None:
         trainer.validate(task, datamodule=datamodule, verbose=False)
         before = task.val_metrics
-    trainer.fit(
-        task, datamodule=datamodule, ckpt_path=str(last) if last else None, weights_only=True
-    )
+    fit(trainer, task, datamodule, last)
     after = task.val_metrics
     if trainer.is_global_zero:
         summary = {"untrained": _finite(before), "trained": _finite(after)}  # None: unmeasured

@@ -8,12 +8,14 @@ from pathlib import Path
 import lightning as L
 from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 
 from hybriddepth.checkpoint import DEPTH_FILE, POSE_FILE, TEACHER_FILE, save_network
 from hybriddepth.config import CoarseConfig, RunConfig, config_to_dict, save_config
-from hybriddepth.errors import ConfigError
+from hybriddepth.errors import ConfigError, TrainingError
 from hybriddepth.models import is_multi_frame
 from hybriddepth.train.data import KittiDataModule
+from hybriddepth.train.faults import CheckpointOnInterrupt, NonFiniteGuard, RandomState
 from hybriddepth.train.multiframe import MultiFrameDepthTask
 from hybriddepth.train.task import SelfSupervisedDepthTask
 
@@ -116,8 +118,13 @@ def start_run(config: RunConfig | CoarseConfig, resume: bool) -> Path | None:
 
 def make_trainer(config: RunConfig | CoarseConfig, callbacks: list[Callback]) -> L.Trainer:
     """A Lightning trainer as ``config.trainer`` says, logging and checkpointing into the run
-    directory: TensorBoard, CSV, one checkpoint per epoch and ``last.ckpt``, the learning rate."""
+    directory: TensorBoard, CSV, one checkpoint per epoch and ``last.ckpt``, the learning rate;
+    with the random state in every checkpoint, non-finite steps skipped and a checkpoint on
+    SIGTERM (``hybriddepth.train.faults``)."""
     run_dir, t = config.directory, config.trainer
+    if t.max_nonfinite_steps < 1:
+        raise ConfigError(f"trainer.max_nonfinite_steps={t.max_nonfinite_steps}: give 1 or more")
+    checkpoints = run_dir / "checkpoints"
     return L.Trainer(
         default_root_dir=run_dir,
         max_epochs=config.optim.epochs,
@@ -139,7 +146,7 @@ def make_trainer(config: RunConfig | CoarseConfig, callbacks: list[Callback]) ->
         ],
         callbacks=[
             ModelCheckpoint(
-                dirpath=run_dir / "checkpoints",
+                dirpath=checkpoints,
                 filename="epoch{epoch:02d}",
                 auto_insert_metric_name=False,
                 save_last=True,
@@ -147,6 +154,9 @@ def make_trainer(config: RunConfig | CoarseConfig, callbacks: list[Callback]) ->
                 every_n_epochs=1,
             ),
             LearningRateMonitor(logging_interval="epoch"),
+            RandomState(),
+            NonFiniteGuard(checkpoints, t.max_nonfinite_steps),
+            CheckpointOnInterrupt(checkpoints),
             *callbacks,
         ],
     )
@@ -163,10 +173,20 @@ def train(config: RunConfig, resume: bool = False) -> Path:
     multi_frame = is_multi_frame(config.model.depth_net)
     task = (MultiFrameDepthTask if multi_frame else SelfSupervisedDepthTask)(config_to_dict(config))
     trainer = make_trainer(config, [ExportNetworks(config.directory)])
-    trainer.fit(
-        task,
-        datamodule=KittiDataModule(config.data, task.loaded_ids, task.optional_frames),
-        ckpt_path=str(last) if last else None,
-        weights_only=True,
-    )
+    datamodule = KittiDataModule(config.data, task.loaded_ids, task.optional_frames)
+    fit(trainer, task, datamodule, last)
     return config.directory
+
+
+def fit(trainer: L.Trainer, task: L.LightningModule, datamodule, last: Path | None) -> None:
+    """``trainer.fit`` from ``last`` (None: from scratch), checkpoints loaded with weights only; a
+    stop by SIGTERM (its checkpoint written) becomes a ``TrainingError`` saying how to go on."""
+    try:
+        trainer.fit(
+            task, datamodule=datamodule, ckpt_path=str(last) if last else None, weights_only=True
+        )
+    except SIGTERMException as stop:
+        raise TrainingError(
+            f"stopped by SIGTERM at step {trainer.global_step}; "
+            f"{trainer.default_root_dir}/checkpoints/last.ckpt holds it: continue with --resume"
+        ) from stop

@@ -1,0 +1,172 @@
+"""Reliability: fixed-seed determinism on CPU, non-finite steps, interrupted runs."""
+
+import csv
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from hybriddepth.config import load_config
+from hybriddepth.errors import TrainingError
+from hybriddepth.train.run import train
+
+
+def _losses(run: Path) -> list[float]:
+    return _losses_of(run / "csv/version_0/metrics.csv")
+
+
+def _losses_of(path: Path) -> list[float]:
+    with open(path) as f:
+        return [float(row["train/loss"]) for row in csv.DictReader(f) if row.get("train/loss")]
+
+
+@pytest.mark.parametrize("preset", ["tiny", "manydepth_tiny"])
+def test_two_runs_with_one_seed_give_identical_losses_on_cpu(world_paths, tmp_path, preset):
+    runs = [
+        train(
+            load_config(
+                preset,
+                [*world_paths, f"run_dir={tmp_path / str(i)}", "trainer.max_steps=4", "seed=7"],
+            )
+        )
+        for i in range(2)
+    ]
+    first, second = (_losses(run) for run in runs)
+    assert len(first) == 4 and first == second  # bit for bit: augmentation, shuffling, init
+    other = train(
+        load_config(
+            preset, [*world_paths, f"run_dir={tmp_path / 'other'}", "trainer.max_steps=4", "seed=8"]
+        )
+    )
+    assert _losses(other) != first
+
+
+def _poisoned_loss(monkeypatch, bad_steps):
+    """Makes the Monodepth2 loss NaN on the given (0-based) calls."""
+    import hybriddepth.train.task as task_module
+
+    real, calls = task_module.monodepth2_loss, []
+
+    def loss(*args, **kwargs):
+        out = real(*args, **kwargs)
+        if len(calls) in bad_steps:
+            out["loss"] = out["loss"] * float("nan")
+        calls.append(1)
+        return out
+
+    monkeypatch.setattr(task_module, "monodepth2_loss", loss)
+
+
+def test_a_non_finite_step_is_skipped_with_a_warning_naming_its_frames(
+    world_paths, tmp_path, monkeypatch, caplog
+):
+    _poisoned_loss(monkeypatch, {1})
+    config = load_config(
+        "tiny",
+        [*world_paths, f"run_dir={tmp_path / 'run'}", "trainer.max_steps=3", "data.val_split="],
+    )
+    with caplog.at_level("WARNING", logger="hybriddepth.train.faults"):
+        run = train(config)
+    warnings = [r.getMessage() for r in caplog.records if "non-finite" in r.getMessage()]
+    assert len(warnings) == 1 and "step 1: non-finite gradients, step skipped" in warnings[0]
+    assert "2030_01_01/2030_01_01_drive_" in warnings[0]  # the batch's split lines
+    state = load_file(str(run / "depth_net.safetensors"))
+    assert all(torch.isfinite(v).all() for v in state.values())
+
+
+def test_non_finite_steps_in_a_row_stop_the_run_with_a_checkpoint(
+    world_paths, tmp_path, monkeypatch
+):
+    _poisoned_loss(monkeypatch, set(range(100)))
+    run = tmp_path / "run"
+    config = load_config(
+        "tiny",
+        [*world_paths, f"run_dir={run}", "trainer.max_nonfinite_steps=2", "data.val_split="],
+    )
+    with pytest.raises(TrainingError, match="2 steps in a row had non-finite gradients"):
+        train(config)
+    checkpoint = torch.load(run / "checkpoints/last.ckpt", map_location="cpu", weights_only=True)
+    weights = checkpoint["state_dict"]
+    assert all(torch.isfinite(v).all() for v in weights.values())
+    # no step was taken: the optimiser never moved a weight, nor built any state
+    assert not checkpoint["optimizer_states"][0]["state"]
+
+
+def _cli(run: Path, world_paths: list[str], *extra: str) -> list[str]:
+    import sys
+
+    overrides = [
+        f"run_dir={run}",
+        "optim.epochs=6",
+        "data.val_split=",
+        "trainer.progress_bar=false",
+    ]
+    return [
+        sys.executable,
+        "-m",
+        "hybriddepth.cli",
+        "train",
+        "--config",
+        "tiny",
+        *world_paths,
+        *overrides,
+        *extra,
+    ]
+
+
+def _start_and_signal(command: list[str], run: Path, signum: int):
+    """Starts a training process, sends ``signum`` once its first epoch is checkpointed (its
+    ``last.ckpt`` is written after ``epoch00.ckpt``)."""
+    import subprocess
+    import time
+
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = run / "checkpoints/last.ckpt"
+    deadline = time.monotonic() + 240
+    while not first.exists() and process.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    process.send_signal(signum)
+    _, err = process.communicate(timeout=240)
+    return process.returncode, err
+
+
+def _checkpoint(path: Path) -> dict:
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def test_a_killed_run_resumes_as_if_it_had_never_stopped(world_paths, tmp_path):
+    import signal
+    import subprocess
+
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    subprocess.run(_cli(whole, world_paths), check=True, capture_output=True, timeout=300)
+    code, _ = _start_and_signal(_cli(killed, world_paths), killed, signal.SIGKILL)
+    assert code == -signal.SIGKILL
+    assert not (killed / "checkpoints/epoch05.ckpt").exists()  # it died mid-run
+    resumed_from = _checkpoint(killed / "checkpoints/last.ckpt")["global_step"]
+    subprocess.run(
+        _cli(killed, world_paths, "--resume"), check=True, capture_output=True, timeout=300
+    )
+    # the same steps, optimiser state and random draws: the same losses and the same weights
+    expected = _losses(whole)
+    assert _losses_of(killed / "csv/version_1/metrics.csv") == expected[resumed_from:]
+    a, b = (_checkpoint(r / "checkpoints/epoch05.ckpt") for r in (whole, killed))
+    assert a["global_step"] == b["global_step"] == len(expected)
+    assert all(torch.equal(v, b["state_dict"][k]) for k, v in a["state_dict"].items())
+    moments = [s["exp_avg"] for s in a["optimizer_states"][0]["state"].values()]
+    theirs = [s["exp_avg"] for s in b["optimizer_states"][0]["state"].values()]
+    assert all(torch.equal(x, y) for x, y in zip(moments, theirs, strict=True))
+
+
+def test_sigterm_writes_a_checkpoint_of_the_current_step_before_exiting(world_paths, tmp_path):
+    import signal
+    import subprocess
+
+    run = tmp_path / "run"
+    code, err = _start_and_signal(_cli(run, world_paths), run, signal.SIGTERM)
+    assert code == 2 and "stopped by SIGTERM at step" in err and "--resume" in err
+    last, first = (_checkpoint(run / f"checkpoints/{n}.ckpt") for n in ("last", "epoch00"))
+    assert last["global_step"] >= first["global_step"] > 0
+    subprocess.run(_cli(run, world_paths, "--resume"), check=True, capture_output=True, timeout=300)
+    assert _checkpoint(run / "checkpoints/last.ckpt")["global_step"] > last["global_step"]
