@@ -29,6 +29,16 @@ TEACHER_FILE = "teacher_net.safetensors"  # a multi-frame run's single-frame tea
 STAGE1_FILE = "stage1.safetensors"  # beside it, stage1.json says what it holds
 
 
+def parse_device(device: str | None) -> torch.device:
+    """``--device``'s value (cpu, cuda, cuda:1, mps ...) as a torch device; None: CUDA if present."""
+    try:
+        return torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    except RuntimeError as err:
+        raise ConfigError(
+            f"--device {device!r}: not a device ({err}); try cpu, cuda or cuda:0"
+        ) from err
+
+
 def atomic_write(path: Path, write) -> None:
     """Calls ``write(temporary_path)`` then renames it onto ``path``: readers never see half a file."""
     path.parent.mkdir(parents=True, exist_ok=True)

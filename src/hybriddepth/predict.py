@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import glob
 import json
+import math
 import os
 import sys
 from collections.abc import Iterator, Sequence
@@ -50,6 +51,7 @@ from hybriddepth.checkpoint import (
     POSE_FILE,
     build_network,
     load_network,
+    parse_device,
     read_metadata,
 )
 from hybriddepth.data.io import read_rgb
@@ -93,7 +95,7 @@ class DepthPredictor:
         device: str | None = None,
         pose_net: torch.nn.Module | None = None,
     ):
-        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        self.device = parse_device(device)
         if hasattr(net, "for_inference"):  # Hybrid-depth: prompts folded, the text tower let go
             net = net.for_inference()
         self.net = net.to(self.device).eval()
@@ -148,6 +150,8 @@ class DepthPredictor:
         matches n > 1 frames takes, per image, a list of up to n previous frames, latest first
         (fewer at a sequence's start: the missing ones are skipped, as in evaluation).
         """
+        if batch_size < 1:
+            raise ConfigError(f"batch_size {batch_size}: give 1 or more")
         single = not isinstance(images, (list, tuple)) and not (
             isinstance(images, torch.Tensor) and images.ndim == 4
         )
@@ -461,6 +465,8 @@ def read_intrinsics(path: str | os.PathLike) -> dict[str, float | bool]:
             f'{path}: intrinsics must be a 3x3 matrix, {{"K": matrix}} or '
             f'{{"fx", "fy", "cx", "cy"}} ({err})'
         ) from err
+    if not all(math.isfinite(v) for v in (fx, fy, cx, cy)):
+        raise DataError(f"{path}: intrinsics must be finite numbers, got {fx}, {fy}, {cx}, {cy}")
     if min(fx, fy) <= 0:
         raise DataError(f"{path}: focal lengths must be positive, got fx={fx}, fy={fy}")
     normalized = bool(flagged) if flagged is not None else (cx <= 1 and cy <= 1)
@@ -574,6 +580,8 @@ def predict_files(
         raise ConfigError("--save ply needs camera intrinsics: --intrinsics FILE.json")
     predictor = DepthPredictor.from_checkpoint(checkpoint, device)
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise DataError(f"--out {out}: a file, not a folder; give a folder for the predictions")
     out.mkdir(parents=True, exist_ok=True)
     written, failed, used = [], [], set()
 

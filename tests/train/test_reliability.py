@@ -1,10 +1,12 @@
-"""Reliability: fixed-seed determinism on CPU, non-finite steps, interrupted runs."""
+"""Reliability: fixed-seed determinism on CPU, non-finite steps, interrupted runs, DDP on two
+CPU processes."""
 
 import csv
 from pathlib import Path
 
 import pytest
 import torch
+from lightning.pytorch.callbacks import Callback
 from safetensors.torch import load_file
 
 from hybriddepth.config import load_config
@@ -170,3 +172,68 @@ def test_sigterm_writes_a_checkpoint_of_the_current_step_before_exiting(world_pa
     assert last["global_step"] >= first["global_step"] > 0
     subprocess.run(_cli(run, world_paths, "--resume"), check=True, capture_output=True, timeout=300)
     assert _checkpoint(run / "checkpoints/last.ckpt")["global_step"] > last["global_step"]
+
+
+class _RecordRanks(Callback):
+    """Writes, per rank, the sample indices of each training batch and each validation batch's
+    loss (recomputed: what that rank alone would log)."""
+
+    def __init__(self, out: Path):
+        self.out = out
+
+    def _write(self, trainer, name: str, text: str) -> None:
+        with open(self.out / f"{name}{trainer.global_rank}.txt", "a") as f:
+            f.write(text + "\n")
+
+    def on_train_batch_start(self, trainer, module, batch, batch_idx):
+        self._write(trainer, "train", " ".join(map(str, batch["index"].tolist())))
+
+    def on_validation_batch_end(self, trainer, module, outputs, batch, batch_idx, dataloader_idx=0):
+        with torch.no_grad():
+            loss = module.compute_losses(batch)[0]["loss"]
+        self._write(trainer, "val", f"{len(batch['index'])} {float(loss)!r}")
+
+
+def test_ddp_on_two_processes_splits_the_data_reduces_the_metrics_keeps_the_format(
+    world_paths, tmp_path
+):
+    from hybriddepth.config import config_to_dict
+    from hybriddepth.train.data import KittiDataModule
+    from hybriddepth.train.run import ExportNetworks, fit, make_trainer, start_run
+    from hybriddepth.train.task import SelfSupervisedDepthTask
+
+    single = train(load_config("tiny", [*world_paths, f"run_dir={tmp_path / 'single'}"]))
+    overrides = ["trainer.devices=2", "trainer.strategy=ddp_spawn", "trainer.accelerator=cpu"]
+    config = load_config("tiny", [*world_paths, f"run_dir={tmp_path / 'ddp'}", *overrides])
+    last = start_run(config, resume=False)
+    task = SelfSupervisedDepthTask(config_to_dict(config))
+    trainer = make_trainer(config, [ExportNetworks(config.directory), _RecordRanks(tmp_path)])
+    fit(trainer, task, KittiDataModule(config.data), last)  # two gloo processes
+
+    seen = [
+        [
+            int(i)
+            for line in (tmp_path / f"train{r}.txt").read_text().split("\n")
+            for i in line.split()
+        ]
+        for r in (0, 1)
+    ]
+    assert seen[0] and seen[1] and not set(seen[0]) & set(seen[1])  # distinct samples per rank
+    assert sorted(seen[0] + seen[1]) == list(range(len(seen[0]) + len(seen[1])))
+    # the logged validation loss is the mean over ranks, not rank 0's own
+    means = []
+    for r in (0, 1):
+        rows = [line.split() for line in (tmp_path / f"val{r}.txt").read_text().splitlines()]
+        sizes, losses = [int(n) for n, _ in rows], [float(v) for _, v in rows]
+        means.append(sum(n * v for n, v in zip(sizes, losses, strict=True)) / sum(sizes))
+    with open(config.directory / "csv/version_0/metrics.csv") as f:
+        logged = next(float(row["val/loss"]) for row in csv.DictReader(f) if row.get("val/loss"))
+    assert abs(means[0] - means[1]) > 1e-4
+    assert logged == pytest.approx(sum(means) / 2, abs=1e-4)
+    # the checkpoint and the exported nets are those of a single-process run
+    a, b = (_checkpoint(r / "checkpoints/last.ckpt") for r in (single, config.directory))
+    assert set(a) == set(b) and list(a["state_dict"]) == list(b["state_dict"])
+    for name in ("depth_net", "pose_net"):
+        assert set(load_file(str(single / f"{name}.safetensors"))) == set(
+            load_file(str(config.directory / f"{name}.safetensors"))
+        )

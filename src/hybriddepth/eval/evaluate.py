@@ -15,6 +15,7 @@ from hybriddepth.checkpoint import (
     POSE_FILE,
     TEACHER_FILE,
     load_network,
+    parse_device,
     resolve_network_file,
 )
 from hybriddepth.data.kitti import (
@@ -41,7 +42,7 @@ EVAL_MODES = (*MATCHING_MODES, "teacher")  # "teacher": a multi-frame run's sing
 
 
 def _device(device: str | None) -> torch.device:
-    return torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    return parse_device(device)
 
 
 @torch.no_grad()
@@ -62,6 +63,8 @@ def predict_disparities(
     With ``pose_net``, ``net`` is a multi-frame net and the dataset's frames after the first are
     its lookups (-1, -2, ...), matched as ``mode`` says (see ``infer_with_lookups``).
     """
+    if batch_size < 1:
+        raise ConfigError(f"--batch-size {batch_size}: give 1 or more")
     device = _device(device)
     net = net.to(device).eval()
     if pose_net is not None:

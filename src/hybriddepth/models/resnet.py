@@ -67,14 +67,19 @@ def _check_weights_file(path: Path, model: nn.Module) -> None:
     """Refuses a weights file that would not fill ``model`` (timm loads non-strictly and only
     warns, which would leave the encoder silently random). The classifier (``fc.*``) may be there;
     the first convolution may have 3 channels where the model has more (timm adapts it)."""
-    if path.suffix == ".safetensors":
-        from safetensors import safe_open
+    from safetensors import safe_open
 
-        with safe_open(str(path), framework="pt") as f:
-            found = {key: tuple(f.get_slice(key).get_shape()) for key in f.keys()}
-    else:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        found = shapes(state)
+    try:
+        if path.suffix == ".safetensors":
+            with safe_open(str(path), framework="pt") as f:
+                found = {key: tuple(f.get_slice(key).get_shape()) for key in f.keys()}
+        else:
+            found = shapes(torch.load(path, map_location="cpu", weights_only=True))
+    except Exception as err:  # safetensors, pickle and zip errors come in many types
+        raise ConfigError(
+            f"pretrained weights file {path}: unreadable ({type(err).__name__}: {err}); "
+            "download it again (a .safetensors or a state-dict .pth)"
+        ) from err
     expected = shapes(model.state_dict())
     problem = state_mismatch(
         expected, found, allow_unexpected=True, any_shape=[next(iter(expected))]

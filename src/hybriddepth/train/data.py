@@ -83,6 +83,11 @@ class KittiDataModule(L.LightningDataModule):
 def make_loader(dataset, data, train: bool, collate_fn=None) -> DataLoader:
     """A loader as a data config (``batch_size``, ``num_workers``) says: shuffled, dropping a last
     partial batch when training; in order, complete, when validating."""
+    if data.batch_size < 1 or data.num_workers < 0:
+        raise ConfigError(
+            f"data.batch_size={data.batch_size}, data.num_workers={data.num_workers}: give a "
+            "batch size of 1 or more and 0 or more workers"
+        )
     return DataLoader(
         dataset,
         batch_size=data.batch_size,

@@ -25,6 +25,7 @@ starts again from the full learning rate, as the reference's new Adam and StepLR
 from __future__ import annotations
 
 import random
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -100,6 +101,11 @@ class MultiFrameDepthTask(SelfSupervisedDepthTask):
     def _start_teacher_from(self, source: str) -> None:
         """The teacher (and the pose net, when the run has one) from a single-frame run."""
         model = self.config.model
+        if not Path(source).exists():
+            raise ConfigError(
+                f"model.teacher_from={source}: not found; give a single-frame run directory "
+                "(or its depth_net.safetensors), or null to train the teacher from scratch"
+            )
         depth_file = resolve_network_file(source, "depth")
         load_network_into(self.teacher, depth_file, "depth", model.teacher_net)
         pose_file = depth_file.parent / POSE_FILE

@@ -3,16 +3,17 @@
 from __future__ import annotations
 
 import logging
+import zipfile
 from pathlib import Path
 
 import lightning as L
 from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
-from lightning.pytorch.utilities.exceptions import SIGTERMException
+from lightning.pytorch.utilities.exceptions import MisconfigurationException, SIGTERMException
 
 from hybriddepth.checkpoint import DEPTH_FILE, POSE_FILE, TEACHER_FILE, save_network
 from hybriddepth.config import CoarseConfig, RunConfig, config_to_dict, save_config
-from hybriddepth.errors import ConfigError, TrainingError
+from hybriddepth.errors import ConfigError, DataError, TrainingError
 from hybriddepth.models import is_multi_frame
 from hybriddepth.train.data import KittiDataModule
 from hybriddepth.train.faults import CheckpointOnInterrupt, NonFiniteGuard, RandomState
@@ -107,6 +108,11 @@ def start_run(config: RunConfig | CoarseConfig, resume: bool) -> Path | None:
     last = run_dir / "checkpoints" / "last.ckpt"
     if resume and not last.is_file():
         raise ConfigError(f"--resume: {last} not found; start the run without --resume")
+    if resume and not zipfile.is_zipfile(last):
+        raise DataError(
+            f"--resume: {last} is not a readable checkpoint (cut off while copied?); copy the "
+            "newest checkpoints/epochNN.ckpt over it and resume again"
+        )
     if not resume and last.is_file():
         raise ConfigError(
             f"{run_dir} already holds a run; pass --resume to continue it, or set name=... for a new run"
@@ -125,6 +131,14 @@ def make_trainer(config: RunConfig | CoarseConfig, callbacks: list[Callback]) ->
     if t.max_nonfinite_steps < 1:
         raise ConfigError(f"trainer.max_nonfinite_steps={t.max_nonfinite_steps}: give 1 or more")
     checkpoints = run_dir / "checkpoints"
+    try:
+        return _trainer(config, callbacks, checkpoints)
+    except (ValueError, TypeError, MisconfigurationException) as err:  # Lightning's own checks
+        raise ConfigError(f"trainer.* settings {vars(t)}: {err}") from err
+
+
+def _trainer(config: RunConfig | CoarseConfig, callbacks: list[Callback], checkpoints: Path):
+    run_dir, t = config.directory, config.trainer
     return L.Trainer(
         default_root_dir=run_dir,
         max_epochs=config.optim.epochs,

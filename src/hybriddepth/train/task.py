@@ -55,6 +55,11 @@ class SelfSupervisedDepthTask(L.LightningModule):
                 f"data.height x data.width = {data.height}x{data.width}: {model.depth_net} needs multiples of {multiple}"
             )
         check_optim(self.config.optim)
+        if not 0 < model.min_depth < model.max_depth:
+            raise ConfigError(
+                f"model.min_depth={model.min_depth}, model.max_depth={model.max_depth}: give "
+                "0 < min_depth < max_depth (Monodepth2's 0.1 and 100)"
+            )
         self.protocol = dataclasses.replace(
             get_protocol("eigen"), model_min_depth=model.min_depth, model_max_depth=model.max_depth
         )
@@ -177,6 +182,15 @@ def check_optim(optim: OptimConfig) -> None:
         raise ConfigError(
             f"optim.optimizer {optim.optimizer!r}: choose one of {sorted(OPTIMIZERS)}"
         )
+    for key, value, ok, want in (
+        ("lr", optim.lr, optim.lr > 0, "a positive rate"),
+        ("weight_decay", optim.weight_decay, optim.weight_decay >= 0, "0 or more"),
+        ("epochs", optim.epochs, optim.epochs >= 1, "1 or more"),
+        ("lr_step_epochs", optim.lr_step_epochs, optim.lr_step_epochs >= 1, "1 or more"),
+        ("lr_gamma", optim.lr_gamma, 0 < optim.lr_gamma <= 1, "a factor in (0, 1]"),
+    ):
+        if not ok:
+            raise ConfigError(f"optim.{key}={value}: give {want}")
 
 
 def build_optimizers(
