@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 from PIL import Image
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, RandomSampler
 
 from hybriddepth.data.io import read_rgb
 from hybriddepth.data.kitti import KittiRawDataset, read_split_file
@@ -31,7 +31,7 @@ from hybriddepth.data.transforms import ColourJitter
 
 
 def _world(directory: Path, ext: str) -> tuple[Path, list]:
-    generate_world(directory, resolve_config("kitti", drives=3, frames=10), progress=False)
+    generate_world(directory, resolve_config("kitti", drives=3, frames=12), progress=False)
     if ext == "jpg":  # KITTI raw as distributed for Monodepth2: JPEG
         for png in directory.glob("kitti/*/*/image_0[23]/data/*.png"):
             Image.open(png).convert("RGB").save(png.with_suffix(".jpg"), quality=92)
@@ -41,18 +41,13 @@ def _world(directory: Path, ext: str) -> tuple[Path, list]:
 
 
 def _loader_rate(dataset, batch: int, workers: int, batches: int) -> float:
-    loader = DataLoader(
-        dataset, batch_size=batch, shuffle=True, num_workers=workers, drop_last=True
-    )
-    iterator = iter(loader)
-    next(iterator)  # worker start-up is not throughput
+    """Samples / s over ``batches`` batches after the first (worker start-up is not throughput),
+    drawn with replacement so that a small world gives as many batches as asked."""
+    sampler = RandomSampler(dataset, replacement=True, num_samples=batch * (batches + 1))
+    iterator = iter(DataLoader(dataset, batch_size=batch, sampler=sampler, num_workers=workers))
+    next(iterator)
     start = time.perf_counter()
-    seen = 0
-    for _ in range(batches):
-        try:
-            seen += len(next(iterator)["index"])
-        except StopIteration:
-            iterator = iter(loader)
+    seen = sum(len(next(iterator)["index"]) for _ in range(batches))
     return seen / (time.perf_counter() - start)
 
 

@@ -237,3 +237,20 @@ def test_ddp_on_two_processes_splits_the_data_reduces_the_metrics_keeps_the_form
         assert set(load_file(str(single / f"{name}.safetensors"))) == set(
             load_file(str(config.directory / f"{name}.safetensors"))
         )
+
+
+def test_a_checkpoint_cut_off_while_saving_leaves_the_previous_one_whole(tmp_path, monkeypatch):
+    from hybriddepth.train.faults import AtomicCheckpointIO
+
+    writer, path = AtomicCheckpointIO(), tmp_path / "last.ckpt"
+    writer.save_checkpoint({"global_step": 1}, path)
+
+    def cut_off(obj, target):
+        Path(target).write_bytes(b"PK\x03\x04 half a checkpoint")
+        raise OSError("No space left on device")
+
+    monkeypatch.setattr(torch, "save", cut_off)
+    with pytest.raises(OSError, match="No space left"):
+        writer.save_checkpoint({"global_step": 2}, path)
+    assert torch.load(path, weights_only=True) == {"global_step": 1}
+    assert list(tmp_path.iterdir()) == [path]  # no temporary file left behind

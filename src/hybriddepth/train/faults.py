@@ -15,8 +15,10 @@ already entered its running statistics; skipping the step cannot undo that.
 
 **Interruptions.** On SIGTERM (a scheduler's pre-emption, ``kill``) or Ctrl-C, Lightning stops at
 the end of the batch; ``CheckpointOnInterrupt`` then writes ``checkpoints/last.ckpt`` with the
-current step, so ``--resume`` continues from there. (Lightning writes checkpoints through a
-temporary file moved into place, so a process killed while saving leaves the previous file.)
+current step, so ``--resume`` continues from there. ``AtomicCheckpointIO`` writes every
+checkpoint to a temporary file beside it and renames it into place, so a process killed while
+saving leaves the previous file whole. (Lightning's own writer goes through the system's
+temporary folder, which is a copy, not a rename, when the run is on another file system.)
 
 **Random state.** ``RandomState`` keeps the Python and torch (CPU and CUDA) generators in every
 checkpoint and restores them on resume: augmentation, shuffling and the auto-mask tie-breaker go
@@ -32,9 +34,11 @@ from typing import Any
 
 import lightning as L
 import torch
+from lightning.fabric.plugins import TorchCheckpointIO
 from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 
+from hybriddepth.checkpoint import atomic_write
 from hybriddepth.errors import TrainingError
 
 log = logging.getLogger(__name__)
@@ -124,3 +128,12 @@ class RandomState(Callback):
         torch.set_rng_state(state["torch"])
         if "cuda" in state and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(state["cuda"])
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Lightning checkpoints written to a temporary file in their folder, then renamed."""
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path, storage_options=None) -> None:
+        if storage_options is not None:
+            raise TypeError(f"{type(self).__name__} takes no storage_options")
+        atomic_write(Path(path), lambda temporary: torch.save(checkpoint, temporary))

@@ -16,7 +16,12 @@ from hybriddepth.config import CoarseConfig, RunConfig, config_to_dict, save_con
 from hybriddepth.errors import ConfigError, DataError, TrainingError
 from hybriddepth.models import is_multi_frame
 from hybriddepth.train.data import KittiDataModule
-from hybriddepth.train.faults import CheckpointOnInterrupt, NonFiniteGuard, RandomState
+from hybriddepth.train.faults import (
+    AtomicCheckpointIO,
+    CheckpointOnInterrupt,
+    NonFiniteGuard,
+    RandomState,
+)
 from hybriddepth.train.multiframe import MultiFrameDepthTask
 from hybriddepth.train.task import SelfSupervisedDepthTask
 
@@ -154,6 +159,7 @@ def _trainer(config: RunConfig | CoarseConfig, callbacks: list[Callback], checkp
         enable_progress_bar=t.progress_bar,
         enable_model_summary=t.progress_bar,
         num_sanity_val_steps=0,
+        plugins=[AtomicCheckpointIO()],
         logger=[
             TensorBoardLogger(run_dir, name="tensorboard", version=""),
             CSVLogger(run_dir, name="csv"),  # a version_N folder per (re)start keeps every row
