@@ -51,7 +51,6 @@ class NonFiniteGuard(Callback):
         self.checkpoint_dir = Path(checkpoint_dir)
         self.max_in_row = max_in_row
         self.in_row = 0
-        self.skipped = 0
         self._batch: Any = None
 
     def on_train_batch_start(self, trainer: L.Trainer, module, batch: Any, batch_idx: int) -> None:
@@ -69,7 +68,6 @@ class NonFiniteGuard(Callback):
             for p in group["params"]:
                 p.grad = None  # the optimiser skips parameters without a gradient
         self.in_row += 1
-        self.skipped += 1
         frames = self._frames(trainer)
         message = (
             f"step {trainer.global_step}: non-finite gradients, step skipped "
