@@ -286,7 +286,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="a run directory, depth_net.safetensors or an export bundle",
     )
     predict.add_argument(
-        "inputs", nargs="+", metavar="INPUT", help="image files, folders, globs, videos"
+        "inputs",
+        nargs="+",
+        metavar="INPUT",
+        help="image files, folders, globs, videos (a multi-frame run matches each image with "
+        "the one before it in its folder or video)",
     )
     predict.add_argument("--out", required=True, help="output folder")
     predict.add_argument(
