@@ -55,7 +55,7 @@ from hybriddepth.checkpoint import (
     read_metadata,
 )
 from hybriddepth.data.io import read_rgb
-from hybriddepth.data.kitti import DEFAULT_INTRINSICS
+from hybriddepth.data.kitti import DEFAULT_INTRINSICS, pixel_intrinsics
 from hybriddepth.errors import ConfigError, DataError
 from hybriddepth.eval.protocol import STEREO_SCALE_FACTOR, post_process_disparity
 from hybriddepth.geometry import disp_to_depth
@@ -214,17 +214,14 @@ class DepthPredictor:
         grid_w, grid_h = self.width // 2**MATCHING_SCALE, self.height // 2**MATCHING_SCALE
         matrices = []
         for height, width in sizes:
-            if intrinsics is None:
-                fx, fy = DEFAULT_INTRINSICS[0, 0], DEFAULT_INTRINSICS[1, 1]
-                cx, cy = DEFAULT_INTRINSICS[0, 2], DEFAULT_INTRINSICS[1, 2]
-            else:
+            normalised = DEFAULT_INTRINSICS
+            if intrinsics is not None:
                 fx, fy, cx, cy = (intrinsics[k] for k in ("fx", "fy", "cx", "cy"))
                 if not intrinsics["normalized"]:
                     fx, cx, fy, cy = fx / width, cx / width, fy / height, cy / height
-            K = torch.eye(4, dtype=torch.float64)
-            K[0, 0], K[0, 2], K[1, 1], K[1, 2] = fx * grid_w, cx * grid_w, fy * grid_h, cy * grid_h
-            matrices.append(K)
-        K = torch.stack(matrices)
+                normalised = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+            matrices.append(pixel_intrinsics(normalised, grid_w, grid_h))
+        K = torch.from_numpy(np.stack(matrices))
         return K.float().to(self.device), torch.linalg.inv(K).float().to(self.device)
 
     @torch.inference_mode()

@@ -473,6 +473,14 @@ def _resize_nearest(array: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return array[rows[:, None], cols]
 
 
+def pixel_intrinsics(normalised: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(4, 4) K in pixels of a ``width`` x ``height`` grid from a normalised (3, 3) K (rows 0
+    and 1 scaled by the width and the height)."""
+    k = np.eye(4)
+    k[:3, :3] = normalised
+    return k * np.array([[width], [height], [1.0], [1.0]])
+
+
 def _check_frame_ids(frame_ids: Iterable[int | str]) -> tuple[int | str, ...]:
     frame_ids = tuple(frame_ids)
     valid = all(f == "s" or (isinstance(f, int) and not isinstance(f, bool)) for f in frame_ids)
@@ -748,13 +756,12 @@ class _KittiDataset(Dataset, abc.ABC):
         self, intrinsics: np.ndarray, flipped: bool
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(num_scales, 4, 4) K and its inverse, in pixels of each scale, from a normalised K."""
-        normalised = np.eye(4)
-        normalised[:3, :3] = intrinsics
+        normalised = np.array(intrinsics, dtype=np.float64)
         if flipped:
             normalised[0, 2] = 1.0 - normalised[0, 2]  # mirroring moves the principal point
         # Integer division, as Monodepth2 sizes its levels.
         sizes = [(self.width // 2**s, self.height // 2**s) for s in range(self.num_scales)]
-        k = np.stack([normalised * np.array([[w], [h], [1.0], [1.0]]) for w, h in sizes])
+        k = np.stack([pixel_intrinsics(normalised, w, h) for w, h in sizes])
         inv_k = np.linalg.inv(k)
         return torch.from_numpy(k.astype(np.float32)), torch.from_numpy(inv_k.astype(np.float32))
 

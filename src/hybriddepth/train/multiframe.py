@@ -198,15 +198,7 @@ class MultiFrameDepthTask(SelfSupervisedDepthTask):
         target = color[0][:, 0]
         trains = self.teacher_trains and torch.is_grad_enabled()
         with torch.set_grad_enabled(trains):
-            poses, sources = [], []
-            for i, frame_id in enumerate(self.frame_ids[1:], start=1):
-                pose = (
-                    batch["stereo_T"]
-                    if frame_id == "s"
-                    else self._relative_pose(color_aug[0], frame_id)
-                )
-                poses.append(pose)
-                sources.append(color[0][:, i])
+            sources, poses = self._sources_and_poses(batch)
             teacher_disps = self.teacher(color_aug[0][:, 0])
         common = dict(
             target=target,

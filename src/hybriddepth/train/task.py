@@ -75,11 +75,12 @@ class SelfSupervisedDepthTask(L.LightningModule):
         axisangle, translation = self.pose_net(torch.cat(pair, dim=1))
         return transformation_from_parameters(axisangle, translation, invert=offset < 0)
 
-    def compute_losses(
+    def _sources_and_poses(
         self, batch: dict[str, Any]
-    ) -> tuple[dict[str, Any], dict[int, torch.Tensor]]:
+    ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """The un-augmented source frames of the loss and their target -> source poses (the
+        stereo transform, or the pose net's on the augmented frames)."""
         color, color_aug = batch["color"], batch["color_aug"]
-        disps = self.depth_net(color_aug[0][:, 0])
         sources, poses = [], []
         for i, frame_id in enumerate(self.frame_ids[1:], start=1):
             poses.append(
@@ -88,6 +89,14 @@ class SelfSupervisedDepthTask(L.LightningModule):
                 else self._relative_pose(color_aug[0], frame_id)
             )
             sources.append(color[0][:, i])
+        return sources, poses
+
+    def compute_losses(
+        self, batch: dict[str, Any]
+    ) -> tuple[dict[str, Any], dict[int, torch.Tensor]]:
+        color, color_aug = batch["color"], batch["color_aug"]
+        disps = self.depth_net(color_aug[0][:, 0])
+        sources, poses = self._sources_and_poses(batch)
         model = self.config.model
         losses = monodepth2_loss(
             disps,
@@ -196,9 +205,9 @@ def check_optim(optim: OptimConfig) -> None:
 def build_optimizers(
     parameters, optim: OptimConfig, restart_epoch: int | None = None
 ) -> dict[str, Any]:
-    """The configured optimiser over the trainable ``parameters``, with StepLR per epoch; with
-    ``restart_epoch`` the step schedule starts again from the full rate at that epoch."""
-    check_optim(optim)
+    """The configured optimiser (checked by ``check_optim`` when the task was built) over the
+    trainable ``parameters``, with StepLR per epoch; with ``restart_epoch`` the step schedule
+    starts again from the full rate at that epoch."""
     trainable = [p for p in parameters if p.requires_grad]
     optimizer = OPTIMIZERS[optim.optimizer](trainable, lr=optim.lr, weight_decay=optim.weight_decay)
     if restart_epoch is None:
