@@ -60,12 +60,15 @@ def _poisoned_loss(monkeypatch, bad_steps):
     monkeypatch.setattr(task_module, "monodepth2_loss", loss)
 
 
+@pytest.mark.parametrize("preset", ["tiny", "hybrid_tiny"])
 def test_a_non_finite_step_is_skipped_with_a_warning_naming_its_frames(
-    world_paths, tmp_path, monkeypatch, caplog
+    world_paths, tmp_path, monkeypatch, caplog, preset
 ):
+    """The step after the skipped one trains normally (hybrid_tiny: the depth prompts' g of the
+    skipped step must not be reused)."""
     _poisoned_loss(monkeypatch, {1})
     config = load_config(
-        "tiny",
+        preset,
         [*world_paths, f"run_dir={tmp_path / 'run'}", "trainer.max_steps=3", "data.val_split="],
     )
     with caplog.at_level("WARNING", logger="hybriddepth.train.faults"):

@@ -44,10 +44,14 @@ def _check_choice(name: str, value: str) -> None:
 class DepthPrompts(nn.Module):
     """N learnable word embeddings in the template, encoded by the frozen text tower.
 
-    ``forward()`` returns g (N, D), L2-normalised. It is recomputed only when the tokens change
-    (their in-place version counter moves with every optimiser step or load) or when autograd is
-    switched on or off, so training computes it once per step and inference never runs the text
-    transformer after the first call.
+    ``forward()`` returns g (N, D), L2-normalised. With autograd on (a training forward) g is
+    computed afresh every call, so no graph outlives the backward that frees it: a step the
+    optimiser skips (a non-finite loss, a gradient-scaler overflow), a fused optimiser or a copy
+    of the net between steps all find nothing stale. Without autograd (validation, inference) g
+    is cached while the tokens and the text tower stay as they are (their in-place version
+    counters, moved by loads and by in-place edits), on the same device, dtype and autocast
+    state; any training forward drops the cache, since the step after it may change the tokens
+    without moving their counters (fused optimisers do).
     """
 
     def __init__(self, text: TextTower, num_tokens: int = 256, template: str = TEMPLATE):
@@ -64,11 +68,27 @@ class DepthPrompts(nn.Module):
         self._cache_key: tuple | None = None
 
     def forward(self) -> Tensor:
-        key = (self.tokens._version, self.tokens.device, self.tokens.dtype, torch.is_grad_enabled())
+        if torch.is_grad_enabled():
+            self._cache = self._cache_key = None
+            return self._encode()
+        key = self._state_key()
         if self._cache is None or self._cache_key != key:
-            g = self.text.encode_with_tokens(self.token_ids, self.placeholder, self.tokens)
-            self._cache, self._cache_key = F.normalize(g, dim=-1), key
+            self._cache, self._cache_key = self._encode(), key
         return self._cache
+
+    def _encode(self) -> Tensor:
+        g = self.text.encode_with_tokens(self.token_ids, self.placeholder, self.tokens)
+        return F.normalize(g, dim=-1)
+
+    def _state_key(self) -> tuple:
+        device = self.tokens.device
+        autocast = (
+            torch.get_autocast_dtype(device.type)
+            if torch.is_autocast_enabled(device.type)
+            else None
+        )
+        versions = tuple(t._version for t in (self.tokens, *self.text.parameters()))
+        return versions, device, self.tokens.dtype, autocast
 
 
 class HybridEncoder(nn.Module):
