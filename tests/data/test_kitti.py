@@ -495,6 +495,8 @@ def test_raw_jitter_is_the_same_for_every_frame(tmp_path: Path) -> None:
         augmented = item["color_aug"][scale]
         assert not torch.equal(augmented, item["color"][scale])
         assert torch.equal(augmented[0], augmented[1]) and torch.equal(augmented[0], augmented[2])
+        # contiguous like the un-jittered frames (the hue adjustment alone leaves channels-last)
+        assert augmented.is_contiguous() and item["color"][scale].is_contiguous()
 
 
 def test_raw_jitter_brightness_applies_one_factor(

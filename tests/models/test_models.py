@@ -204,3 +204,29 @@ def test_monodepth2_r18_at_full_size():
         3: (1, 1, 24, 80),
     }
     assert all(torch.isfinite(d).all() for d in disps.values())
+
+
+_CHANNELS_LAST_STEP = """
+import torch
+from hybriddepth.models import create_depth_net, create_pose_net
+torch.manual_seed(0)
+depth, pose = create_depth_net("monodepth2_tiny"), create_pose_net("posenet_tiny")
+for _ in range(3):
+    frames = torch.rand(1, 192, 640, 6).permute(0, 3, 1, 2)  # channels-last, as jittered frames
+    loss = sum(d.mean() for d in depth(frames[:, :3]).values())
+    (loss + sum(t.sum() for t in pose(frames))).backward()
+print("ok")
+"""
+
+
+def test_channels_last_inputs_train_without_corrupting_the_heap():
+    """PyTorch 2.14's CPU backward of some strided convolutions of channels-last activations
+    aborts the process ("double free or corruption"): the nets make their input contiguous. Run
+    apart, so that a regression fails this test instead of killing the suite."""
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-c", _CHANNELS_LAST_STEP], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0 and "ok" in done.stdout, done.stderr[-2000:]

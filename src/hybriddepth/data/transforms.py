@@ -33,8 +33,9 @@ class ColourJitter:
         return cls(tuple(order.tolist()), tuple(factors))
 
     def __call__(self, images: torch.Tensor) -> torch.Tensor:
-        """Jitters (..., 3, H, W) float images in [0, 1]."""
+        """Jitters (..., 3, H, W) float images in [0, 1]; the result is contiguous (the hue
+        adjustment leaves it channels-last, as the un-jittered frames are not)."""
         adjust = (TF.adjust_brightness, TF.adjust_contrast, TF.adjust_saturation, TF.adjust_hue)
         for op in self.order:
             images = adjust[op](images, self.factors[op])
-        return images
+        return images.contiguous()

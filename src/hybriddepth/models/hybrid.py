@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from hybriddepth.errors import ConfigError
-from hybriddepth.models.monodepth2 import NUM_SCALES, check_input_size
+from hybriddepth.models.monodepth2 import NUM_SCALES, network_input
 from hybriddepth.models.registry import register_depth_net
 from hybriddepth.models.towers import ClipVisualTower, DinoTower, TextTower, create_clip
 
@@ -158,7 +158,7 @@ def _encode_align_decode(
 ) -> dict[int, Tensor]:
     """The forward of both Hybrid-depth forms: encoder, ALIGN on every level with ``weight`` =
     scale * g (f_d replaces f, or joins it under "concat"; None: no ALIGN), decoder."""
-    check_input_size(images, net.input_multiple, type(net).__name__)
+    images = network_input(images, net.input_multiple, type(net).__name__)
     return align_decode(net, net.encoder(images), weight, images.shape[-2:])
 
 

@@ -38,7 +38,7 @@ from torch import Tensor, nn
 from hybriddepth.errors import ConfigError
 from hybriddepth.geometry import backproject, project, transformation_from_parameters
 from hybriddepth.models.hybrid import HybridDepthNet, align_decode, hybrid_rn50_vitb14, hybrid_tiny
-from hybriddepth.models.monodepth2 import NUM_SCALES, DepthDecoder, check_input_size
+from hybriddepth.models.monodepth2 import NUM_SCALES, DepthDecoder, network_input
 from hybriddepth.models.registry import register_multi_frame_depth_net
 from hybriddepth.models.resnet import ResnetEncoder
 
@@ -325,7 +325,7 @@ class MultiFrameDepthNet(nn.Module, abc.ABC):
             poses: (B, L, 4, 4) current camera -> lookup camera; all-zero marks a missing frame.
             K, inv_K: (B, 4, 4) intrinsics in pixels of the stride-4 grid (H/4, W/4).
         """
-        check_input_size(images, self.input_multiple, type(self).__name__)
+        images = network_input(images, self.input_multiple, type(self).__name__)
         stem_maps = self.stem(images)
         current = stem_maps[-1]
         batch, _, height, width = current.shape
@@ -337,7 +337,7 @@ class MultiFrameDepthNet(nn.Module, abc.ABC):
             else:
                 if poses is None or K is None or inv_K is None:
                     raise ValueError("lookup frames need their poses, K and inv_K")
-                flat = self.stem(lookups.flatten(0, 1))[-1]
+                flat = self.stem(lookups.flatten(0, 1).contiguous())[-1]
                 cost, missing = cost_volume(
                     current, flat.unflatten(0, lookups.shape[:2]), poses, K, inv_K, bins
                 )

@@ -46,7 +46,8 @@ class SeparatePoseNet(nn.Module):
         self.decoder = PoseDecoder(encoder.channels[-1], decoder_width)
 
     def forward(self, pair: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.decoder(self.encoder(pair)[-1])
+        # contiguous: see hybriddepth.models.monodepth2.network_input
+        return self.decoder(self.encoder(pair.contiguous())[-1])
 
 
 @register_pose_net
