@@ -52,6 +52,28 @@ def test_ssim_of_identical_images_is_zero():
     torch.testing.assert_close(ssim(image, image), torch.zeros_like(image), atol=1e-6, rtol=0)
 
 
+def test_ssim_of_textured_images_matches_a_window_by_window_computation():
+    """Monodepth2's SSIM: 3x3 box statistics of the reflection-padded images, from a plain loop
+    over every pixel's window in float64."""
+    gen = torch.Generator().manual_seed(3)
+    x, y = torch.rand(2, 1, 2, 5, 7, generator=gen)
+    px, py = (
+        np.pad(t.double().numpy(), ((0, 0), (0, 0), (1, 1), (1, 1)), "reflect") for t in (x, y)
+    )
+    expected = np.zeros(x.shape)
+    for b, c, i, j in np.ndindex(*x.shape):
+        wx, wy = px[b, c, i : i + 3, j : j + 3], py[b, c, i : i + 3, j : j + 3]
+        mx, my = wx.mean(), wy.mean()
+        vx, vy = (wx * wx).mean() - mx * mx, (wy * wy).mean() - my * my
+        cxy = (wx * wy).mean() - mx * my
+        value = ((2 * mx * my + 0.01**2) * (2 * cxy + 0.03**2)) / (
+            (mx * mx + my * my + 0.01**2) * (vx + vy + 0.03**2)
+        )
+        expected[b, c, i, j] = np.clip((1 - value) / 2, 0, 1)
+    # float32 statistics (E[x^2] - E[x]^2) leave errors of a few 1e-6
+    torch.testing.assert_close(ssim(x, y).double(), torch.from_numpy(expected), atol=1e-5, rtol=0)
+
+
 def test_ssim_of_two_constant_images_matches_the_formula():
     # Zero variances leave SSIM = (2ab + C1) / (a^2 + b^2 + C1) for constants a and b.
     a, b = 0.2, 0.6
