@@ -130,6 +130,24 @@ def test_patch_rows_need_as_many_rows_as_patches():
         patch_rows(6, 7)
 
 
+@pytest.mark.parametrize(
+    ("num_rows", "expected"),
+    [
+        (7, [0, 1, 2, 3, 4, 5, 6]),  # interval 6 // 6 = 1
+        (8, [0, 1, 2, 3, 4, 5, 6]),  # 7 // 6 = 1: the last row is never taken
+        (13, [0, 2, 4, 6, 8, 10, 12]),  # 12 // 6 = 2
+        (56, [0, 9, 18, 27, 36, 45, 54]),  # 55 // 6 = 9
+    ],
+)
+def test_authors_patch_rows_are_multiples_of_their_interval(num_rows, expected):
+    """The authors' rows (modules/DepthCLIP_dino.py:743-757): interval = (n - 1) // (7 - 1),
+    patch j on visible row j * interval from the top, whatever the generator."""
+    assert [j * ((num_rows - 1) // 6) for j in range(7)] == expected
+    assert patch_rows(num_rows, 7, rule="authors").tolist() == expected
+    for seed in range(5):
+        assert patch_rows(num_rows, 7, random.Random(seed), rule="authors").tolist() == expected
+
+
 # --- LanePatchDataset ---------------------------------------------------------------------------
 
 
@@ -264,6 +282,64 @@ def test_training_rows_are_random_within_their_runs(tmp_path: Path) -> None:
             seen[patch].add(round(y, 4))
 
     assert [len(s) for s in seen] == [len(run) for run in runs]
+
+
+def test_authors_rows_are_fixed_when_training_too(tmp_path: Path) -> None:
+    """rows="authors": lane A's 10 visible rows give rows 0..6 (interval 9 // 6 = 1) on every
+    draw, training included (the authors have no random rows: DepthCLIP_dino.py:746-755)."""
+    dataset = _dataset(tmp_path, is_train=True, flip_prob=0.0, rows="authors")
+    expected = torch.tensor([[LANE_A[k] / 2 - 0.25, ROWS[k] / 2 - 0.25] for k in range(7)])
+
+    for _ in range(20):
+        sample = dataset[1]  # c.png: lane A
+        torch.testing.assert_close(sample["points"][0], expected, rtol=0, atol=1e-6)
+        torch.testing.assert_close(
+            sample["depths"][0], torch.tensor(DEPTHS_A[:7], dtype=torch.float32)
+        )
+
+
+def test_authors_rows_and_scaling_of_a_13_row_lane(tmp_path: Path) -> None:
+    """13 visible rows: rows 0, 2, ..., 12 (12 // 6 = 2); with point_scaling="authors" the
+    points are the labels times the height ratio 16 / 32 (datasets/dataloader.py:224,
+    DepthCLIP_dino.py:769-770), no half-pixel shift."""
+    h_samples = [1 + 2 * k for k in range(13)]
+    lane = [5 + 4 * k for k in range(13)]
+    label = {"raw_file": "a.png", "h_samples": h_samples, "lanes": [lane]}
+    dataset = _dataset(
+        tmp_path, [label], is_train=True, flip_prob=0.0, rows="authors", point_scaling="authors"
+    )
+    expected = torch.tensor([[lane[k] * 0.5, h_samples[k] * 0.5] for k in range(0, 13, 2)])
+
+    for _ in range(5):
+        torch.testing.assert_close(dataset[0]["points"][0], expected, rtol=0, atol=1e-6)
+
+
+def test_unknown_patch_rows_rule_is_a_config_error(tmp_path: Path) -> None:
+    """Only "runs" (ours) and "authors" exist; another name stops the dataset, naming the key."""
+    with pytest.raises(ConfigError, match=r"data\.patch_rows='middle'"):
+        _dataset(tmp_path, rows="middle")
+
+
+@pytest.mark.parametrize("point_scaling", ["authors", "centres"])
+def test_training_flip_mirrors_points_about_the_convention_s_axis(
+    tmp_path: Path, point_scaling: str
+) -> None:
+    """A horizontal flip maps the authors' corner-based x to W - x (the cell int(x / 14) to its
+    mirror), pixel centres to W - 1 - x; the authors themselves never flip (utils/utils.py:
+    401-402)."""
+    labels = [_label("a.png", [LANE_B], [DEPTHS_B])]  # 7 rows: the patch rows are fixed
+    plain = _dataset(tmp_path, labels, is_train=True, flip_prob=0.0, point_scaling=point_scaling)
+    flipped = _dataset(tmp_path, labels, is_train=True, flip_prob=1.0, point_scaling=point_scaling)
+    visible = [k for k in range(10) if LANE_B[k] != ABSENT]
+    if point_scaling == "authors":
+        points = [[LANE_B[k] * 0.5, ROWS[k] * 0.5] for k in visible]
+        mirrored = [[OUT_W - x, y] for x, y in points]
+    else:
+        points = POINTS_B
+        mirrored = [[OUT_W - 1 - x, y] for x, y in points]
+
+    torch.testing.assert_close(plain[0]["points"][0], torch.tensor(points), rtol=0, atol=1e-6)
+    torch.testing.assert_close(flipped[0]["points"][0], torch.tensor(mirrored), rtol=0, atol=1e-6)
 
 
 # --- collate_lane_patches -----------------------------------------------------------------------

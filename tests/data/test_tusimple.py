@@ -18,7 +18,7 @@ from hybriddepth.data.tusimple import (
     read_tusimple_labels,
     write_tusimple_labels,
 )
-from hybriddepth.errors import DataError
+from hybriddepth.errors import ConfigError, DataError
 
 # Odd sizes put the image centre on a pixel centre: (20, 10) here, (9.5, 4.5) after resizing.
 ORIG_W, ORIG_H = 41, 21
@@ -232,3 +232,41 @@ def test_corrupt_image_fails_at_getitem_naming_the_file(tmp_path: Path) -> None:
 
     with pytest.raises(DataError, match=r"broken\.jpg"):
         dataset[0]
+
+
+# --- the authors' point scaling -----------------------------------------------------------------
+
+
+def test_authors_point_scaling_multiplies_both_coordinates_by_the_height_ratio(
+    tmp_path: Path,
+) -> None:
+    """The authors resize TuSimple's 1280 x 720 to 392 x 224 (datasets/dataloader.py:138,
+    utils/utils.py:379-387) and read a lane point (x, y) at (x, y) * 224 / 720, the height ratio
+    on both axes (dataloader.py:224, DepthCLIP_dino.py:769-770): no half-pixel shift, and x not
+    by the width ratio 392 / 1280."""
+    rows = [160, 250, 400, 719]
+    lanes = [[0, 640.5, 1000, 1279], [-2, 301, 45, 90]]
+    _save_image(tmp_path, "clips/a.jpg", size=(1280, 720))
+    write_tusimple_labels(
+        tmp_path / "labels.json", [{"raw_file": "clips/a.jpg", "h_samples": rows, "lanes": lanes}]
+    )
+
+    authors = TuSimpleDataset(tmp_path, "labels.json", 224, 392, point_scaling="authors")[0]
+    centres = TuSimpleDataset(tmp_path, "labels.json", 224, 392)[0]
+
+    ratio = 224 / 720
+    assert authors["image"].shape == (3, 224, 392)
+    for lane, got in zip(lanes, authors["lanes"], strict=True):
+        expected = [[x * ratio, y * ratio] for x, y in zip(lane, rows, strict=True) if x >= 0]
+        torch.testing.assert_close(got, torch.tensor(expected), rtol=1e-7, atol=0)
+    # the default follows pixel centres, each axis by its own ratio
+    x, y = lanes[0][1], rows[1]
+    expected = [(x + 0.5) * 392 / 1280 - 0.5, (y + 0.5) * ratio - 0.5]
+    torch.testing.assert_close(centres["lanes"][0][1], torch.tensor(expected), rtol=1e-7, atol=0)
+    assert not torch.allclose(centres["lanes"][0], authors["lanes"][0], atol=0.1)
+
+
+def test_unknown_point_scaling_is_a_config_error(tmp_path: Path) -> None:
+    """Only "centres" (ours) and "authors" exist; another name stops the dataset."""
+    with pytest.raises(ConfigError, match="point_scaling='corners'"):
+        _dataset(tmp_path, [_label("a.jpg", [])], point_scaling="corners")

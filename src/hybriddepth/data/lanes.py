@@ -5,7 +5,8 @@ top of the image down come in a known depth order: patch 0 is the farthest. Patc
 lane's labelled rows: the n visible rows are cut into N runs of consecutive rows, as equal as
 possible, and one row is taken from each run, its middle one for evaluation, a random one when
 training. Rows are thereby spread regularly over the lane's visible extent and stay strictly
-ordered. Lanes with fewer than N visible rows are skipped.
+ordered. The authors' code (``patch_rows="authors"``) takes rows 0, k, 2k, ... from the top
+with k = (n - 1) // (N - 1), in training too. Lanes with fewer than N visible rows are skipped.
 """
 
 from __future__ import annotations
@@ -23,18 +24,26 @@ from hybriddepth.data.transforms import ColourJitter
 from hybriddepth.data.tusimple import TuSimpleDataset
 from hybriddepth.errors import ConfigError, DataError
 
+PATCH_ROWS = ("runs", "authors")
 
-def patch_rows(num_rows: int, num_patches: int, rng: random.Random | None = None) -> np.ndarray:
+
+def patch_rows(
+    num_rows: int, num_patches: int, rng: random.Random | None = None, rule: str = "runs"
+) -> np.ndarray:
     """Indices (num_patches,) into a lane's ``num_rows`` visible rows, increasing.
 
-    The rows are cut into ``num_patches`` runs of consecutive rows (sizes differ by at most one);
-    each patch takes the middle row of its run, or with ``rng`` a uniformly random row of it.
+    ``"runs"``: the rows are cut into ``num_patches`` runs of consecutive rows (sizes differ by
+    at most one); each patch takes the middle row of its run, or with ``rng`` a uniformly random
+    row of it. ``"authors"``: rows ``j * ((num_rows - 1) // (num_patches - 1))``, whatever
+    ``rng``.
 
     Raises:
         ValueError: fewer rows than patches.
     """
     if num_rows < num_patches:
         raise ValueError(f"{num_rows} rows cannot hold {num_patches} patches")
+    if rule == "authors":
+        return np.arange(num_patches) * ((num_rows - 1) // (num_patches - 1))
     runs = np.array_split(np.arange(num_rows), num_patches)
     if rng is None:
         return np.array([run[(len(run) - 1) // 2] for run in runs])
@@ -51,6 +60,9 @@ class LanePatchDataset(Dataset):
         num_patches: patches per lane (N = 7 in the paper).
         is_train: random patch rows, random horizontal flips and two random colour jitters;
             otherwise middle rows, no flip, the image itself and one jitter fixed by the index.
+        flip_prob: the probability of a horizontal flip when training.
+        rows: the ``patch_rows`` rule ("runs", or "authors": fixed rows).
+        point_scaling: how lane points follow the resize (``TuSimpleDataset``).
 
     Images without any lane of ``num_patches`` visible rows are left out.
 
@@ -67,11 +79,18 @@ class LanePatchDataset(Dataset):
         num_patches: int = 7,
         is_train: bool = False,
         flip_prob: float = 0.5,
+        rows: str = "runs",
+        point_scaling: str = "centres",
     ):
         if num_patches < 2:
             raise ConfigError(f"num_patches={num_patches}: at least 2 patches per lane are needed")
-        self.images = TuSimpleDataset(root, label_files, height, width, min_points=num_patches)
+        if rows not in PATCH_ROWS:
+            raise ConfigError(f"data.patch_rows={rows!r}: choose one of {PATCH_ROWS}")
+        self.images = TuSimpleDataset(
+            root, label_files, height, width, min_points=num_patches, point_scaling=point_scaling
+        )
         self.num_patches, self.is_train, self.flip_prob = num_patches, is_train, flip_prob
+        self.rows = rows
         self.samples = [i for i, lanes in enumerate(self.images.lane_indices) if lanes]
         self.num_lanes = sum(len(self.images.lane_indices[i]) for i in self.samples)
         if not self.samples:
@@ -95,13 +114,14 @@ class LanePatchDataset(Dataset):
         sample = self.images[self.samples[index]]
         image, width = sample["image"], self.images.width
         rng = random.Random(random.getrandbits(64)) if self.is_train else None
-        rows = [patch_rows(len(lane), self.num_patches, rng) for lane in sample["lanes"]]
+        rows = [patch_rows(len(lane), self.num_patches, rng, self.rows) for lane in sample["lanes"]]
         points = torch.stack([lane[r] for lane, r in zip(sample["lanes"], rows, strict=True)])
         depths = torch.stack([d[r] for d, r in zip(sample["depths"], rows, strict=True)])
         if self.is_train:
             if random.random() < self.flip_prob:
                 image = image.flip(-1)
-                points[..., 0] = width - 1 - points[..., 0]
+                # mirrored pixel centres; the authors' corner-based coordinates mirror about W
+                points[..., 0] = width - (self.images.point_scaling == "centres") - points[..., 0]
             views = [ColourJitter.sample()(image), ColourJitter.sample()(image)]
         else:
             views = [image, ColourJitter.sample(seed=index)(image)]

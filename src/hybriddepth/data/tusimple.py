@@ -32,6 +32,7 @@ from hybriddepth.data.io import read_rgb
 from hybriddepth.errors import ConfigError, DataError
 
 REQUIRED_KEYS = ("raw_file", "h_samples", "lanes")
+POINT_SCALINGS = ("centres", "authors")
 MAX_LISTED_MISSING = 20
 
 
@@ -141,9 +142,13 @@ class TuSimpleDataset(Dataset):
         height: output image height in pixels.
         width: output image width in pixels.
         min_points: lanes with fewer visible points than this are dropped.
+        point_scaling: how lane points follow the resize: "centres" (pixel centres stay on the
+            same image content, per axis) or "authors" (the authors' stage 1: x and y both times
+            the height ratio, which their code then reads on the feature grid).
 
     Raises:
-        ConfigError: ``height``, ``width`` or ``min_points`` is not a positive integer.
+        ConfigError: ``height``, ``width`` or ``min_points`` is not a positive integer, or an
+            unknown ``point_scaling``.
         DataError: a label file is malformed, or image files named by the labels are missing (all
             of them are counted in one error).
     """
@@ -155,12 +160,16 @@ class TuSimpleDataset(Dataset):
         height: int,
         width: int,
         min_points: int = 2,
+        point_scaling: str = "centres",
     ) -> None:
         for name, value in (("height", height), ("width", width), ("min_points", min_points)):
             if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
                 raise ConfigError(
                     f"TuSimpleDataset: {name} must be a positive integer, got {value!r}"
                 )
+        if point_scaling not in POINT_SCALINGS:
+            raise ConfigError(f"point_scaling={point_scaling!r}: choose one of {POINT_SCALINGS}")
+        self.point_scaling = point_scaling
         self.root = Path(root)
         self.height = height
         self.width = width
@@ -192,6 +201,8 @@ class TuSimpleDataset(Dataset):
         image = read_rgb(self.root / label.raw_file)
         scale_x = self.width / image.width
         scale_y = self.height / image.height
+        if self.point_scaling == "authors":
+            scale_x = scale_y
         if image.size != (self.width, self.height):
             image = image.resize((self.width, self.height), Image.Resampling.BILINEAR)
         pixels = torch.from_numpy(np.asarray(image, dtype=np.float32) / 255.0)
@@ -199,7 +210,9 @@ class TuSimpleDataset(Dataset):
         return {
             "image": pixels.permute(2, 0, 1).contiguous(),
             "lanes": [
-                torch.from_numpy(_scale_points(label.lane_points(i), scale_x, scale_y))
+                torch.from_numpy(
+                    _scale_points(label.lane_points(i), scale_x, scale_y, self.point_scaling)
+                )
                 for i in lanes
             ],
             "depths": [torch.from_numpy(_depths_or_nan(label, i)) for i in lanes],
@@ -315,10 +328,15 @@ def _depths_or_nan(label: TuSimpleLabel, i: int) -> np.ndarray:
     return np.full(len(label.lane_points(i)), np.nan, np.float32) if depths is None else depths
 
 
-def _scale_points(points: np.ndarray, scale_x: float, scale_y: float) -> np.ndarray:
-    """Maps (n, 2) pixel coordinates through a resize by (scale_x, scale_y), pixel centres aligned."""
-    scale = np.array([scale_x, scale_y], dtype=np.float32)
-    return (points + 0.5) * scale - 0.5
+def _scale_points(
+    points: np.ndarray, scale_x: float, scale_y: float, scaling: str = "centres"
+) -> np.ndarray:
+    """Maps (n, 2) pixel coordinates through a resize by (scale_x, scale_y): pixel centres
+    aligned, or (``"authors"``) the coordinates multiplied by the scales."""
+    scale = np.array([scale_x, scale_y], dtype=np.float64)
+    if scaling == "authors":
+        return (points * scale).astype(np.float32)
+    return ((points + 0.5) * scale - 0.5).astype(np.float32)
 
 
 def _check_images_exist(root: Path, labels: Sequence[TuSimpleLabel]) -> None:
