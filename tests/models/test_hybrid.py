@@ -81,7 +81,7 @@ def test_cached_and_uncached_inference_agree():
         {"align": "concat"},
         {"fusion": "authors"},
         {"clip_resize": "nearest"},
-        {"normalise_inputs": False},
+        {"clip_normalisation": "none", "dino_normalisation": "none"},
         {"text_trainable": "authors"},
         {"use_clip": False},
         {"use_dino": False},

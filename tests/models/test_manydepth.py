@@ -235,7 +235,7 @@ def test_the_hybrid_multi_frame_net_loads_the_single_frame_nets_stage1_parts(tmp
 
     single = create_depth_net("hybrid_tiny", align="concat")
     path = save_stage1(tmp_path / "stage1.safetensors", single.stage1_modules(), {})
-    multi = create_depth_net("manydepth_hybrid_tiny", align="concat", freeze_dino=True)
+    multi = create_depth_net("manydepth_hybrid_tiny", align="concat", dino_trainable="none")
     load_stage1(multi, path)
     for group, module in single.stage1_modules().items():
         theirs = multi.stage1_modules()[group].state_dict()

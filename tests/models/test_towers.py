@@ -22,7 +22,7 @@ PROMPTS = [
     "close",
     "a longer prompt, with quite a few more words than the template, to test the padding",
 ]
-TEMPLATE = "This patch appears to be X."
+TEMPLATE = "This patch appears to be X"
 TINY_DINO = dict(embed_dim=32, depth=4, num_heads=2)
 SIZES = ["tiny", pytest.param("full", marks=pytest.mark.slow)]
 offline = pytest.mark.skipif(
@@ -189,10 +189,18 @@ def test_tiny_dino_tower_at_an_odd_size_gives_every_parameter_a_gradient():
     assert not no_grad
 
 
-def test_dino_tower_prunes_what_its_indices_do_not_reach():
-    tower = DinoTower(indices=(0, 2), **TINY_DINO)
+@pytest.mark.parametrize("norm", [True, False])
+def test_dino_tower_prunes_what_its_indices_do_not_reach(norm):
+    """Blocks after the last index and the head go; the final norm stays when the taps use it."""
+    tower = DinoTower(indices=(0, 2), norm=norm, **TINY_DINO)
     assert len(tower.model.blocks) == 3
-    assert not any(key.startswith(("norm.", "head.")) for key in tower.state_dict())
+    keys = set(tower.model.state_dict())
+    assert not any(key.startswith("head.") for key in keys)
+    final_norm = {key for key in keys if key.startswith("norm.")}
+    assert final_norm == ({"norm.weight", "norm.bias"} if norm else set())
+    features = tower(torch.rand(1, 3, 28, 42))
+    sum(f.sum() for f in features).backward()
+    assert all(p.grad is not None for p in tower.parameters())  # nothing kept that is unused
 
 
 @pytest.mark.parametrize(

@@ -1,21 +1,33 @@
 """Hybrid-depth stage 2: CLIP + DINOv2 features aligned pixel-wise with learnable depth prompts.
 
-The net honours the depth-net contract ([0, 1] images -> {scale: sigmoid disparity}), so the
-Monodepth2 trainer, evaluator and demo run it unchanged ("Monodepth2 w/ Hybrid-depth"). Defaults
-follow the paper; the authors' public code departs in places, each a named switch:
+The net honours the depth-net contract ([0, 1] images -> {scale: disparity}), so the Monodepth2
+trainer, evaluator and demo run it unchanged ("Monodepth2 w/ Hybrid-depth"). Defaults follow the
+paper; the authors' public code departs in places, each a named option (the README's switch
+table gives the source line of each):
 
-- ``fusion``: "project" (paper: concatenate, learnable 1x1 to the text dimension) or "authors"
-  (CLIP 1x1 to D - C_dino channels, then concatenate to exactly D).
-- ``clip_resize``: "bilinear" (paper) or "nearest" (authors) when CLIP maps go to the DINO grid.
-- ``align``: "replace" (paper: the decoder sees f_d only) or "concat" (authors: [f, f_d]); "none"
+- ``fusion``: "project" (paper: concatenate, learnable 1x1 to the text dimension D) or "authors"
+  ([DINO, CLIP], CLIP's level 0 as it is and levels 1-3 by a 1x1 to D - C_dino, after resizing).
+- ``clip_resize``: "bilinear" (paper) or "nearest" (authors: legacy nearest, floor(dst * in/out))
+  when CLIP maps go to the DINO grid.
+- ``align``: "replace" (paper: the decoder sees f_d only) or "concat" (authors: [f_d, f]); "none"
   feeds the fused features f without language alignment (the paper's "w/o fi-gc" ablation).
-- ``normalise_inputs``: each tower's own mean/std (paper) or none (authors' stage 2).
-- ``text_trainable``: "none" (paper: the text encoder is frozen) or "authors" (token and
-  positional embeddings, final LayerNorm and projection train; the tokens always train).
+- ``align_scale`` and ``text_norm``: f_d = align_scale * <f / |f|, g_j>, g the prompt features
+  with unit rows ("row") or divided by the Frobenius norm of the whole N x D matrix as well
+  ("frobenius": each row 1/sqrt(N)); the authors' 100 with "frobenius" is 100/sqrt(N) * cos.
+- ``clip_normalisation`` / ``dino_normalisation``: each tower's own mean/std (paper), ImageNet's
+  for both (the authors' stage 1) or none (their stage 2); see ``towers.NORMALISATIONS``.
+- ``text_trainable``: "none" (paper: frozen; the tokens always train), "authors" (token and
+  positional embeddings, final LayerNorm and projection train) or "all" (their ManyDepth).
+- ``dino_trainable``: "all" (paper), "last_block" (the authors' stage 2: ``blocks.11`` only) or
+  "none" (their stage 1 and ManyDepth); ``dino_norm``: the final LayerNorm on every tapped block.
+- ``decoder``: "hybrid" (our DPT-style decoder with sigmoid disparities at the 4 Monodepth2
+  scales) or "authors" (Depth-Anything's DPT head, one ReLU disparity at scale 0;
+  ``hybriddepth.models.dpt_head``).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -23,16 +35,21 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from hybriddepth.errors import ConfigError
+from hybriddepth.models.dpt_head import DepthAnythingHead, ResidualConvUnit
 from hybriddepth.models.monodepth2 import NUM_SCALES, network_input
 from hybriddepth.models.registry import register_depth_net
 from hybriddepth.models.towers import ClipVisualTower, DinoTower, TextTower, create_clip
 
-TEMPLATE = "This patch appears to be X."  # X: where each learnable depth token goes
+# X: where each learnable depth token goes. No full stop: neither the paper nor the authors'
+# tokens ([SOT] this patch appears to be <|depth_i|> [EOT]) end the sentence with one.
+TEMPLATE = "This patch appears to be X"
+CLIP_TEMPERATURE = 0.07  # CLIP's initial temperature: the paper's ALIGN scale is its inverse
 _CHOICES = {
     "fusion": ("project", "authors"),
     "clip_resize": ("bilinear", "nearest"),
     "align": ("replace", "concat", "none"),
-    "text_trainable": ("none", "authors"),
+    "text_norm": ("row", "frobenius"),
+    "decoder": ("hybrid", "authors"),
 }
 
 
@@ -113,14 +130,8 @@ class HybridEncoder(nn.Module):
         self.clip, self.dino, self.clip_resize = clip, dino, clip_resize
         clip_ch = clip.channels if clip is not None else [0] * 4
         dino_ch = dino.channels if dino is not None else [0] * 4
-        if fusion == "authors" and clip is not None and dino is not None:
-            if any(c >= text_dim for c in dino_ch):
-                raise ConfigError(
-                    f"fusion='authors' needs DINO channels below the text dimension {text_dim}"
-                )
-            self.clip_proj = nn.ModuleList(
-                nn.Conv2d(c, text_dim - d, 1) for c, d in zip(clip_ch, dino_ch, strict=True)
-            )
+        if fusion == "authors":
+            self.clip_proj = _authors_clip_projections(clip, dino, text_dim)
             self.proj = None
         else:
             self.clip_proj = None
@@ -139,8 +150,6 @@ class HybridEncoder(nn.Module):
         dino_maps = self.dino(images) if self.dino is not None else [None] * 4
         fused = []
         for k, (c, d) in enumerate(zip(clip_maps, dino_maps, strict=True)):
-            if c is not None and self.clip_proj is not None:
-                c = self.clip_proj[k](c)
             if c is not None and d is not None:
                 mode = (
                     dict(mode="bilinear", align_corners=False)
@@ -148,9 +157,31 @@ class HybridEncoder(nn.Module):
                     else dict(mode="nearest")
                 )
                 c = F.interpolate(c, size=d.shape[-2:], **mode)
+            if self.clip_proj is not None:  # the authors': resize, project, then [DINO, CLIP]
+                fused.append(torch.cat([d, self.clip_proj[k](c)], dim=1))
+                continue
             x = torch.cat([t for t in (c, d) if t is not None], dim=1)
-            fused.append(x if self.proj is None else self.proj[k](x))
+            fused.append(self.proj[k](x))
         return fused
+
+
+def _authors_clip_projections(
+    clip: ClipVisualTower | None, dino: DinoTower | None, text_dim: int
+) -> nn.ModuleList:
+    """The authors' CLIP side of the fusion: level 0 as it is (RN50's layer1 has 256 channels,
+    what 768 DINO channels leave of D = 1024), levels 1-3 by a 1x1 convolution to D - C_dino."""
+    if clip is None or dino is None:
+        raise ConfigError("fusion='authors' concatenates DINO and CLIP: keep use_clip and use_dino")
+    width = [text_dim - d for d in dino.channels]
+    if min(width) <= 0 or clip.channels[0] != width[0]:
+        raise ConfigError(
+            f"fusion='authors' needs CLIP's first level ({clip.channels[0]} channels) to fill "
+            f"the text dimension {text_dim} beside DINO's {dino.channels[0]} as it is"
+        )
+    return nn.ModuleList(
+        [nn.Identity()]
+        + [nn.Conv2d(c, w, 1) for c, w in zip(clip.channels[1:], width[1:], strict=True)]
+    )
 
 
 def _encode_align_decode(
@@ -166,11 +197,11 @@ def align_decode(
     net: nn.Module, levels: list[Tensor], weight: Tensor | None, size: tuple[int, int]
 ) -> dict[int, Tensor]:
     """ALIGN (as ``net.align_mode`` says) on the fused ``levels``, then ``net.decoder`` to
-    disparities at the input ``size``."""
+    disparities at the input ``size``. "concat" gives the decoder [f_d, f], the authors' order."""
     if weight is not None:
         aligned = [align(f, weight, 1.0) for f in levels]
         if net.align_mode == "concat":
-            aligned = [torch.cat([f, f_d], dim=1) for f, f_d in zip(levels, aligned, strict=True)]
+            aligned = [torch.cat([f_d, f], dim=1) for f, f_d in zip(levels, aligned, strict=True)]
         levels = aligned
     return net.decoder(levels, size)
 
@@ -179,16 +210,6 @@ def align(features: Tensor, g: Tensor, scale: float) -> Tensor:
     """Pixel-wise alignment: (B, D, h, w) features, L2-normalised per pixel, against g (N, D)
     -> (B, N, h, w) scaled cosine similarities (a fixed 1x1 convolution with weight scale * g)."""
     return scale * torch.einsum("bdhw,nd->bnhw", F.normalize(features, dim=1), g)
-
-
-class ResidualConvUnit(nn.Module):
-    def __init__(self, channels: int):
-        super().__init__()
-        self.conv1 = nn.Conv2d(channels, channels, 3, padding=1)
-        self.conv2 = nn.Conv2d(channels, channels, 3, padding=1)
-
-    def forward(self, x: Tensor) -> Tensor:
-        return x + self.conv2(F.relu(self.conv1(F.relu(x))))
 
 
 class FusionBlock(nn.Module):
@@ -212,6 +233,9 @@ class DPTDecoder(nn.Module):
     Reassemble: 1x1 projection, resampling to strides 4/8/16/32 of the input, 3x3 convolution.
     Fusion runs top-down; heads read stride 8 (scale 3), 4 (scale 2), 2 (scale 1) and 1 (scale 0).
     """
+
+    input_multiple = 32
+    num_scales = NUM_SCALES
 
     def __init__(self, in_channels: Sequence[int], features: int = 256):
         super().__init__()
@@ -252,30 +276,58 @@ class DPTDecoder(nn.Module):
         return {s: torch.sigmoid(self.heads[s](disps[s])) for s in sorted(disps)}
 
 
-class HybridDepthNet(nn.Module):
-    """Hybrid encoder -> ALIGN with the learnable depth prompts -> DPT decoder.
+def _decoder(kind: str, in_channels: int, features: int, has_dino: bool) -> nn.Module:
+    _check_choice("decoder", kind)
+    if kind == "hybrid":
+        return DPTDecoder([in_channels] * 4, features)
+    if not has_dino:
+        raise ConfigError(
+            "decoder='authors' reads every level on the DINO patch grid: keep use_dino"
+        )
+    widths = (features, 2 * features, 4 * features, 4 * features)  # 256/512/1024/1024 at 256
+    return DepthAnythingHead([in_channels] * 4, features, widths)
 
-    Input [0, 1] RGB (B, 3, H, W), H and W multiples of 32; output {s: (B, 1, H/2^s, W/2^s)}.
+
+class _DecodedNet(nn.Module):
+    """What a Hybrid-depth net's input size and output scales follow: its decoder's."""
+
+    @property
+    def input_multiple(self) -> int:
+        return self.decoder.input_multiple
+
+    @property
+    def num_scales(self) -> int:
+        return self.decoder.num_scales
+
+
+class HybridDepthNet(_DecodedNet):
+    """Hybrid encoder -> ALIGN with the learnable depth prompts -> decoder.
+
+    Input [0, 1] RGB (B, 3, H, W), H and W multiples of ``input_multiple``; output
+    {s: (B, 1, H/2^s, W/2^s)} for the decoder's ``num_scales`` scales.
     """
-
-    input_multiple = 32
-    num_scales = NUM_SCALES
 
     def __init__(
         self,
         encoder: HybridEncoder,
         prompts: DepthPrompts,
         align_mode: str = "replace",
-        align_scale: float = 1 / 0.07,
+        align_scale: float = 1 / CLIP_TEMPERATURE,
+        text_norm: str = "row",
+        decoder: str = "hybrid",
         decoder_features: int = 256,
     ):
         super().__init__()
         _check_choice("align", align_mode)
+        _check_choice("text_norm", text_norm)
+        if not math.isfinite(align_scale) or align_scale <= 0:
+            raise ConfigError(f"align_scale={align_scale}: give a positive similarity scale")
         self.encoder, self.prompts = encoder, prompts
-        self.align_mode, self.align_scale = align_mode, align_scale
+        self.align_mode, self.align_scale, self.text_norm = align_mode, align_scale, text_norm
         num_tokens, text_dim = prompts.tokens.shape[0], prompts.text.embed_dim
         width = {"replace": num_tokens, "concat": text_dim + num_tokens, "none": text_dim}
-        self.decoder = DPTDecoder([width[align_mode]] * 4, decoder_features)
+        has_dino = encoder.dino is not None
+        self.decoder = _decoder(decoder, width[align_mode], decoder_features, has_dino)
         if align_mode == "none":
             prompts.tokens.requires_grad_(False)  # unused: nothing may wait for its gradient
 
@@ -284,7 +336,12 @@ class HybridDepthNet(nn.Module):
 
     def align_weight(self) -> Tensor | None:
         """ALIGN's 1x1 weight ``align_scale * g`` (N, D); None without ALIGN."""
-        return None if self.align_mode == "none" else self.align_scale * self.prompts()
+        if self.align_mode == "none":
+            return None
+        g = self.prompts()
+        if self.text_norm == "frobenius":
+            g = g / g.norm()
+        return self.align_scale * g
 
     def for_inference(self) -> FoldedHybridDepthNet:
         """This net with the prompt embeddings folded into ALIGN as a fixed 1x1 convolution and
@@ -299,16 +356,13 @@ class HybridDepthNet(nn.Module):
         return {"encoder": self.encoder, "text": self.prompts.text}
 
 
-class FoldedHybridDepthNet(nn.Module):
+class FoldedHybridDepthNet(_DecodedNet):
     """Hybrid-depth for inference: encoder, ALIGN as a constant 1x1 convolution (weight
     ``align_scale * g``, a buffer), decoder. It holds no text tower: the learned prompts are
     constants once training ends. Built by ``HybridDepthNet.for_inference()``."""
 
-    input_multiple = 32
-    num_scales = NUM_SCALES
-
     def __init__(
-        self, encoder: HybridEncoder, decoder: DPTDecoder, align_mode: str, weight: Tensor | None
+        self, encoder: HybridEncoder, decoder: nn.Module, align_mode: str, weight: Tensor | None
     ):
         super().__init__()
         self.encoder, self.decoder, self.align_mode = encoder, decoder, align_mode
@@ -322,61 +376,84 @@ class FoldedHybridDepthNet(nn.Module):
 def _build(
     clip_model,
     dino: DinoTower | None,
+    *,
     use_clip: bool,
     num_tokens: int,
-    align_mode: str,
+    align: str,
+    align_scale: float,
+    text_norm: str,
     fusion: str,
     clip_resize: str,
-    normalise_inputs: bool,
+    clip_normalisation: str,
     text_trainable: str,
+    dino_trainable: str,
+    decoder: str,
     decoder_features: int,
 ) -> HybridDepthNet:
-    _check_choice("text_trainable", text_trainable)
     text = TextTower.from_clip(clip_model)
-    clip = ClipVisualTower(clip_model.visual) if use_clip else None
-    if not normalise_inputs:
-        for tower in (clip, dino):
-            if tower is not None:
-                tower.disable_normalisation()
-    if text_trainable == "authors":
-        text.unfreeze_embeddings_and_projection()
+    text.set_trainable(text_trainable)
+    clip = ClipVisualTower(clip_model.visual, clip_normalisation) if use_clip else None
+    if dino is not None:
+        dino.set_trainable(dino_trainable)
     encoder = HybridEncoder(clip, dino, text.embed_dim, fusion, clip_resize)
     prompts = DepthPrompts(text, num_tokens)
-    return HybridDepthNet(encoder, prompts, align_mode, decoder_features=decoder_features)
+    return HybridDepthNet(
+        encoder, prompts, align, align_scale, text_norm, decoder, decoder_features
+    )
 
 
 @register_depth_net
 def hybrid_rn50_vitb14(
     num_tokens: int = 256,
     align: str = "replace",
+    align_scale: float = 1 / CLIP_TEMPERATURE,
+    text_norm: str = "row",
     fusion: str = "project",
     clip_resize: str = "bilinear",
     use_clip: bool = True,
     use_dino: bool = True,
-    normalise_inputs: bool = True,
+    clip_normalisation: str = "clip",
+    dino_normalisation: str = "imagenet",
     text_trainable: str = "none",
+    dino_trainable: str = "all",
+    dino_norm: bool = True,
+    decoder: str = "hybrid",
     clip_weights: str | None = None,
     dino_weights: str | None = None,
     decoder_features: int = 256,
 ) -> nn.Module:
-    """Hybrid-depth with CLIP RN50 and DINOv2 ViT-B/14 (the paper's model).
+    """Hybrid-depth with CLIP RN50 and DINOv2 ViT-B/14 (the paper's model; options: the module's
+    docstring).
 
     ``clip_weights``: None (random), an open_clip tag ("openai") or a local file;
     ``dino_weights``: None, a timm tag / True, or a local file.
     """
     clip_model = create_clip("RN50", clip_weights)
-    dino = DinoTower("vit_base_patch14_dinov2", weights=dino_weights) if use_dino else None
+    dino = (
+        DinoTower(
+            "vit_base_patch14_dinov2",
+            weights=dino_weights,
+            norm=dino_norm,
+            normalisation=dino_normalisation,
+        )
+        if use_dino
+        else None
+    )
     return _build(
         clip_model,
         dino,
-        use_clip,
-        num_tokens,
-        align,
-        fusion,
-        clip_resize,
-        normalise_inputs,
-        text_trainable,
-        decoder_features,
+        use_clip=use_clip,
+        num_tokens=num_tokens,
+        align=align,
+        align_scale=align_scale,
+        text_norm=text_norm,
+        fusion=fusion,
+        clip_resize=clip_resize,
+        clip_normalisation=clip_normalisation,
+        text_trainable=text_trainable,
+        dino_trainable=dino_trainable,
+        decoder=decoder,
+        decoder_features=decoder_features,
     )
 
 
@@ -384,26 +461,48 @@ def hybrid_rn50_vitb14(
 def hybrid_tiny(
     num_tokens: int = 16,
     align: str = "replace",
+    align_scale: float = 1 / CLIP_TEMPERATURE,
+    text_norm: str = "row",
     fusion: str = "project",
     clip_resize: str = "bilinear",
     use_clip: bool = True,
     use_dino: bool = True,
-    normalise_inputs: bool = True,
+    clip_normalisation: str = "clip",
+    dino_normalisation: str = "imagenet",
     text_trainable: str = "none",
+    dino_trainable: str = "all",
+    dino_norm: bool = True,
+    decoder: str = "hybrid",
     decoder_features: int = 16,
 ) -> nn.Module:
-    """A tiny Hybrid-depth (tiny CLIP, 4-block 32-wide ViT) for tests and quick demos."""
+    """A tiny Hybrid-depth (tiny CLIP, 4-block 32-wide ViT) for tests and quick demos; the
+    options are ``hybrid_rn50_vitb14``'s."""
     clip_model = create_clip("RN50", tiny=True)
-    dino = DinoTower(embed_dim=32, depth=4, num_heads=2, indices=(0, 1, 2, 3)) if use_dino else None
+    dino = (
+        DinoTower(
+            embed_dim=32,
+            depth=4,
+            num_heads=2,
+            indices=(0, 1, 2, 3),
+            norm=dino_norm,
+            normalisation=dino_normalisation,
+        )
+        if use_dino
+        else None
+    )
     return _build(
         clip_model,
         dino,
-        use_clip,
-        num_tokens,
-        align,
-        fusion,
-        clip_resize,
-        normalise_inputs,
-        text_trainable,
-        decoder_features,
+        use_clip=use_clip,
+        num_tokens=num_tokens,
+        align=align,
+        align_scale=align_scale,
+        text_norm=text_norm,
+        fusion=fusion,
+        clip_resize=clip_resize,
+        clip_normalisation=clip_normalisation,
+        text_trainable=text_trainable,
+        dino_trainable=dino_trainable,
+        decoder=decoder,
+        decoder_features=decoder_features,
     )

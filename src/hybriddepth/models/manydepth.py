@@ -19,7 +19,7 @@ This module holds that machinery, as the reference computes it, on the host's ge
   volume by the reduce convolution. ``manydepth_r18`` is the reference (ResNet-18, cost volume
   after ``layer1``); ``manydepth_hybrid`` is the Hybrid-depth net with the cost volume on CLIP's
   stride-4 ``layer1`` map, DINO and the fusion on the current frame (the authors' variant keeps
-  DINO frozen: ``freeze_dino``).
+  DINO frozen: ``dino_trainable="none"``).
 
 A multi-frame net honours the depth-net contract, ``net(images) -> {scale: disparity}``, with an
 empty cost volume (the reference's "zero cost volume"); ``net(images, lookups, poses, K, inv_K)``
@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import abc
 import inspect
+import math
 from typing import NamedTuple
 
 import torch
@@ -367,20 +368,24 @@ class ManyDepthHybridNet(MultiFrameDepthNet):
     """Hybrid-depth as ManyDepth's encoder: CLIP's stem and ``layer1`` (stride 4) are matched,
     ``layer2``-``layer4`` read the reduce convolution's output, the first level keeps the current
     frame's ``layer1`` map (as the reference's skip), DINO runs on the current frame, and fusion,
-    ALIGN and the DPT decoder are the single-frame net's (``hybrid``, whose encoder and text
-    tower a stage-1 checkpoint fills)."""
+    ALIGN and the decoder are the single-frame net's (``hybrid``, whose encoder and text tower a
+    stage-1 checkpoint fills)."""
 
-    def __init__(
-        self, hybrid: HybridDepthNet, num_depth_bins: int, binning: str, freeze_dino: bool
-    ):
+    def __init__(self, hybrid: HybridDepthNet, num_depth_bins: int, binning: str):
         clip = hybrid.encoder.clip
         if clip is None:
             raise ConfigError("manydepth_hybrid matches CLIP's stride-4 features: keep use_clip")
         super().__init__(clip.channels[0], num_depth_bins, binning)
         self.hybrid = hybrid
-        self.freeze_dino = freeze_dino
-        if freeze_dino and hybrid.encoder.dino is not None:
-            hybrid.encoder.dino.requires_grad_(False)
+
+    @property
+    def input_multiple(self) -> int:
+        """The matching's 32 and the decoder's own multiple (the authors' head: 14)."""
+        return math.lcm(MultiFrameDepthNet.input_multiple, self.hybrid.input_multiple)
+
+    @property
+    def num_scales(self) -> int:
+        return self.hybrid.num_scales
 
     def stem(self, images: Tensor) -> list[Tensor]:
         return [self.hybrid.encoder.clip.stem(images)]
@@ -392,12 +397,6 @@ class ManyDepthHybridNet(MultiFrameDepthNet):
 
     def stage1_modules(self) -> dict[str, nn.Module]:
         return self.hybrid.stage1_modules()
-
-    def train(self, mode: bool = True) -> ManyDepthHybridNet:
-        super().train(mode)
-        if self.freeze_dino and self.hybrid.encoder.dino is not None:
-            self.hybrid.encoder.dino.eval()  # frozen: no dropout, as at test time
-        return self
 
 
 @register_multi_frame_depth_net
@@ -422,12 +421,9 @@ def _multi_frame_hybrid(name: str, single_frame, doc: str):
     ones, so that the two nets take the same options under the same names."""
 
     def build(
-        freeze_dino: bool = False,
-        num_depth_bins: int = NUM_DEPTH_BINS,
-        binning: str = "linear",
-        **options,
+        num_depth_bins: int = NUM_DEPTH_BINS, binning: str = "linear", **options
     ) -> nn.Module:
-        return ManyDepthHybridNet(single_frame(**options), num_depth_bins, binning, freeze_dino)
+        return ManyDepthHybridNet(single_frame(**options), num_depth_bins, binning)
 
     own = list(inspect.signature(build).parameters.values())[:-1]
     shared = [
@@ -443,8 +439,8 @@ manydepth_hybrid = _multi_frame_hybrid(
     "manydepth_hybrid",
     hybrid_rn50_vitb14,
     """ManyDepth w/ Hybrid-depth: CLIP RN50 + DINOv2 ViT-B/14 with the cost volume on CLIP's
-    stride-4 map; ``hybrid_rn50_vitb14``'s options, and ``freeze_dino`` (the authors'),
-    ``num_depth_bins``, ``binning``.""",
+    stride-4 map; ``hybrid_rn50_vitb14``'s options (the authors' DINO frozen:
+    ``dino_trainable="none"``), and ``num_depth_bins``, ``binning``.""",
 )
 manydepth_hybrid_tiny = _multi_frame_hybrid(
     "manydepth_hybrid_tiny",

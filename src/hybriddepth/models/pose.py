@@ -51,15 +51,25 @@ class SeparatePoseNet(nn.Module):
 
 
 @register_pose_net
-def posenet_r18(pretrained: bool | str = False) -> nn.Module:
-    """Monodepth2's separate ResNet-18 pose net (ImageNet conv1 weights adapted to 6 channels)."""
-    return SeparatePoseNet(ResnetEncoder("resnet18", pretrained, in_chans=6))
+def posenet_r18(
+    pretrained: bool | str = False, input_normalisation: str = "monodepth2"
+) -> nn.Module:
+    """Monodepth2's separate ResNet-18 pose net (ImageNet conv1 weights adapted to 6 channels);
+    ``input_normalisation="none"`` feeds raw [0, 1] frames, as the authors' stage 2."""
+    return SeparatePoseNet(
+        ResnetEncoder("resnet18", pretrained, in_chans=6, normalisation=input_normalisation)
+    )
 
 
 @register_pose_net
-def posenet_tiny() -> nn.Module:
+def posenet_tiny(input_normalisation: str = "monodepth2") -> nn.Module:
     """A tiny pose net for tests and quick demos."""
     encoder = ResnetEncoder(
-        "resnet18", False, in_chans=6, layers=(1, 1, 1, 1), channels=(8, 16, 32, 64)
+        "resnet18",
+        False,
+        in_chans=6,
+        normalisation=input_normalisation,
+        layers=(1, 1, 1, 1),
+        channels=(8, 16, 32, 64),
     )
     return SeparatePoseNet(encoder, decoder_width=32)

@@ -91,28 +91,44 @@ def _check_weights_file(path: Path, model: nn.Module) -> None:
         )
 
 
+INPUT_NORMALISATIONS = ("monodepth2", "none")
+
+
 class ResnetEncoder(nn.Module):
-    """ResNet trunk: [0, 1] images (B, C, H, W) -> 5 feature maps at strides 2, 4, 8, 16, 32."""
+    """ResNet trunk: [0, 1] images (B, C, H, W) -> 5 feature maps at strides 2, 4, 8, 16, 32.
+
+    ``normalisation``: "monodepth2" feeds (x - 0.45) / 0.225, "none" the [0, 1] images as they
+    are (the authors' stage-2 pose net).
+    """
 
     def __init__(
         self,
         arch: str = "resnet18",
         pretrained: bool | str = False,
         in_chans: int = 3,
+        normalisation: str = "monodepth2",
         **arch_kwargs,
     ):
         super().__init__()
+        if normalisation not in INPUT_NORMALISATIONS:
+            raise ConfigError(
+                f"input_normalisation={normalisation!r}: choose one of {INPUT_NORMALISATIONS}"
+            )
         self.body = create_timm_features(arch, pretrained, in_chans, **arch_kwargs)
         self.channels: list[int] = self.body.feature_info.channels()
+        self.normalise = normalisation == "monodepth2"
+
+    def _input(self, images: torch.Tensor) -> torch.Tensor:
+        return (images - MONODEPTH2_MEAN) / MONODEPTH2_STD if self.normalise else images
 
     def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
-        return self.body((images - MONODEPTH2_MEAN) / MONODEPTH2_STD)
+        return self.body(self._input(images))
 
     def stem(self, images: torch.Tensor) -> list[torch.Tensor]:
         """The first two maps (strides 2 and 4): conv1-bn-act, then maxpool and ``layer1``.
         A multi-frame net matches frames on the stride-4 one."""
         body = self.body
-        first = body.act1(body.bn1(body.conv1((images - MONODEPTH2_MEAN) / MONODEPTH2_STD)))
+        first = body.act1(body.bn1(body.conv1(self._input(images))))
         return [first, body.layer1(body.maxpool(first))]
 
     def trunk(self, stride4: torch.Tensor) -> list[torch.Tensor]:

@@ -11,6 +11,7 @@ after checking that every key and shape fits.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -20,7 +21,12 @@ import safetensors.torch
 import timm
 import torch
 import torch.nn.functional as F
-from open_clip.constants import OPENAI_DATASET_MEAN, OPENAI_DATASET_STD
+from open_clip.constants import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    OPENAI_DATASET_MEAN,
+    OPENAI_DATASET_STD,
+)
 from open_clip.modified_resnet import ModifiedResNet
 from torch import nn
 
@@ -142,20 +148,26 @@ def _load_weights_file(model: nn.Module, path: Path, hint: str) -> None:
     model.load_state_dict(state, strict=True)
 
 
-def _normalisation(
-    mean: Sequence[float], std: Sequence[float]
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """(1, 3, 1, 1) mean and std tensors."""
-    return torch.tensor(mean).view(1, 3, 1, 1), torch.tensor(std).view(1, 3, 1, 1)
+# What a tower subtracts from and divides its [0, 1] input by: CLIP's own statistics (its
+# pretraining), ImageNet's (DINOv2's pretraining; the authors' stage 1 gives them to CLIP too), or
+# nothing (the authors' stage 2 feeds the towers raw [0, 1] images).
+NORMALISATIONS = {
+    "clip": (OPENAI_DATASET_MEAN, OPENAI_DATASET_STD),
+    "imagenet": (IMAGENET_MEAN, IMAGENET_STD),
+    "none": ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0)),
+}
 
 
 class _InputNormalisation:
-    """Towers normalise [0, 1] inputs with ``mean`` / ``std`` buffers of their own."""
+    """Towers normalise [0, 1] inputs with ``mean`` / ``std`` buffers of their own (not saved:
+    they follow the tower's ``normalisation`` option)."""
 
-    def disable_normalisation(self) -> None:
-        """Feed the images as they are (the authors' stage 2 skips the towers' mean/std)."""
-        self.mean.zero_()
-        self.std.fill_(1.0)
+    def _register_normalisation(self, mode: str, option: str) -> None:
+        if mode not in NORMALISATIONS:
+            raise ConfigError(f"{option}={mode!r}: choose one of {sorted(NORMALISATIONS)}")
+        mean, std = NORMALISATIONS[mode]
+        self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
 
 
 class ClipVisualTower(_InputNormalisation, nn.Module):
@@ -165,6 +177,8 @@ class ClipVisualTower(_InputNormalisation, nn.Module):
     uses the stage outputs. Modules are shared with ``visual`` (not copied) and keep open_clip's
     names, so ``visual``'s state dict minus ``attnpool.*`` loads into this tower.
 
+    ``normalisation`` names the input's ``NORMALISATIONS`` entry ("clip": CLIP's own).
+
     Attributes:
         channels: channels of the 4 maps (256/512/1024/2048 for RN50).
         strides: their strides (4, 8, 16, 32).
@@ -172,7 +186,7 @@ class ClipVisualTower(_InputNormalisation, nn.Module):
 
     strides = (4, 8, 16, 32)
 
-    def __init__(self, visual: ModifiedResNet):
+    def __init__(self, visual: ModifiedResNet, normalisation: str = "clip"):
         super().__init__()
         if not isinstance(visual, ModifiedResNet):
             raise ConfigError(
@@ -182,14 +196,12 @@ class ClipVisualTower(_InputNormalisation, nn.Module):
         for name in (*_STEM, *_STAGES):
             self.add_module(name, getattr(visual, name))
         self.channels: list[int] = [getattr(self, name)[-1].bn3.num_features for name in _STAGES]
-        mean, std = _normalisation(OPENAI_DATASET_MEAN, OPENAI_DATASET_STD)
-        self.register_buffer("mean", mean, persistent=False)
-        self.register_buffer("std", std, persistent=False)
+        self._register_normalisation(normalisation, "clip_normalisation")
 
     @classmethod
-    def from_clip(cls, clip_model: open_clip.CLIP) -> ClipVisualTower:
+    def from_clip(cls, clip_model: open_clip.CLIP, normalisation: str = "clip") -> ClipVisualTower:
         """The image tower of an open_clip CLIP (shares its modules)."""
-        return cls(clip_model.visual)
+        return cls(clip_model.visual, normalisation)
 
     def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
         """[0, 1] RGB (B, 3, H, W) -> [(B, channels[k], H / strides[k], W / strides[k])] * 4.
@@ -216,19 +228,32 @@ class ClipVisualTower(_InputNormalisation, nn.Module):
         return features
 
 
+DINO_TRAINABLE = ("all", "last_block", "none")
+# DINOv2 resamples its position embedding by a scale factor with this offset added to the grid
+# size (bicubic, no antialiasing): the grid it was trained and is used with at any input size.
+_POS_EMBED_OFFSET = 0.1
+
+
 class DinoTower(_InputNormalisation, nn.Module):
-    """A timm ViT (DINOv2 ViT-B/14 by default) -> 4 intermediate block outputs as NCHW maps.
+    """A DINOv2 ViT from timm (ViT-B/14 by default) -> 4 intermediate block outputs as NCHW maps.
 
     Any input size works: the input is resized (bilinear) to the nearest multiple of the patch
     size on each side, halves rounding up and at least one patch, so 640x192 runs at 644x196 and
-    gives 46x14 tokens. The blocks after the last index, the final norm and the head are pruned,
-    so every parameter of the tower takes part in ``forward``.
+    gives 46x14 tokens. The forward is DINOv2's own: its 37x37 position embedding is resampled to
+    the token grid as DINOv2 does it (bicubic by a scale factor of (grid + 0.1) / 37, no
+    antialiasing; timm's resampling to an exact size gives other embeddings), and each tapped
+    block goes through the final LayerNorm when ``norm`` (``get_intermediate_layers(...,
+    norm=True)``, as DPT heads on DINOv2 and the authors read it). The blocks after the last
+    index and the head are pruned (and the final norm without ``norm``), so every parameter of
+    the tower takes part in ``forward``.
 
     Args:
-        model_name: timm model name.
+        model_name: timm model name of a DINOv2-style ViT (a class token, no registers).
         indices: block indices (0-based, increasing) whose outputs are returned.
         weights: None/False (random), True (timm's default published weights), a timm tag such as
             ``"lvd142m"``, or a local file holding the timm model's state dict.
+        norm: apply the final LayerNorm to each returned block output.
+        normalisation: the input's ``NORMALISATIONS`` entry ("imagenet": DINOv2's own).
         **timm_kwargs: passed to ``timm.create_model`` (e.g. ``embed_dim=32, depth=4,
             num_heads=2`` for a tiny tower); ``dynamic_img_size`` is always on.
 
@@ -244,6 +269,8 @@ class DinoTower(_InputNormalisation, nn.Module):
         model_name: str = "vit_base_patch14_dinov2",
         indices: Sequence[int] = (2, 5, 8, 11),
         weights: WeightsPath | bool | None = None,
+        norm: bool = True,
+        normalisation: str = "imagenet",
         **timm_kwargs,
     ):
         super().__init__()
@@ -251,31 +278,94 @@ class DinoTower(_InputNormalisation, nn.Module):
             raise ConfigError(f"unknown timm model {model_name!r}; try 'vit_base_patch14_dinov2'")
         kwargs = {**timm_kwargs, "dynamic_img_size": True}
         model = _create_timm(model_name, weights, kwargs)
+        _check_dinov2_layout(model, model_name)
         self.indices = _check_indices(indices, len(model.blocks))
-        model.prune_intermediate_layers(list(self.indices), prune_norm=True, prune_head=True)
-        self.model = model
+        model.prune_intermediate_layers(list(self.indices), prune_norm=not norm, prune_head=True)
+        self.model, self.norm = model, norm
         patch_h, patch_w = model.patch_embed.patch_size
         if patch_h != patch_w:
             raise ConfigError(f"{model_name} has non-square patches {patch_h}x{patch_w}")
         self.patch_size: int = patch_h
         self.channels: list[int] = [model.embed_dim] * len(self.indices)
-        mean, std = _normalisation(model.pretrained_cfg["mean"], model.pretrained_cfg["std"])
-        self.register_buffer("mean", mean, persistent=False)
-        self.register_buffer("std", std, persistent=False)
+        self._register_normalisation(normalisation, "dino_normalisation")
+        self.trainable = "all"
+
+    def set_trainable(self, mode: str) -> None:
+        """ "all" parameters train, only the "last_block" returned (the authors' stage 2 trains
+        ``blocks.11`` alone), or "none" (frozen, and kept in eval mode)."""
+        if mode not in DINO_TRAINABLE:
+            raise ConfigError(f"dino_trainable={mode!r}: choose one of {DINO_TRAINABLE}")
+        self.trainable = mode
+        self.requires_grad_(mode == "all")
+        if mode == "last_block":
+            self.model.blocks[self.indices[-1]].requires_grad_(True)
+        self.train(self.training)
+
+    def train(self, mode: bool = True) -> DinoTower:
+        return super().train(mode and self.trainable != "none")
 
     def input_size(self, height: int, width: int) -> tuple[int, int]:
         """The (height, width) an input of this size is resized to: nearest patch multiples."""
         p = self.patch_size
         return max(1, (height + p // 2) // p) * p, max(1, (width + p // 2) // p) * p
 
+    def position_embedding(self, height: int, width: int) -> torch.Tensor:
+        """(1, 1 + height * width, C): the class token's entry and the patch grid's, resampled to
+        a ``height`` x ``width`` token grid as DINOv2 resamples it."""
+        pos_embed = self.model.pos_embed
+        side = math.isqrt(pos_embed.shape[1] - 1)
+        if (height, width) == (side, side):
+            return pos_embed
+        channels = pos_embed.shape[-1]
+        grid = pos_embed[:, 1:].float().reshape(1, side, side, channels).permute(0, 3, 1, 2)
+        scale = ((height + _POS_EMBED_OFFSET) / side, (width + _POS_EMBED_OFFSET) / side)
+        grid = F.interpolate(grid, scale_factor=scale, mode="bicubic", antialias=False)
+        grid = grid.permute(0, 2, 3, 1).reshape(1, height * width, channels)
+        return torch.cat([pos_embed[:, :1], grid.to(pos_embed.dtype)], dim=1)
+
     def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
         """[0, 1] RGB (B, 3, H, W) -> [(B, C, h, w)] * 4 with (h, w) = input_size(H, W) / patch."""
         size = self.input_size(*images.shape[-2:])
         if size != tuple(images.shape[-2:]):
             images = F.interpolate(images, size=size, mode="bilinear", align_corners=False)
-        x = (images - self.mean) / self.std
-        return self.model.forward_intermediates(
-            x, indices=list(self.indices), output_fmt="NCHW", intermediates_only=True
+        model = self.model
+        patches = model.patch_embed((images - self.mean) / self.std)  # (B, h, w, C)
+        batch, height, width, channels = patches.shape
+        x = torch.cat([model.cls_token.expand(batch, -1, -1), patches.flatten(1, 2)], dim=1)
+        x = x + self.position_embedding(height, width)
+        maps = []
+        for i, block in enumerate(model.blocks):
+            x = block(x)
+            if i in self.indices:
+                tokens = (model.norm(x) if self.norm else x)[:, 1:]
+                maps.append(tokens.reshape(batch, height, width, channels).permute(0, 3, 1, 2))
+        return maps
+
+
+def _check_dinov2_layout(model: nn.Module, name: str) -> None:
+    """DinoTower runs the token path itself: one class token, an absolute position embedding
+    with an entry for it over a square grid, no registers, no dropout or pre-norm around it."""
+
+    def inert(module: nn.Module | None) -> bool:
+        return (
+            module is None
+            or isinstance(module, nn.Identity)
+            or (isinstance(module, nn.Dropout) and module.p == 0)
+        )
+
+    pos_embed = getattr(model, "pos_embed", None)
+    grid = pos_embed.shape[1] - 1 if pos_embed is not None else 0
+    if (
+        getattr(model, "cls_token", None) is None
+        or getattr(model, "num_reg_tokens", 0)
+        or getattr(model, "no_embed_class", True)
+        or grid < 1
+        or math.isqrt(grid) ** 2 != grid
+        or not all(inert(getattr(model, n, None)) for n in ("pos_drop", "patch_drop", "norm_pre"))
+    ):
+        raise ConfigError(
+            f"{name} is not a DINOv2-style ViT (one class token with a position embedding over a "
+            "square grid, no registers, no dropout); use vit_base_patch14_dinov2"
         )
 
 
@@ -327,16 +417,20 @@ def _check_indices(indices: Sequence[int], depth: int) -> tuple[int, ...]:
     return indices
 
 
+TEXT_TRAINABLE = ("none", "authors", "all")
+
+
 class TextTower(nn.Module):
     """CLIP's text encoder, frozen, with an exact truncated-context path and learnable words.
 
     CLIP's text transformer is causal and pools at the end-of-text (EOT) token, so positions
     after the last EOT of a batch can never change its features: every encode runs the context
-    truncated to (last EOT + 1) tokens, e.g. 9 of 77 for "This patch appears to be close.".
+    truncated to (last EOT + 1) tokens, e.g. 8 of 77 for "This patch appears to be close".
 
-    The tower is frozen: it is built with ``requires_grad=False`` on every parameter and stays in
-    eval mode when a parent module calls ``.train()``. Gradients still flow through it to the
-    ``learnable`` words of ``encode_with_tokens``. Modules are shared with the CLIP model they come from (and so are
+    The tower is built frozen (``requires_grad=False`` on every parameter; ``set_trainable``
+    opens parts of it) and stays in eval mode when a parent module calls ``.train()`` (CLIP's
+    text transformer has no dropout). Gradients still flow through it to the ``learnable`` words
+    of ``encode_with_tokens``. Modules are shared with the CLIP model they come from (and so are
     frozen there too).
 
     Attributes:
@@ -392,9 +486,15 @@ class TextTower(nn.Module):
             attn_mask=clip_model.attn_mask,
         )
 
-    def unfreeze_embeddings_and_projection(self) -> None:
-        """The authors' stage 2: token and positional embeddings, the final LayerNorm and the
-        projection train; the transformer blocks stay frozen."""
+    def set_trainable(self, mode: str) -> None:
+        """Which parts train: "none" (the paper: frozen; gradients still reach learnable words),
+        "authors" (their stage 2: the token and positional embeddings, the final LayerNorm and
+        the projection; the transformer blocks stay frozen) or "all" (their ManyDepth)."""
+        if mode not in TEXT_TRAINABLE:
+            raise ConfigError(f"text_trainable={mode!r}: choose one of {TEXT_TRAINABLE}")
+        self.requires_grad_(mode == "all")
+        if mode != "authors":
+            return
         modules = [self.token_embedding, self.ln_final]
         if isinstance(self.text_projection, nn.Module):
             modules.append(self.text_projection)
