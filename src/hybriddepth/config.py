@@ -69,11 +69,14 @@ class LossConfig:
 @dataclass
 class OptimConfig:
     optimizer: str = "adam"  # adam | adamw
-    lr: float = 1e-4
-    weight_decay: float = 0.0
+    lr: float = 1e-4  # the rate (onecycle: its peak)
+    weight_decay: float = 0.0  # (decoupled for adamw; the paper presets take PyTorch's 1e-2)
     epochs: int = 20
+    scheduler: str = "step"  # step (StepLR per epoch) | onecycle (OneCycleLR per step)
     lr_step_epochs: int = 15  # StepLR step size in epochs
     lr_gamma: float = 0.1  # StepLR decay factor
+    onecycle_div_factor: float = 25.0  # OneCycleLR: the start rate is lr / this
+    onecycle_final_div_factor: float = 1e4  # OneCycleLR: the last rate is the start / this
 
 
 @dataclass
@@ -103,6 +106,8 @@ class TrainerConfig:
     image_log_every_n_steps: int = 250  # TensorBoard image panels
     progress_bar: bool = True
     max_nonfinite_steps: int = 5  # skipped non-finite steps in a row before the run stops
+    gradient_clip_val: float = 0.0  # clip gradients to this (0: no clipping)
+    gradient_clip_algorithm: str = "norm"  # norm (the total 2-norm) | value (each element)
 
 
 class _Run:
@@ -141,6 +146,8 @@ class LaneDataConfig:
     batch_size: int = 16  # per device
     num_workers: int = 4
     flip_prob: float = 0.5  # random horizontal flips when training
+    patch_rows: str = "runs"  # runs (one row per run of the lane's rows) | authors (fixed rows)
+    point_scaling: str = "centres"  # lane points: pixel centres | authors (times the height ratio)
 
 
 @dataclass
@@ -154,6 +161,9 @@ class CoarseModelConfig:
         default_factory=lambda: list(RANK_WORDS)
     )  # farthest first; one patch per word
     prompt_order: str = "paper"  # paper: patch 0 (farthest) <-> first word | reversed (authors)
+    patch_feature: str = (
+        "paper"  # paper (bilinear, levels averaged) | authors (cells, channels cut)
+    )
 
 
 @dataclass
@@ -162,7 +172,9 @@ class CoarseLossConfig:
     intramodal_weight: float = 1.0  # L_i, patches across two views (0: "w/ L_c")
     intramodal: str = "two_view"  # two_view (paper) | authors (distance-weighted cosine)
     margin: float = 0.0  # inside the two-view L_i hinge
-    logit_scale: float = 1 / 0.07  # s = scale * cosine in L_c (CLIP's initial temperature)
+    logit_scale: float = 1 / 0.07  # s = scale * <f, T> in L_c (CLIP's initial temperature)
+    text_norm: str = "row"  # T: unit rows | frobenius (also / the matrix's Frobenius norm: authors)
+    language_average: str = "lanes"  # L_c summed per lane, averaged over lanes | images (authors)
 
 
 @dataclass
@@ -178,7 +190,7 @@ class CoarseConfig(_Run):
     loss: CoarseLossConfig = field(default_factory=CoarseLossConfig)
     optim: OptimConfig = field(
         default_factory=lambda: OptimConfig(
-            optimizer="adamw", lr=1e-4, epochs=10, lr_step_epochs=8, lr_gamma=0.1
+            optimizer="adamw", lr=1e-4, weight_decay=1e-2, epochs=10, lr_step_epochs=8, lr_gamma=0.1
         )
     )
     trainer: TrainerConfig = field(default_factory=TrainerConfig)

@@ -16,13 +16,13 @@ from hybriddepth.models.coarse import (
 )
 
 PAPER_PROMPTS = [
-    "This patch appears to be very distant.",
-    "This patch appears to be distant.",
-    "This patch appears to be slightly distant.",
-    "This patch appears to be neither close nor distant.",
-    "This patch appears to be slightly close.",
-    "This patch appears to be close.",
-    "This patch appears to be very close.",
+    "This patch appears to be very distant",
+    "This patch appears to be distant",
+    "This patch appears to be slightly distant",
+    "This patch appears to be neither close nor distant",
+    "This patch appears to be slightly close",
+    "This patch appears to be close",
+    "This patch appears to be very close",
 ]
 
 
@@ -39,8 +39,8 @@ def test_reversed_rank_prompts_start_with_very_close():
 
 def test_rank_prompts_of_custom_words():
     assert rank_prompts(["far", "near"]) == [
-        "This patch appears to be far.",
-        "This patch appears to be near.",
+        "This patch appears to be far",
+        "This patch appears to be near",
     ]
 
 

@@ -18,6 +18,9 @@ from hybriddepth.errors import ConfigError, DataError
 from hybriddepth.train.coarse import CoarseDepthTask, LanePatchDataModule, train_coarse
 from hybriddepth.train.task import SelfSupervisedDepthTask
 
+# One worker for the module: its tests share the stage-1 run, which each worker would train again.
+pytestmark = pytest.mark.xdist_group("coarse_stage")
+
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> Path:
@@ -56,14 +59,14 @@ def test_a_short_coarse_run_ranks_held_out_lanes_well_above_chance(stage1, capsy
     print(
         f"held-out ordinal accuracy {before['ordinal_accuracy']:.3f} -> {after['ordinal_accuracy']:.3f}"
     )
-    # measured: 0.448 -> 0.931 (Spearman -0.07 -> 0.91), 12 epochs, about 10 s
+    # measured: 0.587 -> 0.896, 12 epochs, about 10 s
     assert after["ordinal_accuracy"] > 0.85
     assert after["ordinal_accuracy"] > before["ordinal_accuracy"] + 0.15
     assert after["spearman"] > 0.8
     contents = json.loads((stage1 / "stage1.json").read_text())
     assert contents["metrics"]["ordinal_accuracy"] == pytest.approx(after["ordinal_accuracy"])
     assert contents["depth_net"] == "hybrid_tiny" and contents["trained"] == ["encoder"]
-    assert contents["prompts"][0] == "This patch appears to be very distant."
+    assert contents["prompts"][0] == "This patch appears to be very distant"
     assert set(contents["groups"]) == {"encoder", "text"}
 
 
@@ -96,7 +99,7 @@ def test_a_stage1_checkpoint_of_another_architecture_names_the_keys(world, stage
         SelfSupervisedDepthTask(config_to_dict(config))
     message = str(err.value)
     assert str(stage1 / STAGE1_FILE) in message and "built for hybrid_tiny {}" in message
-    assert "encoder: 60 unexpected keys: 'dino.model.blocks.0." in message
+    assert "encoder: 62 unexpected keys: 'dino.model.blocks.0." in message
     assert "mis-shaped keys: 'proj.0.weight' (64, 64, 1, 1) in the file, (64, 32, 1, 1)" in message
     assert "depth_args the coarse stage used" in message
 
@@ -127,7 +130,10 @@ def test_init_from_problems_are_clear(world, stage1, tmp_path):
         ("model.prompt_order=upside_down", r"prompt_order='upside_down'"),
         ("model.rank_words=[far]", r"at least 2 rank words"),
         ("model.depth_net=monodepth2_tiny", r"has none \(model\.depth_net must be hybrid"),
-        ("data.height=50", r"data\.height x data\.width = 50x192: hybrid_tiny needs multiples"),
+        (
+            "data.height=16",
+            r"data\.height x data\.width = 16x192: CLIP's stride 32 needs 32 or more",
+        ),
         ("optim.optimizer=sgd", r"optim\.optimizer 'sgd'"),
     ],
 )

@@ -3,11 +3,13 @@
 The visual towers and the fusion of a Hybrid-depth net learn ordinal depth: a patch's fused
 feature (sampled at a lane point on each of the 4 levels, combined across levels) must be most
 similar to the rank prompt of its own position along the lane ("This patch appears to be very
-distant." for the top patch, ..., "very close." for the bottom one). The model shares its
+distant" for the top patch, ..., "... very close" for the bottom one). The model shares its
 modules with the stage-2 net it is built from, so what it learns is exactly what stage 2 loads.
 
 Switches (paper first): ``prompt_order`` "paper" (patch 0, the farthest, <-> "very distant") or
-"reversed" (the authors' code); ``freeze_dino`` False (paper: DINO trains) or True (authors).
+"reversed" (the authors' code); ``freeze_dino`` False (paper: DINO trains) or True (authors);
+``patch_feature`` "paper" (bilinear samples, unit per level, averaged) or "authors" (one cell per
+level, the levels concatenated and every k-th channel kept, down to the text dimension).
 """
 
 from __future__ import annotations
@@ -31,8 +33,11 @@ RANK_WORDS = (
     "close",
     "very close",
 )  # farthest first
-PROMPT_TEMPLATE = "This patch appears to be {}."
+# No full stop, as the paper writes it and the authors' "paper-v1" template builds it.
+PROMPT_TEMPLATE = "This patch appears to be {}"
 PROMPT_ORDERS = ("paper", "reversed")
+PATCH_FEATURES = ("paper", "authors")
+_AUTHORS_NORM_EPS = 1e-6  # their patch features are divided by (norm + 1e-6)
 
 
 def rank_prompts(words: Sequence[str] = RANK_WORDS, order: str = "paper") -> list[str]:
@@ -83,6 +88,44 @@ def sample_patch_features(
     return F.normalize(combined, dim=-1)
 
 
+def sample_patch_features_authors(
+    levels: Sequence[Tensor],
+    points: Tensor,
+    lane_image: Tensor,
+    image_size: tuple[int, int],
+    dim: int,
+) -> Tensor:
+    """The authors' patch features: on each level the one cell holding the point (``int(p /
+    stride)``, clamped to the grid), the levels' features concatenated (4 x C channels), every
+    k-th channel kept by a nearest resize to ``dim`` channels (k = 4 for 4 levels of C = dim), and
+    the result divided by its norm + 1e-6.
+
+    Args:
+        levels: feature maps (B, C_k, h_k, w_k), each covering the whole input image.
+        points: (L, N, 2) (x, y) in input pixels; the authors' coordinates are the labels' times
+            the resize ratio (``point_scaling="authors"`` in the dataset).
+        lane_image: (L,) index into the batch of each lane's image.
+        image_size: the input (height, width).
+        dim: the text embedding dimension D.
+
+    Returns:
+        (L, N, D) patch features of norm just below 1.
+    """
+    height, width = image_size
+    per_level = []
+    for level in levels:
+        grid_h, grid_w = level.shape[-2:]
+        cols = (points[..., 0].double() / (width / grid_w)).long().clamp(0, grid_w - 1)
+        rows = (points[..., 1].double() / (height / grid_h)).long().clamp(0, grid_h - 1)
+        cells = level[lane_image[:, None], :, rows, cols]  # (L, N, C_k)
+        per_level.append(cells)
+    feats = torch.cat(per_level, dim=-1)
+    lanes, n, channels = feats.shape
+    feats = F.interpolate(feats.reshape(1, lanes * n, channels), size=dim, mode="nearest")
+    feats = feats.reshape(lanes, n, dim)
+    return feats / (feats.norm(dim=-1, keepdim=True) + _AUTHORS_NORM_EPS)
+
+
 class CoarseDepthSensing(nn.Module):
     """A Hybrid-depth encoder and its frozen text tower, for lane-patch ranking.
 
@@ -97,15 +140,20 @@ class CoarseDepthSensing(nn.Module):
         rank_words: Sequence[str] = RANK_WORDS,
         prompt_order: str = "paper",
         freeze_dino: bool = False,
+        patch_feature: str = "paper",
     ):
         super().__init__()
-        self.encoder, self.text = encoder, text
+        if patch_feature not in PATCH_FEATURES:
+            raise ConfigError(
+                f"model.patch_feature={patch_feature!r}: choose one of {PATCH_FEATURES}"
+            )
+        self.encoder, self.text, self.patch_feature = encoder, text, patch_feature
         self.prompts = rank_prompts(rank_words, prompt_order)
         self.register_buffer("prompt_tokens", text.tokenize(self.prompts), persistent=False)
         if freeze_dino:
             if encoder.dino is None:
                 raise ConfigError("freeze_dino=true, but the net has no DINO tower (use_dino)")
-            encoder.dino.requires_grad_(False)
+            encoder.dino.set_trainable("none")
 
     @classmethod
     def from_depth_net(cls, net: nn.Module, **kwargs) -> CoarseDepthSensing:
@@ -127,7 +175,11 @@ class CoarseDepthSensing(nn.Module):
             return F.normalize(self.text.encode_tokens(self.prompt_tokens), dim=-1)
 
     def forward(self, images: Tensor, points: Tensor, lane_image: Tensor) -> Tensor:
-        return sample_patch_features(self.encoder(images), points, lane_image, images.shape[-2:])
+        levels, size = self.encoder(images), images.shape[-2:]
+        if self.patch_feature == "authors":
+            dim = self.text.embed_dim
+            return sample_patch_features_authors(levels, points, lane_image, size, dim)
+        return sample_patch_features(levels, points, lane_image, size)
 
 
 READOUTS = ("similarity", "prompt")

@@ -38,10 +38,12 @@ from hybriddepth.models.coarse import (
 )
 from hybriddepth.train.data import make_loader
 from hybriddepth.train.run import fit, make_trainer, start_run
-from hybriddepth.train.task import build_optimizers, check_optim, log_losses
+from hybriddepth.train.task import build_optimizers, check_optim, log_losses, one_cycle_steps
 from hybriddepth.viz import plot_similarity_matrix
 
 INTRAMODAL_VARIANTS = ("two_view", "authors")
+TEXT_NORMS = ("row", "frobenius")
+LANGUAGE_AVERAGES = ("lanes", "images")
 # Held-out metrics: by the "similarity" readout (ordinal_accuracy, spearman) and by the "prompt"
 # readout (prompt_ordinal_accuracy, prompt_spearman); see models.coarse.predicted_farness.
 METRICS = ("ordinal_accuracy", "spearman", "prompt_ordinal_accuracy", "prompt_spearman")
@@ -56,7 +58,13 @@ class LanePatchDataModule(L.LightningDataModule):
 
     def setup(self, stage: str | None = None) -> None:
         d = self.data
-        common = dict(height=d.height, width=d.width, num_patches=self.num_patches)
+        common = dict(
+            height=d.height,
+            width=d.width,
+            num_patches=self.num_patches,
+            rows=d.patch_rows,
+            point_scaling=d.point_scaling,
+        )
         if not d.train_labels:
             raise ConfigError("data.train_labels is empty; give the label files to train on")
         self.train_set = LanePatchDataset(
@@ -81,11 +89,16 @@ class CoarseDepthTask(L.LightningModule):
         super().__init__()
         self.save_hyperparameters({"config": config})  # plain data: weights_only checkpoints
         self.config: CoarseConfig = config_from_dict(config, CoarseConfig)
-        model, loss, data = self.config.model, self.config.loss, self.config.data
-        if loss.intramodal not in INTRAMODAL_VARIANTS:
-            raise ConfigError(
-                f"loss.intramodal={loss.intramodal!r}: choose one of {INTRAMODAL_VARIANTS}"
-            )
+        model, loss = self.config.model, self.config.loss
+        for key, value, choices in (
+            ("intramodal", loss.intramodal, INTRAMODAL_VARIANTS),
+            ("text_norm", loss.text_norm, TEXT_NORMS),
+            ("language_average", loss.language_average, LANGUAGE_AVERAGES),
+        ):
+            if value not in choices:
+                raise ConfigError(f"loss.{key}={value!r}: choose one of {choices}")
+        if not loss.logit_scale > 0:
+            raise ConfigError(f"loss.logit_scale={loss.logit_scale}: give a positive scale")
         weights = (loss.language_weight, loss.intramodal_weight)
         if min(weights) < 0 or max(weights) <= 0:
             raise ConfigError(
@@ -99,12 +112,13 @@ class CoarseDepthTask(L.LightningModule):
             rank_words=model.rank_words,
             prompt_order=model.prompt_order,
             freeze_dino=model.freeze_dino,
+            patch_feature=model.patch_feature,
         )
-        multiple = net.input_multiple
-        if data.height % multiple or data.width % multiple:
+        data = self.config.data  # the encoder runs at any size; CLIP's coarsest map needs 32 px
+        if self.model.encoder.clip is not None and min(data.height, data.width) < 32:
             raise ConfigError(
-                f"data.height x data.width = {data.height}x{data.width}: {model.depth_net} "
-                f"needs multiples of {multiple}"
+                f"data.height x data.width = {data.height}x{data.width}: CLIP's stride 32 needs "
+                "32 or more pixels a side"
             )
         self._val_stats = {readout: OrdinalStats() for readout in READOUTS}
         n = self.model.num_patches
@@ -118,7 +132,10 @@ class CoarseDepthTask(L.LightningModule):
         return loss.intramodal == "two_view" and loss.intramodal_weight > 0
 
     def compute_losses(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """L_c on the first view; L_i across the two views (or the authors' within the first)."""
+        """L_c on the first view; L_i across the two views (or the authors' within the first).
+
+        L_c compares the patches with the prompt features T as ``loss.text_norm`` scales them
+        and is averaged over the lanes or (the authors') over the images of the batch."""
         views, points, lane_image = batch["views"], batch["points"], batch["lane_image"]
         loss = self.config.loss
         if self.two_views:  # both views in one pass: image b view v is row 2b + v
@@ -127,7 +144,13 @@ class CoarseDepthTask(L.LightningModule):
         else:
             feats = self.model(views[:, 0], points, lane_image)
         text = self.model.text_features()
-        out = {"language": language_rank_loss(feats, text, loss.logit_scale)}
+        scaled = text / text.norm() if loss.text_norm == "frobenius" else text
+        if loss.language_average == "images":
+            language = language_rank_loss(feats, scaled, loss.logit_scale, reduction="sum")
+            language = language / len(views)
+        else:
+            language = language_rank_loss(feats, scaled, loss.logit_scale)
+        out = {"language": language}
         out["loss"] = loss.language_weight * out["language"]
         if self.two_views:
             out["intramodal"] = intramodal_rank_loss(feats, feats_other, loss.margin)
@@ -192,7 +215,9 @@ class CoarseDepthTask(L.LightningModule):
         plt.close(fig)
 
     def configure_optimizers(self):
-        return build_optimizers(self.model.parameters(), self.config.optim)
+        return build_optimizers(
+            self.model.parameters(), self.config.optim, total_steps=one_cycle_steps(self)
+        )
 
 
 def interleaved(lane_image: torch.Tensor) -> torch.Tensor:

@@ -135,6 +135,11 @@ def make_trainer(config: RunConfig | CoarseConfig, callbacks: list[Callback]) ->
     run_dir, t = config.directory, config.trainer
     if t.max_nonfinite_steps < 1:
         raise ConfigError(f"trainer.max_nonfinite_steps={t.max_nonfinite_steps}: give 1 or more")
+    if not t.gradient_clip_val >= 0 or t.gradient_clip_algorithm not in ("norm", "value"):
+        raise ConfigError(
+            f"trainer.gradient_clip_val={t.gradient_clip_val}, trainer.gradient_clip_algorithm="
+            f"{t.gradient_clip_algorithm!r}: give a value >= 0 (0: no clipping) and norm or value"
+        )
     checkpoints = run_dir / "checkpoints"
     try:
         return _trainer(config, callbacks, checkpoints)
@@ -156,6 +161,8 @@ def _trainer(config: RunConfig | CoarseConfig, callbacks: list[Callback], checkp
         limit_train_batches=t.limit_train_batches,
         limit_val_batches=t.limit_val_batches,
         log_every_n_steps=t.log_every_n_steps,
+        gradient_clip_val=t.gradient_clip_val or None,
+        gradient_clip_algorithm=t.gradient_clip_algorithm,
         enable_progress_bar=t.progress_bar,
         enable_model_summary=t.progress_bar,
         num_sanity_val_steps=0,
@@ -173,7 +180,7 @@ def _trainer(config: RunConfig | CoarseConfig, callbacks: list[Callback], checkp
                 save_top_k=-1,
                 every_n_epochs=1,
             ),
-            LearningRateMonitor(logging_interval="epoch"),
+            LearningRateMonitor(),  # each schedule at its own interval (OneCycle: every step)
             RandomState(),
             NonFiniteGuard(checkpoints, t.max_nonfinite_steps),
             CheckpointOnInterrupt(checkpoints),

@@ -20,6 +20,7 @@ from hybriddepth.train.data import dataset_frame_ids
 from hybriddepth.viz import colorize_disparity
 
 OPTIMIZERS = {"adam": torch.optim.Adam, "adamw": torch.optim.AdamW}
+SCHEDULERS = ("step", "onecycle")
 LOSS_KEYS = ("loss", "photometric", "smoothness", "automask_fraction")
 
 
@@ -157,7 +158,9 @@ class SelfSupervisedDepthTask(L.LightningModule):
                     writer.add_image(f"train/warped_{self.frame_ids[i + 1]}", warped[0], step)
 
     def configure_optimizers(self):
-        return build_optimizers(self.parameters(), self.config.optim)
+        return build_optimizers(
+            self.parameters(), self.config.optim, total_steps=one_cycle_steps(self)
+        )
 
 
 def log_losses(
@@ -191,25 +194,64 @@ def check_optim(optim: OptimConfig) -> None:
         raise ConfigError(
             f"optim.optimizer {optim.optimizer!r}: choose one of {sorted(OPTIMIZERS)}"
         )
+    if optim.scheduler not in SCHEDULERS:
+        raise ConfigError(f"optim.scheduler {optim.scheduler!r}: choose one of {SCHEDULERS}")
     for key, value, ok, want in (
         ("lr", optim.lr, optim.lr > 0, "a positive rate"),
         ("weight_decay", optim.weight_decay, optim.weight_decay >= 0, "0 or more"),
         ("epochs", optim.epochs, optim.epochs >= 1, "1 or more"),
         ("lr_step_epochs", optim.lr_step_epochs, optim.lr_step_epochs >= 1, "1 or more"),
         ("lr_gamma", optim.lr_gamma, 0 < optim.lr_gamma <= 1, "a factor in (0, 1]"),
+        (
+            "onecycle_div_factor",
+            optim.onecycle_div_factor,
+            optim.onecycle_div_factor >= 1,
+            "a factor of 1 or more",
+        ),
+        (
+            "onecycle_final_div_factor",
+            optim.onecycle_final_div_factor,
+            optim.onecycle_final_div_factor >= 1,
+            "a factor of 1 or more",
+        ),
     ):
         if not ok:
             raise ConfigError(f"optim.{key}={value}: give {want}")
 
 
+def one_cycle_steps(task: L.LightningModule) -> int | None:
+    """The optimiser steps of the whole run, which a OneCycle schedule spans (None otherwise)."""
+    if task.config.optim.scheduler != "onecycle":
+        return None
+    return int(task.trainer.estimated_stepping_batches)
+
+
 def build_optimizers(
-    parameters, optim: OptimConfig, restart_epoch: int | None = None
+    parameters,
+    optim: OptimConfig,
+    restart_epoch: int | None = None,
+    total_steps: int | None = None,
 ) -> dict[str, Any]:
     """The configured optimiser (checked by ``check_optim`` when the task was built) over the
-    trainable ``parameters``, with StepLR per epoch; with ``restart_epoch`` the step schedule
-    starts again from the full rate at that epoch."""
+    trainable ``parameters``, with its schedule: StepLR per epoch, or with ``restart_epoch`` the
+    step schedule started again from the full rate at that epoch; or OneCycleLR per step over
+    ``total_steps`` (cosine, momentum cycled 0.85-0.95, PyTorch's defaults)."""
     trainable = [p for p in parameters if p.requires_grad]
     optimizer = OPTIMIZERS[optim.optimizer](trainable, lr=optim.lr, weight_decay=optim.weight_decay)
+    if optim.scheduler == "onecycle":
+        if restart_epoch is not None or not total_steps:
+            raise ValueError("a OneCycle schedule needs total_steps and takes no restart_epoch")
+        scheduler = torch.optim.lr_scheduler.OneCycleLR(
+            optimizer,
+            max_lr=optim.lr,
+            total_steps=total_steps,
+            div_factor=optim.onecycle_div_factor,
+            final_div_factor=optim.onecycle_final_div_factor,
+        )
+        return {
+            "optimizer": optimizer,
+            "lr_scheduler": {"scheduler": scheduler, "interval": "step"},
+        }
     if restart_epoch is None:
         scheduler = torch.optim.lr_scheduler.StepLR(
             optimizer, step_size=optim.lr_step_epochs, gamma=optim.lr_gamma
