@@ -837,6 +837,98 @@ config_case(
 )(lambda tmp, env: coarse_task("model.rank_words=[far]"))
 
 
+# configs: the switches of the paper and the authors' code, one case per kind of mistake
+
+
+def hybrid_task(options: str, *overrides: str):
+    return task("hybrid_tiny", f"model.depth_args={{{options}}}", *overrides)
+
+
+for option, value, choices in (
+    ("fusion", "sum", r"\('project', 'authors'\)"),
+    ("decoder", "dpt", r"\('hybrid', 'authors'\)"),
+    ("text_norm", "l1", r"\('row', 'frobenius'\)"),
+    ("text_trainable", "some", r"\('none', 'authors', 'all'\)"),
+    ("dino_trainable", "half", r"\('all', 'last_block', 'none'\)"),
+    ("clip_normalisation", "laion", r"\['clip', 'imagenet', 'none'\]"),
+    ("dino_normalisation", "clip2", r"\['clip', 'imagenet', 'none'\]"),
+):
+    config_case(
+        f"net-unknown-{option}", ConfigError, rf"{option}='{value}': choose one of {choices}"
+    )(lambda tmp, env, option=option, value=value: hybrid_task(f"{option}: {value}"))
+config_case(
+    "net-align-scale-0", ConfigError, r"align_scale=0\.0: give a positive similarity scale"
+)(lambda tmp, env: hybrid_task("align_scale: 0.0"))
+config_case(
+    "net-authors-fusion-one-tower",
+    ConfigError,
+    r"fusion='authors' concatenates DINO and CLIP: keep use_clip and use_dino",
+)(lambda tmp, env: hybrid_task("fusion: authors, use_dino: false"))
+config_case(
+    "net-authors-decoder-without-dino",
+    ConfigError,
+    r"decoder='authors' reads every level on the DINO patch grid: keep use_dino",
+)(lambda tmp, env: hybrid_task("decoder: authors, use_dino: false"))
+config_case(
+    "net-authors-decoder-size",
+    ConfigError,
+    r"data\.height x data\.width = 64x192: hybrid_tiny needs multiples of 14",
+)(lambda tmp, env: hybrid_task("decoder: authors"))
+config_case(
+    "pose-unknown-normalisation",
+    ConfigError,
+    r"input_normalisation='imagenet': choose one of \('monodepth2', 'none'\)",
+)(lambda tmp, env: task("tiny", "model.pose_args={input_normalisation: imagenet}"))
+for key, value, pattern in (
+    ("model.patch_feature", "mean", r"model\.patch_feature='mean': choose one of"),
+    (
+        "data.patch_rows",
+        "random",
+        r"data\.patch_rows='random': choose one of \('runs', 'authors'\)",
+    ),
+    ("data.point_scaling", "corners", r"point_scaling='corners': choose one of"),
+    ("loss.text_norm", "l2", r"loss\.text_norm='l2': choose one of \('row', 'frobenius'\)"),
+    ("loss.language_average", "pixels", r"loss\.language_average='pixels': choose one of"),
+    ("loss.logit_scale", "-1", r"loss\.logit_scale=-1\.0: give a positive scale"),
+):
+    config_case(f"coarse-{key}", (ConfigError,), pattern)(
+        lambda tmp, env, key=key, value=value: _coarse_setup(f"{key}={value}")
+    )
+config_case(
+    "unknown-scheduler",
+    ConfigError,
+    r"optim\.scheduler 'cosine': choose one of \('step', 'onecycle'\)",
+)(lambda tmp, env: task("tiny", "optim.scheduler=cosine"))
+config_case(
+    "onecycle-div-factor",
+    ConfigError,
+    r"optim\.onecycle_div_factor=0\.5: give a factor of 1 or more",
+)(lambda tmp, env: task("tiny", "optim.onecycle_div_factor=0.5"))
+config_case(
+    "gradient-clip-negative",
+    ConfigError,
+    r"trainer\.gradient_clip_val=-1\.0, trainer\.gradient_clip_algorithm='norm': give a value >= 0",
+)(
+    lambda tmp, env: make_trainer(
+        load_config("tiny", ["trainer.gradient_clip_val=-1", f"run_dir={tmp}/run"]), []
+    )
+)
+config_case(
+    "onecycle-with-optimiser-restart",
+    ConfigError,
+    r"optim\.scheduler=onecycle runs over the whole run's steps: it takes no optimiser restart "
+    r"at the freeze; set multi\.restart_optimizer_at_freeze=false",
+)(lambda tmp, env: task("manydepth_tiny", "optim.scheduler=onecycle", cls=MultiFrameDepthTask))
+
+
+def _coarse_setup(*overrides: str) -> None:
+    """A coarse task and its data module set up, where the data options are read."""
+    from hybriddepth.train.coarse import LanePatchDataModule
+
+    coarse = coarse_task(*overrides)
+    LanePatchDataModule(coarse.config.data, coarse.model.num_patches).setup()
+
+
 def train_cli(tmp: Path, env: Env, *overrides: str) -> tuple[int, str]:
     world = env.world
     return cli(

@@ -54,8 +54,14 @@ def test_every_coarse_preset_loads_and_names_a_hybrid_net(preset):
 
 
 # Options that leave the encoder and text tower (what a stage-1 checkpoint holds) unchanged.
-_FINE_ONLY_OPTIONS = {"align", "num_tokens", "normalise_inputs", "text_trainable"}
-_FINE_ONLY_OPTIONS |= {"freeze_dino", "num_depth_bins", "binning"}  # the multi-frame nets'
+_FINE_ONLY_OPTIONS = {"align", "align_scale", "text_norm", "num_tokens", "decoder"}
+_FINE_ONLY_OPTIONS |= {
+    "clip_normalisation",
+    "dino_normalisation",
+    "text_trainable",
+    "dino_trainable",
+}
+_FINE_ONLY_OPTIONS |= {"num_depth_bins", "binning"}  # the multi-frame nets'
 # A multi-frame Hybrid-depth net holds the single-frame net whose stage 1 it loads.
 _SINGLE_FRAME = {"manydepth_hybrid": "hybrid_rn50_vitb14", "manydepth_hybrid_tiny": "hybrid_tiny"}
 
@@ -76,6 +82,143 @@ def test_fine_presets_start_from_a_coarse_run_of_the_same_encoder(preset):
         return {k: v for k, v in args.items() if k not in _FINE_ONLY_OPTIONS}
 
     assert encoder_args(coarse.model.depth_args) == encoder_args(config.model.depth_args)
+
+
+_PAPER_PRESETS = {
+    "coarse": CoarseConfig,
+    "coarse_lc_only": CoarseConfig,
+    "coarse_li_only": CoarseConfig,
+    "coarse_clip_only": CoarseConfig,
+    "coarse_dino_only": CoarseConfig,
+    "monodepth2_hybrid": RunConfig,
+    "monodepth2_hybrid_wo_co": RunConfig,
+    "monodepth2_hybrid_wo_fi_gc": RunConfig,
+    "hybrid_clip_only": RunConfig,
+    "hybrid_dino_only": RunConfig,
+    "hybrid_tokens_128": RunConfig,
+    "hybrid_tokens_512": RunConfig,
+    "hybrid_tokens_1024": RunConfig,
+    "manydepth_hybrid": RunConfig,
+}
+
+
+@pytest.mark.parametrize("preset", sorted(_PAPER_PRESETS))
+def test_the_paper_presets_use_adamw_with_pytorchs_weight_decay(preset):
+    """The paper says AdamW and gives no decay: PyTorch's default 1e-2 (weight_decay 0 is Adam)."""
+    optim = load_config(preset, kind=_PAPER_PRESETS[preset]).optim
+    assert (optim.optimizer, optim.weight_decay, optim.scheduler) == ("adamw", 1e-2, "step")
+
+
+@pytest.mark.parametrize("preset", ["hybrid_clip_only", "hybrid_dino_only"])
+def test_the_tower_ablations_start_from_a_stage_1_of_their_own_architecture(preset):
+    """The tower comparison keeps stage 1 in every row ("w/o co" is another ablation)."""
+    config = load_config(preset)
+    name = coarse_run_name(config.model.init_from)
+    assert name == preset.replace("hybrid_", "coarse_")
+    coarse = load_config(name, kind=CoarseConfig)
+    for tower in ("use_clip", "use_dino"):
+        assert coarse.model.depth_args.get(tower, True) == config.model.depth_args.get(tower, True)
+
+
+def _get(config, dotted):
+    value = config
+    for part in dotted.split("."):
+        value = value[part] if isinstance(value, dict) else getattr(value, part)
+    return value
+
+
+# The authors' value of every switch (README "Paper and the authors' code"), per preset.
+_AUTHORS_STAGE2 = {
+    "model.depth_args.align": "concat",
+    "model.depth_args.align_scale": 100.0,
+    "model.depth_args.text_norm": "frobenius",
+    "model.depth_args.fusion": "authors",
+    "model.depth_args.clip_resize": "nearest",
+    "model.depth_args.decoder": "authors",
+    "model.init_from": "runs/coarse_authors/stage1.safetensors",
+    "data.height": 224,
+    "data.width": 672,
+    "optim.optimizer": "adamw",
+    "optim.weight_decay": 1e-2,
+    "optim.lr": 1e-4,
+}
+_AUTHORS = {
+    ("coarse_authors", CoarseConfig): {
+        "data.height": 224,
+        "data.width": 392,
+        "data.batch_size": 6,
+        "data.flip_prob": 0.0,
+        "data.patch_rows": "authors",
+        "data.point_scaling": "authors",
+        "model.depth_args.fusion": "authors",
+        "model.depth_args.clip_resize": "nearest",
+        "model.depth_args.clip_normalisation": "imagenet",
+        "model.freeze_dino": True,
+        "model.prompt_order": "reversed",
+        "model.patch_feature": "authors",
+        "loss.logit_scale": 100.0,
+        "loss.text_norm": "frobenius",
+        "loss.language_average": "images",
+        "loss.intramodal": "authors",
+        "optim.optimizer": "adamw",
+        "optim.lr": 3.57e-4,
+        "optim.weight_decay": 0.1,
+        "optim.epochs": 20,
+        "optim.scheduler": "onecycle",
+        "optim.onecycle_div_factor": 25.0,
+        "optim.onecycle_final_div_factor": 100.0,
+        "trainer.gradient_clip_val": 0.1,
+    },
+    ("monodepth2_hybrid_authors", RunConfig): _AUTHORS_STAGE2
+    | {
+        "model.depth_args.num_tokens": 256,
+        "model.depth_args.clip_normalisation": "none",
+        "model.depth_args.dino_normalisation": "none",
+        "model.depth_args.text_trainable": "authors",
+        "model.depth_args.dino_trainable": "last_block",
+        "model.pose_args.input_normalisation": "none",
+        "data.batch_size": 16,
+        "optim.epochs": 30,
+        "optim.lr_step_epochs": 15,
+    },
+    ("manydepth_hybrid_authors", RunConfig): _AUTHORS_STAGE2
+    | {
+        "model.depth_args.num_tokens": 128,
+        "model.depth_args.clip_normalisation": "imagenet",
+        "model.depth_args.dino_normalisation": "none",
+        "model.depth_args.text_trainable": "all",
+        "model.depth_args.dino_trainable": "none",
+        "model.teacher_net": "hybrid_rn50_vitb14",
+        "model.teacher_args.decoder": "authors",
+        "model.teacher_args.text_trainable": "all",
+        "model.teacher_args.dino_trainable": "none",
+        "model.teacher_args.clip_normalisation": "none",
+        "model.teacher_init_from": "runs/coarse_authors/stage1.safetensors",
+        "data.batch_size": 12,
+        "optim.epochs": 20,
+        "optim.lr_step_epochs": 15,
+        "multi.freeze_epoch": 15,
+        "multi.restart_optimizer_at_freeze": True,
+        "trainer.gradient_clip_val": 10.0,
+    },
+}
+
+
+@pytest.mark.parametrize(("preset", "kind"), list(_AUTHORS), ids=[p for p, _ in _AUTHORS])
+def test_the_authors_presets_set_every_authors_switch(preset, kind):
+    config = load_config(preset, kind=kind)
+    wrong = {
+        key: _get(config, key)
+        for key, value in _AUTHORS[(preset, kind)].items()
+        if _get(config, key) != value
+    }
+    assert not wrong
+
+
+def test_the_authors_manydepth_teacher_is_the_students_net_but_for_its_raw_inputs():
+    model = load_config("manydepth_hybrid_authors").model
+    student = dict(model.depth_args, clip_normalisation="none")
+    assert model.teacher_args == student
 
 
 def test_a_config_of_the_other_stage_is_refused_naming_the_command():

@@ -194,30 +194,30 @@ def save_stage1(path: str | Path, modules: dict[str, nn.Module], contents: dict[
     return path
 
 
-def load_stage1(net: nn.Module, path: str | Path) -> dict[str, Any]:
+def load_stage1(net: nn.Module, path: str | Path, key: str = "model.init_from") -> dict[str, Any]:
     """Loads a stage-1 checkpoint into a Hybrid-depth net's encoder and text tower; returns its
     contents. Every tensor must fit: a mismatch stops with the keys at fault, before anything is
-    loaded."""
+    loaded. ``key`` is the config key that named the file, for the messages."""
     path = Path(path)
     if path.is_dir():
         path = path / STAGE1_FILE
     if not path.is_file():
         raise DataError(
             f"{path}: stage-1 checkpoint not found; run hybrid-depth coarse first (it writes "
-            f"{STAGE1_FILE} into its run directory), or set model.init_from=null to train "
+            f"{STAGE1_FILE} into its run directory), or set {key}=null to train "
             "without the coarse stage (the 'w/o co' row)"
         )
     raw = _raw_metadata(path)
     if raw.get("format") != STAGE1_FORMAT:
         raise DataError(
             f"{path}: not a stage-1 checkpoint (metadata format {raw.get('format')!r}, expected "
-            f"{STAGE1_FORMAT!r}); model.init_from takes the {STAGE1_FILE} of a coarse run"
+            f"{STAGE1_FORMAT!r}); {key} takes the {STAGE1_FILE} of a coarse run"
         )
     contents = json.loads(raw.get("contents", "{}"))
     state = load_file(str(path))
     if not hasattr(net, "stage1_modules"):
         raise ConfigError(
-            f"model.init_from={path}: {type(net).__name__} has no Hybrid-depth encoder to load "
+            f"{key}={path}: {type(net).__name__} has no Hybrid-depth encoder to load "
             "a stage-1 checkpoint into; use a hybrid_* depth net"
         )
     modules = net.stage1_modules()

@@ -58,6 +58,7 @@ class ModelConfig:
     teacher_args: dict[str, Any] = field(default_factory=lambda: {"pretrained": True})
     teacher_from: str | None = None  # a single-frame run (or its depth file) to start the teacher
     # and, if it has one, the pose net from (the reference's --mono_weights_folder)
+    teacher_init_from: str | None = None  # a stage-1 checkpoint for a Hybrid-depth teacher
 
 
 @dataclass

@@ -1,8 +1,7 @@
-# Ablation: CLIP features only (no DINOv2), still aligned with the learnable depth prompts.
+# Ablation: CLIP features only (no DINOv2), still aligned with the learnable depth prompts;
+# started from the stage 1 of the same architecture (hybrid-depth coarse --config coarse_clip_only).
 base: monodepth2_hybrid
 name: hybrid_clip_only
 model:
   depth_args: {clip_weights: openai, use_dino: false, num_tokens: 256}
-  # Stage 1 must train this architecture: run hybrid-depth coarse --config coarse
-  # name=coarse_clip_only model.depth_args="{..., use_dino: false}", then point init_from at it.
-  init_from: null
+  init_from: runs/coarse_clip_only/stage1.safetensors

@@ -31,7 +31,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from hybriddepth.checkpoint import POSE_FILE, load_network_into, resolve_network_file
+from hybriddepth.checkpoint import POSE_FILE, load_network_into, load_stage1, resolve_network_file
 from hybriddepth.errors import ConfigError
 from hybriddepth.losses import manydepth_loss
 from hybriddepth.models import create_depth_net, is_multi_frame
@@ -41,7 +41,7 @@ from hybriddepth.models.manydepth import (
     lookup_poses,
     matching_mask,
 )
-from hybriddepth.train.task import SelfSupervisedDepthTask, build_optimizers
+from hybriddepth.train.task import SelfSupervisedDepthTask, build_optimizers, one_cycle_steps
 
 LOSS_KEYS = (
     "loss",
@@ -83,6 +83,11 @@ class MultiFrameDepthTask(SelfSupervisedDepthTask):
                 raise ConfigError(f"multi.{name}={getattr(multi, name)}: give a probability")
         if multi.static_camera_prob + multi.zero_pose_prob > 1.0:
             raise ConfigError("multi.static_camera_prob + multi.zero_pose_prob must be at most 1")
+        if multi.restart_optimizer_at_freeze and self.config.optim.scheduler == "onecycle":
+            raise ConfigError(
+                "optim.scheduler=onecycle runs over the whole run's steps: it takes no optimiser "
+                "restart at the freeze; set multi.restart_optimizer_at_freeze=false"
+            )
         if multi.freeze_epoch < 0:
             raise ConfigError(f"multi.freeze_epoch={multi.freeze_epoch}: give an epoch >= 0")
         if multi.freeze_epoch == 0 and not model.teacher_from:
@@ -95,6 +100,8 @@ class MultiFrameDepthTask(SelfSupervisedDepthTask):
         self.optional_frames = tuple(i for i in self.lookup_ids if i not in self.frame_ids)
         self.loaded_ids = (*self.frame_ids, *self.optional_frames)
         self.teacher = create_depth_net(model.teacher_net, **model.teacher_args)
+        if model.teacher_init_from:  # the authors' hybrid teacher starts from stage 1 too
+            load_stage1(self.teacher, model.teacher_init_from, "model.teacher_init_from")
         self.teacher_trains = True
         self.optimizer_restarted = False  # the reference's new optimiser at the freeze epoch
 
@@ -158,7 +165,9 @@ class MultiFrameDepthTask(SelfSupervisedDepthTask):
     def configure_optimizers(self):
         multi = self.config.multi
         restart = multi.freeze_epoch if multi.restart_optimizer_at_freeze else None
-        return build_optimizers(self.parameters(), self.config.optim, restart)
+        return build_optimizers(
+            self.parameters(), self.config.optim, restart, one_cycle_steps(self)
+        )
 
     def _lookups(
         self, batch: dict[str, Any], first_pose: torch.Tensor
