@@ -1,17 +1,21 @@
 """Learning tests: training really improves depth on held-out drives of the procedural world.
 
-A tiny Monodepth2 is trained on stereo pairs (Monodepth2's "S" mode) of the tiny world for about
-a minute of CPU time, then evaluated on the held-out test drive with the Eigen protocol.
-Measured when written (seed 0, 2-core CPU, ~50 s): abs rel 0.487 -> 0.164, a1 0.265 -> 0.803.
+A tiny Monodepth2 is trained on stereo pairs (Monodepth2's "S" mode) of the tiny world for six
+epochs at 5e-4, then evaluated on the held-out test drive with the Eigen protocol. Measured (seed
+0, one thread of a 2-core CPU, ~2 min): abs rel 0.488 -> 0.201, a1 0.266 -> 0.726; the tiny
+hybrid (ALIGN concat, 5 epochs at 1e-3) 0.484 -> 0.213. At the tiny preset's 1e-3 the stereo run
+can settle on a degenerate disparity whose loss falls while the depth stays at the untrained level
+(abs rel 0.513 after 8 epochs), depending on float rounding.
 
 ManyDepth w/ Hybrid-depth (tiny) then trains from that run as its teacher (the reference's
 ``--mono_weights_folder``), on the stereo pair and the previous and next frames (M+S): from
 random weights, monocular pose and depth do not converge in a CPU test's few hundred steps, but
 with a teacher whose depth already makes sense the pose net learns and the multi-frame net with
-it. Measured when written (8 epochs, one thread, ~3 min): multi-frame abs rel 0.490 -> 0.253
-with the previous frame (0.248 with a zero cost volume: in so few steps the net does not yet
-exploit the matching); its teacher 0.204, having started from the stereo run's 0.164. Training
-this short is chaotic: with two threads the same run gives 0.223 and 0.180.
+it. Measured (3 epochs at 5e-4, teacher and pose frozen for the last, one thread, ~2.5 min):
+multi-frame abs rel 0.486 -> 0.268, a1 0.266 -> 0.512 with the previous frame (about the same
+with a zero cost volume: in so few steps the net does not yet exploit the matching); its teacher
+0.199, having started from the stereo run's 0.201. At 1e-3 the multi-frame a1 ends 0.45-0.51. Training this short is chaotic: thread counts and float rounding move these
+numbers by a few hundredths, hence the margins of the assertions.
 """
 
 from pathlib import Path
@@ -45,8 +49,8 @@ def _config(world: dict, preset: str, run: Path, *overrides: str):
         [
             f"data.data_path={w / 'kitti'}",
             f"data.train_split={w / 'splits/synthetic/train_files.txt'}",
-            f"data.val_split={w / 'splits/synthetic/val_files.txt'}",
             f"run_dir={run}",
+            "data.val_split=",  # evaluated once at the end, on the test drive
             "data.stereo=true",
             "data.batch_size=4",
             "optim.lr_step_epochs=100",
@@ -79,31 +83,41 @@ def _learn(world: dict, preset: str, name: str, *overrides: str) -> tuple[dict, 
 
 @pytest.fixture(scope="module")
 def stereo_run(world) -> tuple[dict, Path]:
-    return _learn(world, "tiny", "tiny", "data.frame_ids=[0]", "optim.epochs=8")
+    return _learn(world, "tiny", "tiny", "data.frame_ids=[0]", "optim.epochs=6", "optim.lr=5e-4")
 
 
-@pytest.mark.slow
-# With random towers the hybrid's prompt embeddings are nearly parallel, so the paper's
-# ALIGN-replace learns slowly; the authors' ALIGN-concat is what learns within a minute.
-@pytest.mark.parametrize("preset", ["tiny", "hybrid_tiny"])
-def test_tiny_net_learns_depth_on_the_tiny_world(world, stereo_run, preset):
-    if preset == "tiny":
-        before, run = stereo_run
-    else:
-        before, run = _learn(
-            world,
-            preset,
-            preset,
-            "data.frame_ids=[0]",
-            "optim.epochs=8",
-            "model.depth_args={align: concat}",
-        )
+def _check_learnt(before: dict, run: Path, world: dict) -> None:
     after = _metrics(world, run)
     print(
         f"abs_rel {before['abs_rel']:.3f} -> {after['abs_rel']:.3f}, a1 {before['a1']:.3f} -> {after['a1']:.3f}"
     )
     assert after["abs_rel"] <= 0.7 * before["abs_rel"]
     assert after["a1"] > before["a1"]
+
+
+# One worker runs the module: its tests share the world and the stereo run.
+pytestmark = pytest.mark.xdist_group("learning")
+
+
+@pytest.mark.slow
+def test_tiny_monodepth2_learns_depth_on_the_tiny_world(world, stereo_run):
+    before, run = stereo_run
+    _check_learnt(before, run, world)
+
+
+@pytest.mark.slow
+def test_tiny_hybrid_learns_depth_on_the_tiny_world(world):
+    # With random towers the hybrid's prompt embeddings are nearly parallel, so the paper's
+    # ALIGN-replace learns slowly; the authors' ALIGN-concat is what learns within a minute.
+    before, run = _learn(
+        world,
+        "hybrid_tiny",
+        "hybrid_tiny",
+        "data.frame_ids=[0]",
+        "optim.epochs=5",
+        "model.depth_args={align: concat}",
+    )
+    _check_learnt(before, run, world)
 
 
 @pytest.mark.slow
@@ -114,8 +128,9 @@ def test_manydepth_hybrid_learns_from_its_teacher_on_the_tiny_world(world, stere
         "manydepth_hybrid_tiny",
         "manydepth_hybrid",
         "data.frame_ids=[0, -1, 1]",
-        "optim.epochs=8",
-        "multi.freeze_epoch=6",
+        "optim.epochs=3",
+        "optim.lr=5e-4",
+        "multi.freeze_epoch=2",
         f"model.teacher_from={teacher_run}",
     )
     after = {
