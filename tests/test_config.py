@@ -455,3 +455,13 @@ def test_config_from_dict_checks_like_load_config():
         config_from_dict({"data": {"hight": 1}})
     with pytest.raises(ConfigError, match=r"config key 'optim\.epochs'"):
         config_from_dict({"optim": {"epochs": "many"}})
+
+
+def test_the_config_module_imports_no_deep_learning_library():
+    """Reading a config must not pull in torch, timm or open_clip (seconds of start-up)."""
+    import subprocess
+    import sys
+
+    code = "import sys, hybriddepth.config; print(sorted({'torch', 'timm', 'open_clip'} & set(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

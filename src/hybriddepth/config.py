@@ -19,8 +19,8 @@ from typing import Any
 
 import yaml
 
+from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH, RANK_WORDS
 from hybriddepth.errors import ConfigError
-from hybriddepth.models.coarse import RANK_WORDS
 
 
 @dataclass
@@ -51,8 +51,8 @@ class ModelConfig:
     depth_args: dict[str, Any] = field(default_factory=lambda: {"pretrained": True})  # its options
     pose_net: str = "posenet_r18"  # a registered pose net
     pose_args: dict[str, Any] = field(default_factory=lambda: {"pretrained": True})
-    min_depth: float = 0.1  # m, disparity 1
-    max_depth: float = 100.0  # m, disparity 0
+    min_depth: float = MIN_DEPTH  # m, disparity 1
+    max_depth: float = MAX_DEPTH  # m, disparity 0
     init_from: str | None = None  # a stage-1 checkpoint (hybrid-depth coarse) to start from
     teacher_net: str = "monodepth2_r18"  # multi-frame nets: the single-frame teacher
     teacher_args: dict[str, Any] = field(default_factory=lambda: {"pretrained": True})

@@ -18,6 +18,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
+
 __all__ = [
     "backproject",
     "disp_to_depth",
@@ -33,7 +35,7 @@ _EPS = 1e-7
 
 
 def disp_to_depth(
-    disp: Tensor, min_depth: float = 0.1, max_depth: float = 100.0
+    disp: Tensor, min_depth: float = MIN_DEPTH, max_depth: float = MAX_DEPTH
 ) -> tuple[Tensor, Tensor]:
     """Maps a sigmoid disparity to a depth in [min_depth, max_depth].
 

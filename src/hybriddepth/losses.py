@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
 from hybriddepth.geometry import disp_to_depth, warp
 
 __all__ = [
@@ -159,8 +160,8 @@ def monodepth2_loss(
     K: Tensor,
     inv_K: Tensor,
     target_pyramid: Mapping[int, Tensor],
-    min_depth: float = 0.1,
-    max_depth: float = 100.0,
+    min_depth: float = MIN_DEPTH,
+    max_depth: float = MAX_DEPTH,
     automask: bool = True,
     smoothness_weight: float = 1e-3,
     generator: torch.Generator | None = None,
@@ -239,8 +240,8 @@ def manydepth_loss(
     K: Tensor,
     inv_K: Tensor,
     target_pyramid: Mapping[int, Tensor],
-    min_depth: float = 0.1,
-    max_depth: float = 100.0,
+    min_depth: float = MIN_DEPTH,
+    max_depth: float = MAX_DEPTH,
     mask: Tensor | None = None,
     teacher_depths: Mapping[int, Tensor] | None = None,
     automask: bool = True,

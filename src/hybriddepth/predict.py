@@ -54,6 +54,7 @@ from hybriddepth.checkpoint import (
     parse_device,
     read_metadata,
 )
+from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
 from hybriddepth.data.io import read_rgb
 from hybriddepth.data.kitti import DEFAULT_INTRINSICS, pixel_intrinsics
 from hybriddepth.errors import ConfigError, DataError
@@ -107,8 +108,8 @@ class DepthPredictor:
         self.meta = meta
         self.name: str = meta["name"]
         self.height, self.width = int(meta["height"]), int(meta["width"])
-        self.min_depth = float(meta.get("min_depth", 0.1))
-        self.max_depth = float(meta.get("max_depth", 100.0))
+        self.min_depth = float(meta.get("min_depth", MIN_DEPTH))
+        self.max_depth = float(meta.get("max_depth", MAX_DEPTH))
         self.scale: str = meta["scale"]
         self.depth_factor = STEREO_SCALE_FACTOR if self.scale == "metric" else 1.0
 

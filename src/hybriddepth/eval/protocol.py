@@ -17,6 +17,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
 from hybriddepth.errors import ConfigError, DataError
 from hybriddepth.eval.metrics import DepthMetricAccumulator, format_metrics_table
 
@@ -39,8 +40,8 @@ class EvalProtocol:
     gt_mask: Literal["range", "positive"] = "range"  # min_depth < gt < max_depth, or gt > 0
     median_scaling: bool = True  # scale each prediction by median(gt) / median(pred) on its mask
     scale_factor: float = 1.0  # fixed factor on every prediction (5.4 for stereo-trained models)
-    model_min_depth: float = 0.1  # metres; depth at the network's disparity 1 (nearest)
-    model_max_depth: float = 100.0  # metres; depth at the network's disparity 0 (farthest)
+    model_min_depth: float = MIN_DEPTH  # metres; depth at the network's disparity 1 (nearest)
+    model_max_depth: float = MAX_DEPTH  # metres; depth at the network's disparity 0 (farthest)
 
     def __post_init__(self) -> None:
         if self.crop not in ("garg", None):

@@ -20,19 +20,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from hybriddepth.constants import RANK_WORDS
 from hybriddepth.errors import ConfigError
 from hybriddepth.models.hybrid import HybridDepthNet, HybridEncoder
 from hybriddepth.models.towers import TextTower
 
-RANK_WORDS = (
-    "very distant",
-    "distant",
-    "slightly distant",
-    "neither close nor distant",
-    "slightly close",
-    "close",
-    "very close",
-)  # farthest first
 # No full stop, as the paper writes it and the authors' "paper-v1" template builds it.
 PROMPT_TEMPLATE = "This patch appears to be {}"
 PROMPT_ORDERS = ("paper", "reversed")

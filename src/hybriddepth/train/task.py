@@ -11,6 +11,7 @@ import torch
 
 from hybriddepth.checkpoint import load_stage1
 from hybriddepth.config import ModelConfig, OptimConfig, RunConfig, config_from_dict
+from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
 from hybriddepth.errors import ConfigError
 from hybriddepth.eval import evaluate_depth_maps, get_protocol
 from hybriddepth.geometry import transformation_from_parameters
@@ -59,7 +60,7 @@ class SelfSupervisedDepthTask(L.LightningModule):
         if not 0 < model.min_depth < model.max_depth:
             raise ConfigError(
                 f"model.min_depth={model.min_depth}, model.max_depth={model.max_depth}: give "
-                "0 < min_depth < max_depth (Monodepth2's 0.1 and 100)"
+                f"0 < min_depth < max_depth (Monodepth2's {MIN_DEPTH} and {MAX_DEPTH})"
             )
         self.protocol = dataclasses.replace(
             get_protocol("eigen"), model_min_depth=model.min_depth, model_max_depth=model.max_depth

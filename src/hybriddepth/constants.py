@@ -1,0 +1,21 @@
+"""Constants shared by the configuration, the networks, the losses and the evaluation.
+
+This module imports nothing: ``hybriddepth.config`` reads it without pulling in torch.
+"""
+
+# Monodepth2's depth range: the depth a network's disparity 1 (nearest) and 0 (farthest) stand
+# for, in metres for a stereo-trained net (after the x5.4 of its 0.1 baseline), otherwise in the
+# training's own unit.
+MIN_DEPTH = 0.1
+MAX_DEPTH = 100.0
+
+# Stage 1's rank words, farthest first: rank prompt i is meant for lane patch i.
+RANK_WORDS = (
+    "very distant",
+    "distant",
+    "slightly distant",
+    "neither close nor distant",
+    "slightly close",
+    "close",
+    "very close",
+)
