@@ -27,9 +27,13 @@ table gives the source line of each):
 
 from __future__ import annotations
 
+import inspect
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, fields
+from functools import partial
 
+import open_clip
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -373,136 +377,85 @@ class FoldedHybridDepthNet(_DecodedNet):
         return _encode_align_decode(self, images, getattr(self, "align_weight", None))
 
 
+@dataclass(frozen=True)
+class HybridConfig:
+    """The architecture options of a Hybrid-depth net (the module docstring says what each
+    means; defaults: the paper). The builders take them as keyword arguments; each value is
+    checked where it is used, when the net is built."""
+
+    num_tokens: int = 256
+    align: str = "replace"
+    align_scale: float = 1 / CLIP_TEMPERATURE
+    text_norm: str = "row"
+    fusion: str = "project"
+    clip_resize: str = "bilinear"
+    use_clip: bool = True
+    use_dino: bool = True
+    clip_normalisation: str = "clip"
+    dino_normalisation: str = "imagenet"
+    text_trainable: str = "none"
+    dino_trainable: str = "all"
+    dino_norm: bool = True
+    decoder: str = "hybrid"
+    decoder_features: int = 256
+
+
+HYBRID_OPTIONS = frozenset(f.name for f in fields(HybridConfig))
+
+
 def _build(
-    clip_model,
-    dino: DinoTower | None,
-    *,
-    use_clip: bool,
-    num_tokens: int,
-    align: str,
-    align_scale: float,
-    text_norm: str,
-    fusion: str,
-    clip_resize: str,
-    clip_normalisation: str,
-    text_trainable: str,
-    dino_trainable: str,
-    decoder: str,
-    decoder_features: int,
+    clip_model: open_clip.CLIP, dino_tower: Callable[..., DinoTower], config: HybridConfig
 ) -> HybridDepthNet:
+    """The net from a CLIP model and ``dino_tower(norm=, normalisation=)`` building its DINO."""
+    c = config
+    dino = dino_tower(norm=c.dino_norm, normalisation=c.dino_normalisation) if c.use_dino else None
     text = TextTower.from_clip(clip_model)
-    text.set_trainable(text_trainable)
-    clip = ClipVisualTower(clip_model.visual, clip_normalisation) if use_clip else None
+    text.set_trainable(c.text_trainable)
+    clip = ClipVisualTower(clip_model.visual, c.clip_normalisation) if c.use_clip else None
     if dino is not None:
-        dino.set_trainable(dino_trainable)
-    encoder = HybridEncoder(clip, dino, text.embed_dim, fusion, clip_resize)
-    prompts = DepthPrompts(text, num_tokens)
+        dino.set_trainable(c.dino_trainable)
+    encoder = HybridEncoder(clip, dino, text.embed_dim, c.fusion, c.clip_resize)
+    prompts = DepthPrompts(text, c.num_tokens)
     return HybridDepthNet(
-        encoder, prompts, align, align_scale, text_norm, decoder, decoder_features
+        encoder, prompts, c.align, c.align_scale, c.text_norm, c.decoder, c.decoder_features
     )
 
 
+def _options(builder: Callable[..., nn.Module]) -> Callable[..., nn.Module]:
+    """Declares to the registry that ``builder`` takes ``HybridConfig``'s fields as ``**options``
+    besides its own parameters."""
+    own = {
+        name for name, p in inspect.signature(builder).parameters.items() if p.kind != p.VAR_KEYWORD
+    }
+    builder.option_names = frozenset(own) | HYBRID_OPTIONS
+    return builder
+
+
 @register_depth_net
+@_options
 def hybrid_rn50_vitb14(
-    num_tokens: int = 256,
-    align: str = "replace",
-    align_scale: float = 1 / CLIP_TEMPERATURE,
-    text_norm: str = "row",
-    fusion: str = "project",
-    clip_resize: str = "bilinear",
-    use_clip: bool = True,
-    use_dino: bool = True,
-    clip_normalisation: str = "clip",
-    dino_normalisation: str = "imagenet",
-    text_trainable: str = "none",
-    dino_trainable: str = "all",
-    dino_norm: bool = True,
-    decoder: str = "hybrid",
-    clip_weights: str | None = None,
-    dino_weights: str | None = None,
-    decoder_features: int = 256,
+    clip_weights: str | None = None, dino_weights: str | None = None, **options
 ) -> nn.Module:
-    """Hybrid-depth with CLIP RN50 and DINOv2 ViT-B/14 (the paper's model; options: the module's
-    docstring).
+    """Hybrid-depth with CLIP RN50 and DINOv2 ViT-B/14 (the paper's model): ``HybridConfig``'s
+    options.
 
     ``clip_weights``: None (random), an open_clip tag ("openai") or a local file;
     ``dino_weights``: None, a timm tag / True, or a local file.
     """
-    clip_model = create_clip("RN50", clip_weights)
-    dino = (
-        DinoTower(
-            "vit_base_patch14_dinov2",
-            weights=dino_weights,
-            norm=dino_norm,
-            normalisation=dino_normalisation,
-        )
-        if use_dino
-        else None
-    )
     return _build(
-        clip_model,
-        dino,
-        use_clip=use_clip,
-        num_tokens=num_tokens,
-        align=align,
-        align_scale=align_scale,
-        text_norm=text_norm,
-        fusion=fusion,
-        clip_resize=clip_resize,
-        clip_normalisation=clip_normalisation,
-        text_trainable=text_trainable,
-        dino_trainable=dino_trainable,
-        decoder=decoder,
-        decoder_features=decoder_features,
+        create_clip("RN50", clip_weights),
+        partial(DinoTower, "vit_base_patch14_dinov2", weights=dino_weights),
+        HybridConfig(**options),
     )
 
 
 @register_depth_net
-def hybrid_tiny(
-    num_tokens: int = 16,
-    align: str = "replace",
-    align_scale: float = 1 / CLIP_TEMPERATURE,
-    text_norm: str = "row",
-    fusion: str = "project",
-    clip_resize: str = "bilinear",
-    use_clip: bool = True,
-    use_dino: bool = True,
-    clip_normalisation: str = "clip",
-    dino_normalisation: str = "imagenet",
-    text_trainable: str = "none",
-    dino_trainable: str = "all",
-    dino_norm: bool = True,
-    decoder: str = "hybrid",
-    decoder_features: int = 16,
-) -> nn.Module:
-    """A tiny Hybrid-depth (tiny CLIP, 4-block 32-wide ViT) for tests and quick demos; the
-    options are ``hybrid_rn50_vitb14``'s."""
-    clip_model = create_clip("RN50", tiny=True)
-    dino = (
-        DinoTower(
-            embed_dim=32,
-            depth=4,
-            num_heads=2,
-            indices=(0, 1, 2, 3),
-            norm=dino_norm,
-            normalisation=dino_normalisation,
-        )
-        if use_dino
-        else None
-    )
+@_options
+def hybrid_tiny(**options) -> nn.Module:
+    """A tiny Hybrid-depth (tiny CLIP, 4-block 32-wide ViT) for tests and quick demos:
+    ``HybridConfig``'s options, with 16 tokens and 16 decoder features by default."""
     return _build(
-        clip_model,
-        dino,
-        use_clip=use_clip,
-        num_tokens=num_tokens,
-        align=align,
-        align_scale=align_scale,
-        text_norm=text_norm,
-        fusion=fusion,
-        clip_resize=clip_resize,
-        clip_normalisation=clip_normalisation,
-        text_trainable=text_trainable,
-        dino_trainable=dino_trainable,
-        decoder=decoder,
-        decoder_features=decoder_features,
+        create_clip("RN50", tiny=True),
+        partial(DinoTower, embed_dim=32, depth=4, num_heads=2, indices=(0, 1, 2, 3)),
+        HybridConfig(**{"num_tokens": 16, "decoder_features": 16, **options}),
     )

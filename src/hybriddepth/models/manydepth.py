@@ -29,7 +29,6 @@ matches the lookup frames, and ``forward_matching`` also returns what the traini
 from __future__ import annotations
 
 import abc
-import inspect
 import math
 from typing import NamedTuple
 
@@ -40,7 +39,7 @@ from hybriddepth.errors import ConfigError
 from hybriddepth.geometry import backproject, project, transformation_from_parameters
 from hybriddepth.models.hybrid import HybridDepthNet, align_decode, hybrid_rn50_vitb14, hybrid_tiny
 from hybriddepth.models.monodepth2 import NUM_SCALES, DepthDecoder, network_input
-from hybriddepth.models.registry import register_multi_frame_depth_net
+from hybriddepth.models.registry import option_names, register_multi_frame_depth_net
 from hybriddepth.models.resnet import ResnetEncoder
 
 BINNINGS = ("linear", "inverse")
@@ -425,11 +424,7 @@ def _multi_frame_hybrid(name: str, single_frame, doc: str):
     ) -> nn.Module:
         return ManyDepthHybridNet(single_frame(**options), num_depth_bins, binning)
 
-    own = list(inspect.signature(build).parameters.values())[:-1]
-    shared = [
-        p for p in inspect.signature(single_frame).parameters.values() if p.name != "use_clip"
-    ]
-    build.__signature__ = inspect.Signature(shared + own)  # what the registry checks options by
+    build.option_names = (option_names(single_frame) - {"use_clip"}) | {"num_depth_bins", "binning"}
     build.__name__ = build.__qualname__ = name
     build.__doc__ = doc
     return register_multi_frame_depth_net(build)

@@ -1,7 +1,7 @@
 """Build networks by name: one factory for depth nets, one for pose nets.
 
-A registered builder is a plain function returning an ``nn.Module``; its keyword arguments are
-the network's configuration, so presets and checkpoints can store ``(name, kwargs)`` and rebuild
+A registered builder is a plain function returning an ``nn.Module``; its keyword arguments (or
+the ``option_names`` it declares) are the network's configuration, so presets and checkpoints can store ``(name, kwargs)`` and rebuild
 the exact architecture.
 """
 
@@ -50,13 +50,22 @@ def _create(kind: str, name: str, kwargs: dict[str, Any]) -> nn.Module:
     if name not in registry:
         raise ConfigError(f"unknown {kind} net {name!r}; registered: {', '.join(sorted(registry))}")
     builder = registry[name]
-    accepted = inspect.signature(builder).parameters
+    accepted = option_names(builder)
     unknown = sorted(set(kwargs) - set(accepted))
     if unknown:
         raise ConfigError(
             f"{kind} net {name!r} has no option(s) {unknown}; it accepts {sorted(accepted)}"
         )
     return builder(**kwargs)
+
+
+def option_names(builder: Callable[..., nn.Module]) -> frozenset[str]:
+    """The options ``builder`` takes: its ``option_names`` where it declares them (a builder
+    taking a config dataclass's fields as ``**options``), otherwise its keyword parameters."""
+    declared = getattr(builder, "option_names", None)
+    if declared is not None:
+        return declared
+    return frozenset(inspect.signature(builder).parameters)
 
 
 # Builder options that fetch or read published weights, and their value for "no weights": a net
