@@ -253,12 +253,33 @@ def test_base_inheritance():
     assert ms.data.frame_ids == r18.data.frame_ids == [0, -1, 1]
 
 
-def test_net_options_replace_each_other_whole():
+def test_net_options_replace_each_other_whole_when_the_net_changes():
     # tiny's nets take no "pretrained" option, so its {} must not inherit its base's
     # {pretrained: true}.
     assert load_config("monodepth2_r18").model.depth_args == {"pretrained": True}
     assert load_config("tiny").model.depth_args == {}
     assert load_config("tiny").model.pose_args == {}
+    # the net named on the command line takes only the options given with it
+    config = load_config(
+        "monodepth2_hybrid", ["model.depth_net=hybrid_tiny", "model.depth_args={num_tokens: 4}"]
+    )
+    assert config.model.depth_args == {"num_tokens": 4}
+
+
+def test_net_options_merge_into_the_base_s_while_the_net_stays():
+    weights = {"clip_weights": "openai", "dino_weights": True}
+    assert load_config("monodepth2_hybrid").model.depth_args == {**weights, "num_tokens": 256}
+    assert load_config("hybrid_tokens_128").model.depth_args == {**weights, "num_tokens": 128}
+    assert load_config("hybrid_dino_only").model.depth_args == {
+        **weights,
+        "num_tokens": 256,
+        "use_clip": False,
+    }
+    # overrides merge the same way: one option changes, the weights stay
+    config = load_config("monodepth2_hybrid", ["model.depth_args={align: concat}"])
+    assert config.model.depth_args == {**weights, "num_tokens": 256, "align": "concat"}
+    config = load_config("monodepth2_r18", ["model.pose_args={pretrained: false}"])
+    assert config.model.pose_args == {"pretrained": False}
 
 
 def test_overrides_of_nested_keys():

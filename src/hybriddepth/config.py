@@ -251,20 +251,25 @@ def _read_yaml(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """``over`` merged into ``base``, key by key. A net's options (``depth_args`` ...) merge into
+    the base's while the net stays the same; when ``over`` names another net, the base's options
+    go (options differ per net) and only those ``over`` gives with it apply, none if it gives
+    none."""
     out = dict(base)
+    for args, net in _NET_OPTIONS.items():
+        if net in over and over[net] != base.get(net):
+            out[args] = {}
     for key, value in over.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict) and key not in _OPAQUE:
+        if key in _NET_OPTIONS and isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = {**out[key], **value}
+        elif isinstance(value, dict) and isinstance(out.get(key), dict):
             out[key] = _merge(out[key], value)
         else:
             out[key] = value
     return out
 
 
-_OPAQUE = {
-    "depth_args",
-    "pose_args",
-    "teacher_args",
-}  # net options replace each other whole (they differ per net)
+_NET_OPTIONS = {"depth_args": "depth_net", "pose_args": "pose_net", "teacher_args": "teacher_net"}
 
 
 def parse_override(text: str) -> dict[str, Any]:

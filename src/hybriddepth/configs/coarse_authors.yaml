@@ -14,10 +14,7 @@ data:
   patch_rows: authors  # rows j * ((n - 1) // 6) from the top: modules/DepthCLIP_dino.py:743-757
   point_scaling: authors  # x and y times the height ratio, cell int(p / 14): DepthCLIP_dino.py:769-772, datasets/dataloader.py:224
 model:
-  depth_args:
-    clip_weights: openai
-    dino_weights: true
-    num_tokens: 256
+  depth_args:  # merged into coarse's (its weights and 256 tokens)
     fusion: authors  # [DINO, CLIP], CLIP level 0 as it is, 1-3 by 1x1 to 256: DepthCLIP_dino.py:535-540, 649-668
     clip_resize: nearest  # F.interpolate's default: DepthCLIP_dino.py:655
     clip_normalisation: imagenet  # ImageNet mean/std on the image both towers read: datasets/dataloader.py:136-140, utils/utils.py:407-409

@@ -3,4 +3,4 @@
 base: coarse
 name: coarse_clip_only
 model:
-  depth_args: {clip_weights: openai, use_dino: false, num_tokens: 256}
+  depth_args: {use_dino: false, dino_weights: null}

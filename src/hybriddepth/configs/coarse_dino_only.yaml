@@ -3,4 +3,4 @@
 base: coarse
 name: coarse_dino_only
 model:
-  depth_args: {clip_weights: openai, dino_weights: true, use_clip: false, num_tokens: 256}
+  depth_args: {use_clip: false}

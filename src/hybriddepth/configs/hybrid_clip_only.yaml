@@ -3,5 +3,5 @@
 base: monodepth2_hybrid
 name: hybrid_clip_only
 model:
-  depth_args: {clip_weights: openai, use_dino: false, num_tokens: 256}
+  depth_args: {use_dino: false, dino_weights: null}
   init_from: runs/coarse_clip_only/stage1.safetensors

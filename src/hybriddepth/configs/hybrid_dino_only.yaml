@@ -4,5 +4,5 @@
 base: monodepth2_hybrid
 name: hybrid_dino_only
 model:
-  depth_args: {clip_weights: openai, dino_weights: true, use_clip: false, num_tokens: 256}
+  depth_args: {use_clip: false}
   init_from: runs/coarse_dino_only/stage1.safetensors

@@ -2,4 +2,4 @@
 base: monodepth2_hybrid
 name: hybrid_tokens_512
 model:
-  depth_args: {clip_weights: openai, dino_weights: true, num_tokens: 512}
+  depth_args: {num_tokens: 512}

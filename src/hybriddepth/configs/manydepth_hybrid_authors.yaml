@@ -11,9 +11,7 @@ data:
   width: 672  # options.py:89
   batch_size: 12  # options.py:118
 model:
-  depth_args:
-    clip_weights: openai
-    dino_weights: true
+  depth_args:  # merged into manydepth_hybrid's (its weights)
     num_tokens: 128  # options.py:18, networks/depthclip_decoder.py:35
     align: concat  # [logits, f]: depthclip_decoder.py:59
     align_scale: 100.0  # depthclip_decoder.py:56

@@ -9,9 +9,7 @@ data:
   height: 224  # options.py:72
   width: 672  # options.py:78
 model:
-  depth_args:
-    clip_weights: openai
-    dino_weights: true
+  depth_args:  # merged into monodepth2_hybrid's (its weights)
     # The released weights have 256 (upload_weights_to_hf.py:13, and their README's evaluation
     # passes --n_depth_text_tokens 256); options.py:21 defaults to 1024 and the training command
     # does not set it.

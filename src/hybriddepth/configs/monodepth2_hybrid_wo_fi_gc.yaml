@@ -3,4 +3,4 @@
 base: monodepth2_hybrid
 name: monodepth2_hybrid_wo_fi_gc
 model:
-  depth_args: {clip_weights: openai, dino_weights: true, num_tokens: 256, align: none}
+  depth_args: {align: none}
