@@ -78,11 +78,17 @@ def _cosines(f, e):
     return (tokens @ e.T).permute(0, 2, 1).reshape(b, e.shape[0], h, w)
 
 
-def _decoder_inputs(net):
-    """A forward pre-hook on ``net.decoder`` keeping the levels it is given."""
+def _align_run(net, x):
+    """One forward of ``net`` on ``x``: the levels the decoder was given, the fused levels and
+    the text features, for ALIGN to be recomputed from them."""
     seen = []
     handle = net.decoder.register_forward_pre_hook(lambda module, args: seen.append(args[0]))
-    return seen, handle
+    with torch.no_grad():
+        net(x)
+        fused = net.encoder(x)
+        e = _text_features(net)
+    handle.remove()
+    return seen[0], fused, e
 
 
 # --- 1. fusion ---------------------------------------------------------------------------------
@@ -136,16 +142,10 @@ def test_authors_align_concatenates_frobenius_scaled_logits_before_the_features(
     torch.manual_seed(0)
     net = create_depth_net("hybrid_tiny", **AUTHORS).eval()
     n = net.prompts.tokens.shape[0]
-    x = _images(h=56, w=168)
-    seen, handle = _decoder_inputs(net)
-    with torch.no_grad():
-        net(x)
-        fused = net.encoder(x)
-        e = _text_features(net)
-    handle.remove()
+    decoded, fused, e = _align_run(net, _images(h=56, w=168))
     t = (e / e.norm()).T  # (D, N), every column of norm 1 / sqrt(N)
     _close(t.norm(dim=0), torch.full((n,), 1 / math.sqrt(n)))
-    for got, f in zip(seen[0], fused, strict=True):
+    for got, f in zip(decoded, fused, strict=True):
         assert got.shape == (1, n + f.shape[1], *f.shape[-2:])
         b, d, h, w = f.shape
         tokens = f.reshape(b, d, h * w).permute(0, 2, 1)
@@ -166,14 +166,8 @@ def test_paper_align_replaces_the_features_by_cosines_over_the_temperature():
     torch.manual_seed(0)
     net = create_depth_net("hybrid_tiny").eval()
     n = net.prompts.tokens.shape[0]
-    x = _images(h=64, w=96)
-    seen, handle = _decoder_inputs(net)
-    with torch.no_grad():
-        net(x)
-        fused = net.encoder(x)
-        e = _text_features(net)
-    handle.remove()
-    for got, f in zip(seen[0], fused, strict=True):
+    decoded, fused, e = _align_run(net, _images(h=64, w=96))
+    for got, f in zip(decoded, fused, strict=True):
         assert got.shape == (1, n, *f.shape[-2:])
         _close(got, _cosines(f, e) / 0.07)
         assert float(got.abs().max()) <= 1 / 0.07 + 1e-4
