@@ -56,3 +56,13 @@ def write_uint16_png(path: str | Path, array: np.ndarray) -> None:
     if array.dtype != np.uint16 or array.ndim != 2:
         raise ValueError(f"expected uint16 (H, W), got {array.dtype} {array.shape}")
     Image.fromarray(array).save(path)
+
+
+def read_text(path: Path, what: str) -> str:
+    """A UTF-8 text file's contents; a missing or unreadable file stops with ``what`` it is."""
+    if not path.is_file():
+        raise DataError(f"{path}: {what} not found")
+    try:
+        return path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise DataError(f"{path}: cannot read {what} ({err})") from err
