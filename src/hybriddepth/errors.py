@@ -19,3 +19,13 @@ class ConfigError(HybridDepthError, ValueError):
 
 class TrainingError(HybridDepthError, RuntimeError):
     """Training cannot go on (e.g. non-finite gradients step after step); a checkpoint is kept."""
+
+
+class CheckpointError(DataError):
+    """A network file, run directory or export bundle cannot be loaded as what it was given for."""
+
+
+def check_choice(key: str, value: object, choices) -> None:
+    """Stops with ``key=value: choose one of choices`` unless ``value`` is one of ``choices``."""
+    if value not in choices:
+        raise ConfigError(f"{key}={value!r}: choose one of {choices}")

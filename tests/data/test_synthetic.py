@@ -282,7 +282,7 @@ def test_cli_synth_then_export_gt(tmp_path):
 def test_bad_world_config_is_refused(capsys):
     with pytest.raises(ConfigError, match="drives=2"):
         resolve_config("tiny", drives=2)
-    with pytest.raises(ConfigError, match="unknown world preset 'huge'"):
+    with pytest.raises(ConfigError, match="world preset='huge'"):
         resolve_config("huge")
     assert main(["synth", "--preset", "huge", "--out", "x"]) == 2
-    assert "unknown world preset" in capsys.readouterr().err
+    assert "world preset='huge'" in capsys.readouterr().err

@@ -422,7 +422,7 @@ def test_bad_one_cycle_factors_are_refused_naming_the_key(key, value):
 
 def test_an_unknown_scheduler_is_refused():
     """Only step (ours) and onecycle (the authors') schedules exist."""
-    with pytest.raises(ConfigError, match=r"optim\.scheduler 'cosine'"):
+    with pytest.raises(ConfigError, match=r"optim\.scheduler='cosine'"):
         check_optim(OptimConfig(scheduler="cosine"))
 
 

@@ -134,7 +134,7 @@ def test_init_from_problems_are_clear(world, stage1, tmp_path):
             "data.height=16",
             r"data\.height x data\.width = 16x192: CLIP's stride 32 needs 32 or more",
         ),
-        ("optim.optimizer=sgd", r"optim\.optimizer 'sgd'"),
+        ("optim.optimizer=sgd", r"optim\.optimizer='sgd'"),
     ],
 )
 def test_bad_coarse_config_values_stop_naming_the_key(world, tmp_path, override, message):

@@ -60,7 +60,7 @@ def test_bad_training_configs_are_refused(world_paths):
         SelfSupervisedDepthTask(_config(world_paths, "data.frame_ids=[-1,0,1]"))
     with pytest.raises(ConfigError, match="nothing to learn"):
         SelfSupervisedDepthTask(_config(world_paths, "data.frame_ids=[0]"))
-    with pytest.raises(ConfigError, match=r"optim\.optimizer .sgd."):
+    with pytest.raises(ConfigError, match=r"optim\.optimizer='sgd'"):
         SelfSupervisedDepthTask(_config(world_paths, "optim.optimizer=sgd"))
 
 

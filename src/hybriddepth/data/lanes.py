@@ -22,7 +22,7 @@ from torch.utils.data import Dataset
 
 from hybriddepth.data.transforms import ColourJitter
 from hybriddepth.data.tusimple import TuSimpleDataset
-from hybriddepth.errors import ConfigError, DataError
+from hybriddepth.errors import ConfigError, DataError, check_choice
 
 PATCH_ROWS = ("runs", "authors")
 
@@ -84,8 +84,7 @@ class LanePatchDataset(Dataset):
     ):
         if num_patches < 2:
             raise ConfigError(f"num_patches={num_patches}: at least 2 patches per lane are needed")
-        if rows not in PATCH_ROWS:
-            raise ConfigError(f"data.patch_rows={rows!r}: choose one of {PATCH_ROWS}")
+        check_choice("data.patch_rows", rows, PATCH_ROWS)
         self.images = TuSimpleDataset(
             root, label_files, height, width, min_points=num_patches, point_scaling=point_scaling
         )

@@ -29,7 +29,7 @@ from PIL import Image
 from torch.utils.data import Dataset
 
 from hybriddepth.data.io import read_rgb
-from hybriddepth.errors import ConfigError, DataError
+from hybriddepth.errors import ConfigError, DataError, check_choice
 
 REQUIRED_KEYS = ("raw_file", "h_samples", "lanes")
 POINT_SCALINGS = ("centres", "authors")
@@ -167,8 +167,7 @@ class TuSimpleDataset(Dataset):
                 raise ConfigError(
                     f"TuSimpleDataset: {name} must be a positive integer, got {value!r}"
                 )
-        if point_scaling not in POINT_SCALINGS:
-            raise ConfigError(f"point_scaling={point_scaling!r}: choose one of {POINT_SCALINGS}")
+        check_choice("point_scaling", point_scaling, POINT_SCALINGS)
         self.point_scaling = point_scaling
         self.root = Path(root)
         self.height = height

@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from hybriddepth.constants import RANK_WORDS
-from hybriddepth.errors import ConfigError
+from hybriddepth.errors import ConfigError, check_choice
 from hybriddepth.models.hybrid import HybridDepthNet, HybridEncoder
 from hybriddepth.models.towers import TextTower
 
@@ -37,8 +37,7 @@ def rank_prompts(words: Sequence[str] = RANK_WORDS, order: str = "paper") -> lis
 
     ``order="reversed"`` pairs patch 0 with the last word ("very close"), as the authors' code.
     """
-    if order not in PROMPT_ORDERS:
-        raise ConfigError(f"prompt_order={order!r}: choose one of {PROMPT_ORDERS}")
+    check_choice("prompt_order", order, PROMPT_ORDERS)
     if len(words) < 2:
         raise ConfigError(f"rank_words {list(words)}: at least 2 rank words are needed")
     words = list(words) if order == "paper" else list(reversed(words))
@@ -135,10 +134,7 @@ class CoarseDepthSensing(nn.Module):
         patch_feature: str = "paper",
     ):
         super().__init__()
-        if patch_feature not in PATCH_FEATURES:
-            raise ConfigError(
-                f"model.patch_feature={patch_feature!r}: choose one of {PATCH_FEATURES}"
-            )
+        check_choice("model.patch_feature", patch_feature, PATCH_FEATURES)
         self.encoder, self.text, self.patch_feature = encoder, text, patch_feature
         self.prompts = rank_prompts(rank_words, prompt_order)
         self.register_buffer("prompt_tokens", text.tokenize(self.prompts), persistent=False)
@@ -193,8 +189,7 @@ def predicted_farness(
     similarity = patch_feats @ text_feats.T
     if readout == "similarity":
         return -similarity.mean(dim=-1)
-    if readout != "prompt":
-        raise ConfigError(f"readout={readout!r}: choose one of {READOUTS}")
+    check_choice("readout", readout, READOUTS)
     probs = (logit_scale * similarity).softmax(dim=-1)
     ranks = torch.arange(probs.shape[-1], device=probs.device, dtype=probs.dtype)
     return -(probs * ranks).sum(dim=-1)

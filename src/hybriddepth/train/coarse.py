@@ -22,7 +22,7 @@ from torch.utils.data import DataLoader
 from hybriddepth.checkpoint import STAGE1_FILE, atomic_write, save_stage1
 from hybriddepth.config import CoarseConfig, LaneDataConfig, config_from_dict, config_to_dict
 from hybriddepth.data.lanes import LanePatchDataset, collate_lane_patches
-from hybriddepth.errors import ConfigError
+from hybriddepth.errors import ConfigError, check_choice
 from hybriddepth.eval.ordinal import OrdinalStats, ordinal_stats
 from hybriddepth.losses import (
     distance_weighted_cosine_loss,
@@ -95,8 +95,7 @@ class CoarseDepthTask(L.LightningModule):
             ("text_norm", loss.text_norm, TEXT_NORMS),
             ("language_average", loss.language_average, LANGUAGE_AVERAGES),
         ):
-            if value not in choices:
-                raise ConfigError(f"loss.{key}={value!r}: choose one of {choices}")
+            check_choice(f"loss.{key}", value, choices)
         if not loss.logit_scale > 0:
             raise ConfigError(f"loss.logit_scale={loss.logit_scale}: give a positive scale")
         weights = (loss.language_weight, loss.intramodal_weight)

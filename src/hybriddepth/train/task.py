@@ -12,7 +12,7 @@ import torch
 from hybriddepth.checkpoint import load_stage1
 from hybriddepth.config import ModelConfig, OptimConfig, RunConfig, config_from_dict
 from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
-from hybriddepth.errors import ConfigError
+from hybriddepth.errors import ConfigError, check_choice
 from hybriddepth.eval import evaluate_depth_maps, get_protocol
 from hybriddepth.geometry import transformation_from_parameters
 from hybriddepth.losses import monodepth2_loss
@@ -191,12 +191,8 @@ def build_depth_net(model: ModelConfig) -> torch.nn.Module:
 
 
 def check_optim(optim: OptimConfig) -> None:
-    if optim.optimizer not in OPTIMIZERS:
-        raise ConfigError(
-            f"optim.optimizer {optim.optimizer!r}: choose one of {sorted(OPTIMIZERS)}"
-        )
-    if optim.scheduler not in SCHEDULERS:
-        raise ConfigError(f"optim.scheduler {optim.scheduler!r}: choose one of {SCHEDULERS}")
+    check_choice("optim.optimizer", optim.optimizer, sorted(OPTIMIZERS))
+    check_choice("optim.scheduler", optim.scheduler, SCHEDULERS)
     for key, value, ok, want in (
         ("lr", optim.lr, optim.lr > 0, "a positive rate"),
         ("weight_decay", optim.weight_decay, optim.weight_decay >= 0, "0 or more"),

@@ -34,7 +34,7 @@ from hybriddepth.data.io import write_uint16_png
 from hybriddepth.data.synthetic import calib, render
 from hybriddepth.data.synthetic import scene as S
 from hybriddepth.data.tusimple import write_tusimple_labels
-from hybriddepth.errors import ConfigError
+from hybriddepth.errors import ConfigError, check_choice
 
 DATE = "2030_01_01"
 LIDAR_ELEVATIONS = np.linspace(-24.9, 2.0, 64)  # degrees, HDL-64E-like
@@ -70,8 +70,7 @@ PRESETS: dict[str, WorldConfig] = {
 
 def resolve_config(preset: str, **overrides) -> WorldConfig:
     """A preset with the given non-None fields replaced, validated."""
-    if preset not in PRESETS:
-        raise ConfigError(f"unknown world preset {preset!r}; choose one of {sorted(PRESETS)}")
+    check_choice("world preset", preset, sorted(PRESETS))
     config = replace(PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None})
     if config.drives < 3:
         raise ConfigError(
