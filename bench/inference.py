@@ -115,14 +115,14 @@ def export_case(model: str, path: str) -> None:
     """Exports a net as ``hybrid-depth export --onnx`` does, in its own process."""
     import torch
 
-    from hybriddepth.export import export_onnx
+    from hybriddepth.inference.bundle import export_onnx
     from hybriddepth.models import create_depth_net
 
     torch.manual_seed(0)
     net = create_depth_net(model).eval()
     if hasattr(net, "for_inference"):
         net = net.for_inference()
-    export_onnx(net, {"height": HEIGHT, "width": WIDTH}, path)
+    export_onnx(net, HEIGHT, WIDTH, path)
 
 
 def variants(model: str, device: str) -> list[str]:

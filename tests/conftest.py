@@ -10,19 +10,41 @@ import pytest
 
 @pytest.fixture(scope="session")
 def write_depth_net():
-    """``write(path, name, kwargs=None, **meta) -> net``: a random-weight depth net (seed 0) saved
-    as training exports it, 192x64 with the standard depth range unless ``meta`` says otherwise."""
+    """``write(path, name, kwargs=None, **card) -> net``: a random-weight depth net (seed 0) saved
+    as training exports it, 192x64 with the standard depth range unless ``card`` says otherwise."""
     import torch
 
-    from hybriddepth.checkpoint import save_network
+    from hybriddepth.checkpoint import NetworkCard, save_network
     from hybriddepth.models import create_depth_net
 
-    def write(path, name, kwargs=None, **meta):
+    def write(path, name, kwargs=None, **card):
         kwargs = kwargs or {}
         torch.manual_seed(0)
         net = create_depth_net(name, **kwargs).eval()
-        meta = dict(height=64, width=192, min_depth=0.1, max_depth=100.0, scale="relative") | meta
-        save_network(path, net, "depth", name, kwargs, **meta)
+        card = dict(height=64, width=192, min_depth=0.1, max_depth=100.0, scale="relative") | card
+        save_network(path, net, NetworkCard("depth", name, kwargs, **card))
         return net
+
+    return write
+
+
+@pytest.fixture(scope="session")
+def relabel():
+    """``relabel(source, path, raw=None, **fields) -> path``: ``source``'s tensors written to
+    ``path`` under its network card with ``fields`` changed (a field given as None is removed),
+    then the metadata keys in ``raw`` replaced as given."""
+    import json
+
+    from safetensors.torch import load_file, safe_open, save_file
+
+    from hybriddepth.checkpoint import FORMAT
+
+    def write(source, path, raw=None, **fields):
+        with safe_open(str(source), framework="pt") as f:
+            card = json.loads(f.metadata()["card"])
+        card = {k: v for k, v in (card | fields).items() if v is not None}
+        metadata = {"format": FORMAT, "card": json.dumps(card)} | (raw or {})
+        save_file(load_file(str(source)), str(path), metadata=metadata)
+        return path
 
     return write

@@ -27,14 +27,16 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
-from safetensors.torch import load_file, safe_open, save_file
+from safetensors.torch import save_file
 
 from hybriddepth.checkpoint import (
     DEPTH_FILE,
+    FORMAT,
     POSE_FILE,
+    NetworkCard,
     load_network,
     load_stage1,
-    read_metadata,
+    read_card,
     save_network,
     save_stage1,
 )
@@ -54,8 +56,8 @@ from hybriddepth.data.synthetic import generate_world, resolve_config
 from hybriddepth.data.tusimple import TuSimpleDataset, read_tusimple_labels
 from hybriddepth.errors import ConfigError, DataError, HybridDepthError
 from hybriddepth.eval import evaluate_checkpoint
+from hybriddepth.inference import DepthPredictor, predict_files, read_intrinsics
 from hybriddepth.models import create_depth_net, create_pose_net
-from hybriddepth.predict import DepthPredictor, predict_files, read_intrinsics
 from hybriddepth.train.coarse import CoarseDepthTask
 from hybriddepth.train.data import make_loader
 from hybriddepth.train.multiframe import MultiFrameDepthTask
@@ -65,6 +67,7 @@ from hybriddepth.train.task import SelfSupervisedDepthTask
 SRC = Path(__file__).resolve().parents[1] / "src"
 DATE = "2030_01_01"  # the procedural world's one date folder
 DRIVE = f"{DATE}/{DATE}_drive_0001_sync"
+TINY_CARD = {"kind": "depth", "name": "monodepth2_tiny", "options": {}, "height": 64, "width": 192}
 
 
 # --- shared, read-only inputs -----------------------------------------------------------------
@@ -84,6 +87,7 @@ class Env:
     stage1_no_dino: Path  # a stage-1 checkpoint of hybrid_tiny {use_dino: false}
     gt: Path  # export-gt of the world's test split
     test_split: Path
+    relabel: Callable[..., Path]  # the conftest fixture: a file's tensors under a changed card
 
     @property
     def mono_file(self) -> Path:
@@ -95,7 +99,7 @@ class Env:
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory: pytest.TempPathFactory, write_depth_net) -> Env:
+def env(tmp_path_factory: pytest.TempPathFactory, write_depth_net, relabel) -> Env:
     root = tmp_path_factory.mktemp("bad_inputs")
     world = root / "world"
     generate_world(world, resolve_config("tiny", seed=0, drives=3, frames=6), progress=False)
@@ -103,7 +107,9 @@ def env(tmp_path_factory: pytest.TempPathFactory, write_depth_net) -> Env:
     write_depth_net(root / "hybrid" / DEPTH_FILE, "hybrid_tiny")
     write_depth_net(root / "manydepth" / DEPTH_FILE, "manydepth_tiny", matching_frames=1)
     pose = save_network(
-        root / "posenet" / POSE_FILE, create_pose_net("posenet_tiny"), "pose", "posenet_tiny", {}
+        root / "posenet" / POSE_FILE,
+        create_pose_net("posenet_tiny"),
+        NetworkCard("pose", "posenet_tiny", {}, height=64, width=192),
     )
     stage1 = save_stage1(
         root / "coarse" / "stage1.safetensors",
@@ -128,6 +134,7 @@ def env(tmp_path_factory: pytest.TempPathFactory, write_depth_net) -> Env:
         stage1_no_dino=stage1_no_dino,
         gt=gt,
         test_split=test_split,
+        relabel=relabel,
     )
 
 
@@ -219,15 +226,6 @@ def start_teacher(tmp: Path, teacher_from: str | Path) -> None:
         default_root_dir=tmp,
     )
     multi.on_fit_start()
-
-
-def relabelled(tmp: Path, source: Path, **metadata: str) -> Path:
-    """``source``'s tensors under changed metadata (e.g. another architecture's name)."""
-    with safe_open(str(source), framework="pt") as f:
-        meta = f.metadata() | metadata
-    path = tmp / "relabelled.safetensors"
-    save_file(load_file(str(source)), str(path), metadata=meta)
-    return path
 
 
 def truncated(tmp: Path, source: Path, fraction: float = 0.5) -> Path:
@@ -738,7 +736,7 @@ config_case(
     r"nothing to learn from: give source frames \(data\.frame_ids\) or data\.stereo=true",
 )(lambda tmp, env: task("tiny", "data.frame_ids=[0]"))
 config_case(
-    "unknown-optimizer", ConfigError, r"optim\.optimizer 'sgd': choose one of \['adam', 'adamw'\]"
+    "unknown-optimizer", ConfigError, r"optim\.optimizer='sgd': choose one of \['adam', 'adamw'\]"
 )(lambda tmp, env: task("tiny", "optim.optimizer=sgd"))
 config_case(
     "unknown-depth-net",
@@ -897,7 +895,7 @@ for key, value, pattern in (
 config_case(
     "unknown-scheduler",
     ConfigError,
-    r"optim\.scheduler 'cosine': choose one of \('step', 'onecycle'\)",
+    r"optim\.scheduler='cosine': choose one of \('step', 'onecycle'\)",
 )(lambda tmp, env: task("tiny", "optim.scheduler=cosine"))
 config_case(
     "onecycle-div-factor",
@@ -1031,7 +1029,7 @@ case(
 )(lambda tmp, env: start_teacher(tmp, env.stage1))
 case(
     "checkpoint/teacher-from-lightning-ckpt",
-    ConfigError,
+    DataError,
     r"{tmp}/last\.ckpt: a Lightning training checkpoint; pass the run directory or its "
     r"depth_net\.safetensors",
 )(lambda tmp, env: start_teacher(tmp, write(tmp / "last.ckpt", b"")))
@@ -1052,13 +1050,17 @@ case(
     )
 )
 
-# checkpoints: what DepthPredictor, load_network and read_metadata are given
+# checkpoints: what DepthPredictor, load_network and read_card are given
 
 case(
     "checkpoint/predict-other-architecture",
     DataError,
     r"{tmp}/relabelled\.safetensors: its weights do not fit a hybrid_tiny \{\}: \d+ missing keys",
-)(lambda tmp, env: predictor(relabelled(tmp, env.mono_file, name="hybrid_tiny")))
+)(
+    lambda tmp, env: predictor(
+        env.relabel(env.mono_file, tmp / "relabelled.safetensors", name="hybrid_tiny")
+    )
+)
 case(
     "checkpoint/predict-truncated",
     DataError,
@@ -1101,7 +1103,11 @@ case(
     "checkpoint/corrupt-metadata",
     DataError,
     r"{tmp}/relabelled\.safetensors: corrupt hybrid-depth metadata \(.*\); re-export the network",
-)(lambda tmp, env: read_metadata(relabelled(tmp, env.mono_file, kwargs="{broken")))
+)(
+    lambda tmp, env: read_card(
+        env.relabel(env.mono_file, tmp / "relabelled.safetensors", raw={"card": "{b"})
+    )
+)
 case(
     "checkpoint/predict-lightning-ckpt",
     DataError,
@@ -1122,8 +1128,8 @@ case(
 case(
     "checkpoint/predict-multi-frame-without-pose-net",
     DataError,
-    r"{env}/manydepth/pose_net\.safetensors not found: manydepth_tiny matches previous frames",
-    r"pass the run directory",
+    r"{env}/manydepth/pose_net\.safetensors not found: a multi-frame net runs with its run's "
+    r"pose net beside its depth file; pass the run directory",
 )(lambda tmp, env: predictor(env.manydepth))
 case(
     "checkpoint/predict-onnx",
@@ -1147,7 +1153,7 @@ case(
     r"{tmp}/model\.safetensors: missing from the bundle; export it again",
 )(
     lambda tmp, env: (
-        write(tmp / "config.json", json.dumps({"format": "hybriddepth/1", "kind": "depth"}))
+        write(tmp / "config.json", json.dumps({"format": FORMAT, "card": TINY_CARD}))
         and predictor(tmp)
     )
 )
@@ -1181,24 +1187,28 @@ case(
 )(lambda tmp, env: evaluate(env, env.stage1))
 case(
     "evaluate/lightning-ckpt",
-    ConfigError,
-    r"{tmp}/last\.ckpt: a Lightning training checkpoint; pass the run directory",
+    DataError,
+    r"{tmp}/last\.ckpt: a Lightning training checkpoint \(for resuming\); pass the run directory",
 )(lambda tmp, env: evaluate(env, write(tmp / "last.ckpt", b"")))
 case(
     "evaluate/pose-net",
     DataError,
-    r"{env}/posenet/pose_net\.safetensors: holds a pose net, expected a depth net",
+    r"{env}/posenet/pose_net\.safetensors: holds a pose net \(posenet_tiny\), not a depth net",
 )(lambda tmp, env: evaluate(env, env.pose))
 case(
     "evaluate/other-architecture",
     DataError,
     r"{tmp}/relabelled\.safetensors: its weights do not fit a hybrid_tiny",
-)(lambda tmp, env: evaluate(env, relabelled(tmp, env.mono_file, name="hybrid_tiny")))
+)(
+    lambda tmp, env: evaluate(
+        env, env.relabel(env.mono_file, tmp / "relabelled.safetensors", name="hybrid_tiny")
+    )
+)
 case(
     "evaluate/multi-frame-without-pose-net",
     DataError,
-    r"{env}/manydepth/pose_net\.safetensors not found: a multi-frame run's depth file is "
-    r"evaluated with the pose net of the same run beside it; pass the run directory",
+    r"{env}/manydepth/pose_net\.safetensors not found: a multi-frame net runs with its run's "
+    r"pose net beside its depth file; pass the run directory",
 )(lambda tmp, env: evaluate(env, env.manydepth))
 case(
     "evaluate/teacher-mode-single-frame",
@@ -1208,7 +1218,7 @@ case(
 case(
     "evaluate/unknown-mode",
     ConfigError,
-    r"evaluation mode 'next': choose one of \('previous', ",
+    r"--mode='next': choose one of \('previous', ",
 )(lambda tmp, env: evaluate(env, env.mono, mode="next"))
 case(
     "evaluate/gt-of-another-split",
@@ -1395,7 +1405,8 @@ case(
 case(
     "checkpoint/pretrained-file-corrupt",
     ConfigError,
-    r"pretrained weights file {tmp}/r18\.safetensors: unreadable .*download it again",
+    r"cannot read weights file {tmp}/r18\.safetensors \(.*\): it must be a safetensors file or a "
+    r"plain torch state dict .*; download it again",
 )(
     lambda tmp, env: create_depth_net(
         "monodepth2_r18", pretrained=str(write(tmp / "r18.safetensors", b"not safetensors"))
@@ -1508,7 +1519,7 @@ def test_every_torch_load_in_src_passes_weights_only_true() -> None:
             if not safe:
                 unsafe.append(f"{path.relative_to(SRC)}:{call.lineno}: {ast.unparse(call)}")
     assert not unsafe, "torch.load without weights_only=True:\n" + "\n".join(unsafe)
-    assert found >= 2  # the pretrained-weights readers (models/resnet.py, models/towers.py)
+    assert found >= 1  # the one reader of published weights files (models/weights.py)
 
 
 def test_the_torch_load_scan_catches_an_unsafe_call() -> None:

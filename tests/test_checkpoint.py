@@ -1,4 +1,5 @@
-"""Network files: round trips, the refusals of foreign or mismatched files, atomic writes."""
+"""Network files and their cards: round trips, the refusals of foreign, mismatched or ill-carded
+files, atomic writes."""
 
 from __future__ import annotations
 
@@ -13,14 +14,18 @@ from safetensors.torch import load_file, safe_open, save_file
 
 from hybriddepth.checkpoint import (
     DEPTH_FILE,
+    FORMAT,
+    FORMAT_V1,
     POSE_FILE,
+    NetworkCard,
     atomic_write,
     load_network,
-    read_metadata,
+    read_card,
     resolve_network_file,
     save_network,
 )
-from hybriddepth.errors import ConfigError, DataError
+from hybriddepth.config import code_revision
+from hybriddepth.errors import CheckpointError, ConfigError, DataError
 from hybriddepth.models import create_depth_net, create_pose_net
 
 
@@ -34,23 +39,13 @@ def tiny_depth_file(tmp_path):
         for tensor in net.state_dict().values():
             if tensor.is_floating_point():
                 tensor.add_(torch.rand_like(tensor) * 0.1)
-    path = save_network(
-        tmp_path / DEPTH_FILE,
-        net,
-        "depth",
-        "monodepth2_tiny",
-        {},
-        height=64,
-        width=96,
-        min_depth=0.1,
-        frame_ids=[0, -1, 1],
-    )
-    return path, net.eval()
+    card = NetworkCard("depth", "monodepth2_tiny", {}, height=64, width=96, seed=3, epoch=2)
+    return save_network(tmp_path / DEPTH_FILE, net, card), net.eval()
 
 
 def test_depth_net_round_trip(tiny_depth_file):
     path, net = tiny_depth_file
-    loaded, meta = load_network(path, "depth")
+    loaded, card = load_network(path, "depth")
 
     assert not loaded.training
     images = torch.rand(1, 3, 64, 96, generator=torch.Generator().manual_seed(1))
@@ -59,24 +54,33 @@ def test_depth_net_round_trip(tiny_depth_file):
     assert sorted(found) == sorted(expected) == [0, 1, 2, 3]
     for scale in expected:
         torch.testing.assert_close(found[scale], expected[scale], rtol=0, atol=0)
-    assert meta["kind"] == "depth" and meta["name"] == "monodepth2_tiny" and meta["kwargs"] == {}
-    assert meta["height"] == 64 and type(meta["height"]) is int
-    assert meta["width"] == 96 and type(meta["width"]) is int
-    assert meta["min_depth"] == 0.1
-    assert meta["frame_ids"] == [0, -1, 1]
-    assert read_metadata(path) == meta
+    assert card.kind == "depth" and card.name == "monodepth2_tiny" and card.options == {}
+    assert card.height == 64 and type(card.height) is int
+    assert card.width == 96 and type(card.width) is int
+    assert card.min_depth == 0.1 and type(card.min_depth) is float and card.max_depth == 100.0
+    assert (card.scale, card.stage, card.folded, card.matching_frames) == (
+        "relative",
+        "fine",
+        False,
+        None,
+    )
+    assert (card.seed, card.epoch, card.step) == (3, 2, None)
+    assert card.revision == code_revision()  # stamped on writing
+    assert read_card(path) == card
 
 
 def test_pose_net_round_trip(tmp_path):
     torch.manual_seed(0)
     net = create_pose_net("posenet_tiny").eval()
-    path = save_network(tmp_path / POSE_FILE, net, "pose", "posenet_tiny", {})
-    loaded, meta = load_network(path, "pose")
+    path = save_network(
+        tmp_path / POSE_FILE, net, NetworkCard("pose", "posenet_tiny", {}, height=64, width=96)
+    )
+    loaded, card = load_network(path, "pose")
     pair = torch.rand(2, 6, 64, 96)
     with torch.no_grad():
         for got, want in zip(loaded(pair), net(pair), strict=True):
             torch.testing.assert_close(got, want, rtol=0, atol=0)
-    assert meta["kind"] == "pose"
+    assert card.kind == "pose"
 
 
 def test_saved_file_is_world_readable(tiny_depth_file):
@@ -97,7 +101,7 @@ def test_a_safetensors_file_without_our_metadata(tmp_path):
         load_network(path)
     save_file({"weight": torch.zeros(3)}, str(path), metadata={"format": "someone-else/2"})
     with pytest.raises(DataError, match=r"not a hybrid-depth network file.*'someone-else/2'"):
-        read_metadata(path)
+        read_card(path)
 
 
 @pytest.mark.parametrize(
@@ -117,13 +121,9 @@ def test_a_missing_file(tmp_path):
         load_network(tmp_path / "none.safetensors")
 
 
-def test_weights_of_another_architecture(tiny_depth_file, tmp_path):
+def test_weights_of_another_architecture(tiny_depth_file, tmp_path, relabel):
     path, _ = tiny_depth_file
-    with safe_open(str(path), framework="pt") as f:
-        metadata = f.metadata()
-    metadata["name"] = "monodepth2_r18"
-    relabelled = tmp_path / "relabelled.safetensors"
-    save_file(load_file(str(path)), str(relabelled), metadata=metadata)
+    relabelled = relabel(path, tmp_path / "relabelled.safetensors", name="monodepth2_r18")
 
     with pytest.raises(DataError, match=r"its weights do not fit a monodepth2_r18") as err:
         load_network(relabelled)
@@ -161,7 +161,7 @@ def test_resolve_network_file(tmp_path, tiny_depth_file):
     empty.mkdir()
     with pytest.raises(DataError, match=rf"run directory without {re.escape(DEPTH_FILE)}"):
         resolve_network_file(empty)
-    with pytest.raises(ConfigError, match=r"a Lightning training checkpoint; pass the run dir"):
+    with pytest.raises(CheckpointError, match=r"a Lightning training checkpoint; pass the run dir"):
         resolve_network_file(tmp_path / "checkpoints" / "last.ckpt")
 
 
@@ -215,13 +215,81 @@ def test_atomic_write_replaces_the_target(tmp_path):
 @pytest.mark.parametrize(
     "metadata",
     [
-        {"format": "hybriddepth/1"},
-        {"format": "hybriddepth/1", "kind": "depth", "name": "monodepth2_tiny", "kwargs": "{bad"},
+        {"format": FORMAT},
+        {"format": FORMAT, "card": "{bad"},
+        {"format": FORMAT, "card": "[1, 2]"},
+        {"format": FORMAT_V1},
+        {"format": FORMAT_V1, "kind": "depth", "name": "monodepth2_tiny", "kwargs": "{bad"},
     ],
-    ids=["incomplete", "not-json"],
+    ids=["no-card", "not-json", "not-an-object", "v1-incomplete", "v1-not-json"],
 )
 def test_a_file_with_broken_metadata(tmp_path, metadata):
     path = tmp_path / "broken.safetensors"
     save_file({"weight": torch.zeros(1)}, str(path), metadata=metadata)
-    with pytest.raises(DataError, match=re.escape(str(path))):
+    with pytest.raises(CheckpointError, match=re.escape(str(path))):
         load_network(path)
+
+
+# Each class of a bad card field: missing, unknown, of the wrong type, out of range, an
+# unregistered net; the file and the field are named, before any net is built.
+@pytest.mark.parametrize(
+    ("fields", "message"),
+    [
+        ({"height": None}, r"lacks the field\(s\) \['height'\]"),
+        ({"kind": None, "name": None}, r"lacks the field\(s\) \['kind', 'name'\]"),
+        ({"heigth": 64}, r"unknown field\(s\) \['heigth'\]"),
+        ({"height": 0}, r"field 'height' is 0, expected a positive integer"),
+        ({"height": "64"}, r"field 'height' is '64', expected a positive integer"),
+        ({"width": 96.0}, r"field 'width' is 96.0, expected a positive integer"),
+        ({"width": True}, r"field 'width' is True, expected a positive integer"),
+        ({"min_depth": "0.1"}, r"field 'min_depth' is '0.1', expected a positive number"),
+        ({"max_depth": float("inf")}, r"field 'max_depth' is inf, expected a positive number"),
+        ({"min_depth": 0}, r"field 'min_depth' is 0, expected a positive number"),
+        ({"min_depth": 200}, r"depth range min_depth 200 .. max_depth 100.0 is not increasing"),
+        ({"scale": "metres"}, r"field 'scale' is 'metres', expected one of \('metric'"),
+        ({"kind": "flow"}, r"field 'kind' is 'flow', expected one of \('depth', 'pose'\)"),
+        ({"options": []}, r"field 'options' is \[\], expected an object"),
+        ({"folded": "no"}, r"field 'folded' is 'no', expected true or false"),
+        ({"matching_frames": 0}, r"field 'matching_frames' is 0, expected a positive integer"),
+        ({"stage": "third"}, r"field 'stage' is 'third', expected one of"),
+        ({"name": "monodepth3"}, r"field 'name': no depth net 'monodepth3' is registered"),
+        ({"kind": "pose"}, r"field 'name': no pose net 'monodepth2_tiny' is registered"),
+    ],
+    ids=lambda v: "-".join(f"{k}={v[k]}" for k in v) if isinstance(v, dict) else "",
+)
+def test_a_bad_card_names_the_file_and_the_field(
+    tiny_depth_file, tmp_path, relabel, fields, message
+):
+    path = relabel(tiny_depth_file[0], tmp_path / "bad.safetensors", **fields)
+    with pytest.raises(CheckpointError, match=re.escape(str(path)) + ": .*" + message):
+        read_card(path)
+
+
+def test_a_card_built_in_code_is_validated_too():
+    with pytest.raises(ConfigError, match=r"NetworkCard: network card field 'height' is -1"):
+        NetworkCard("depth", "monodepth2_tiny", {}, height=-1, width=96)
+
+
+def test_a_file_written_before_cards_loads(tiny_depth_file, tmp_path):
+    """Format 1 kept the card's facts as one metadata key each, with the options as ``kwargs``
+    and extras a card has no field for."""
+    path, net = tiny_depth_file
+    metadata = {
+        "format": FORMAT_V1,
+        "kind": "depth",
+        "name": "monodepth2_tiny",
+        "kwargs": "{}",
+        "height": "64",
+        "width": "96",
+        "scale": '"metric"',
+        "seed": "7",
+        "frame_ids": "[0, -1, 1]",
+    }
+    old = tmp_path / "old.safetensors"
+    save_file(load_file(str(path)), str(old), metadata=metadata)
+    loaded, card = load_network(old)
+    assert (card.name, card.options, card.height, card.width) == ("monodepth2_tiny", {}, 64, 96)
+    assert (card.scale, card.seed, card.min_depth, card.revision) == ("metric", 7, 0.1, "")
+    images = torch.rand(1, 3, 64, 96)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(images)[0], net(images)[0], rtol=0, atol=0)

@@ -12,24 +12,23 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file
 
-from hybriddepth.checkpoint import DEPTH_FILE, save_network, save_stage1
+from hybriddepth.checkpoint import DEPTH_FILE, NetworkCard, save_network, save_stage1
 from hybriddepth.cli import main
-from hybriddepth.export import export_bundle
+from hybriddepth.inference import DepthPredictor, export_bundle, load_model
 from hybriddepth.models import create_depth_net, create_pose_net
 from hybriddepth.models.hybrid import FoldedHybridDepthNet, HybridDepthNet
 from hybriddepth.models.towers import TextTower
-from hybriddepth.predict import DepthPredictor, load_depth_model
 
 HEIGHT, WIDTH = 64, 192
-CONFIG_KEYS = {"name", "kwargs", "height", "width", "scale", "files"}
+CONFIG_KEYS = {"format", "card", "files"}
 
 
 @pytest.fixture(scope="session")
 def save(write_depth_net):
-    """``save(path, name, kwargs=None, **meta) -> (net, path)``."""
+    """``save(path, name, kwargs=None, **card) -> (net, path)``."""
 
-    def write(path: Path, name: str, kwargs: dict | None = None, **meta):
-        return write_depth_net(path, name, kwargs, **meta), path
+    def write(path: Path, name: str, kwargs: dict | None = None, **card):
+        return write_depth_net(path, name, kwargs, **card), path
 
     return write
 
@@ -70,11 +69,13 @@ def test_the_cli_export_writes_a_bundle(mono, capsys) -> None:
     ]
     config = json.loads((bundle / "config.json").read_text())
     assert CONFIG_KEYS <= set(config)
-    assert config["name"] == "monodepth2_tiny" and config["kwargs"] == {}
-    assert (config["height"], config["width"], config["scale"]) == (HEIGHT, WIDTH, "metric")
+    card = config["card"]
+    assert config["format"] == "hybriddepth/2"
+    assert card["name"] == "monodepth2_tiny" and card["options"] == {}
+    assert (card["height"], card["width"], card["scale"]) == (HEIGHT, WIDTH, "metric")
     assert config["files"] == {"weights": "model.safetensors", "onnx": "model.onnx"}
     assert config["onnx"]["input"] == "images" and config["onnx"]["output"] == "disparity"
-    assert "folded" not in config  # nothing to fold in a Monodepth2
+    assert card["folded"] is False  # nothing to fold in a Monodepth2
     assert load_file(bundle / "model.safetensors").keys() == load_file(path).keys()
 
 
@@ -89,8 +90,9 @@ def test_export_bundle_without_onnx(hybrid, tmp_path: Path) -> None:
     ]
     assert config == json.loads((tmp_path / "b" / "config.json").read_text())
     assert config["files"] == {"weights": "model.safetensors"}
-    assert (config["name"], config["kwargs"], config["folded"]) == ("hybrid_tiny", {}, True)
-    assert (config["height"], config["width"], config["scale"]) == (HEIGHT, WIDTH, "relative")
+    card = config["card"]
+    assert (card["name"], card["options"], card["folded"]) == ("hybrid_tiny", {}, True)
+    assert (card["height"], card["width"], card["scale"]) == (HEIGHT, WIDTH, "relative")
 
 
 def test_the_hybrid_bundle_holds_no_text_encoder(hybrid) -> None:
@@ -99,7 +101,7 @@ def test_the_hybrid_bundle_holds_no_text_encoder(hybrid) -> None:
     exported = load_file(bundle / "model.safetensors")
     config = json.loads((bundle / "config.json").read_text())
 
-    assert config["folded"] is True
+    assert config["card"]["folded"] is True
     assert any(k.startswith("prompts.text.") for k in original)  # the file had one
     assert not [k for k in exported if k.startswith("prompts.") or "text" in k]
     assert "align_weight" in exported
@@ -113,7 +115,7 @@ def test_the_hybrid_bundle_holds_no_text_encoder(hybrid) -> None:
     assert weight.shape == (16, net.prompts.text.embed_dim)
     torch.testing.assert_close(weight.norm(dim=1), torch.full((16,), 1 / 0.07))
     with safe_open(str(bundle / "model.safetensors"), framework="pt") as f:
-        assert f.metadata()["name"] == "hybrid_tiny"
+        assert json.loads(f.metadata()["card"]) == config["card"]
 
 
 @pytest.mark.parametrize("align", ["replace", "concat", "none"])
@@ -121,9 +123,11 @@ def test_the_folded_bundle_reproduces_the_original_net(tmp_path: Path, align: st
     net, path = save(tmp_path / DEPTH_FILE, "hybrid_tiny", {"align": align})
     export_bundle(path, tmp_path / "bundle")
 
-    folded, meta = load_depth_model(tmp_path / "bundle")
+    model = load_model(tmp_path / "bundle")
+    folded = model.net
 
-    assert isinstance(folded, FoldedHybridDepthNet) and meta["kwargs"] == {"align": align}
+    assert isinstance(folded, FoldedHybridDepthNet) and model.card.options == {"align": align}
+    assert model.card.folded
     assert not any(isinstance(m, TextTower) for m in folded.modules())
     assert ("align_weight" in folded.state_dict()) == (align != "none")
     x = _images(2, seed=1)
@@ -165,9 +169,7 @@ def test_the_cli_export_refuses_stage1_and_pose_files(tmp_path: Path, capsys) ->
     pose = save_network(
         tmp_path / "pose_net.safetensors",
         create_pose_net("posenet_tiny"),
-        "pose",
-        "posenet_tiny",
-        {},
+        NetworkCard("pose", "posenet_tiny", {}, height=64, width=192),
     )
 
     for path, words in ((stage1, "stage-1"), (pose, "pose net")):
@@ -202,12 +204,10 @@ def test_the_full_size_inference_form_has_no_text_tower_and_the_same_output() ->
 
 
 def test_the_bundle_weights_file_alone_loads_too(tmp_path: Path) -> None:
-    from hybriddepth.predict import DepthPredictor
-
     torch.manual_seed(0)
     source = tmp_path / DEPTH_FILE
-    meta = dict(height=64, width=192, min_depth=0.1, max_depth=100.0, scale="metric")
-    save_network(source, create_depth_net("hybrid_tiny"), "depth", "hybrid_tiny", {}, **meta)
+    card = NetworkCard("depth", "hybrid_tiny", {}, height=64, width=192, scale="metric")
+    save_network(source, create_depth_net("hybrid_tiny"), card)
     export_bundle(source, tmp_path / "bundle")
     alone = DepthPredictor.from_checkpoint(tmp_path / "bundle/model.safetensors", device="cpu")
     whole = DepthPredictor.from_checkpoint(tmp_path / "bundle", device="cpu")

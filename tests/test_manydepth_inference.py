@@ -18,17 +18,28 @@ import pytest
 import torch
 from PIL import Image
 
-from hybriddepth.checkpoint import DEPTH_FILE, POSE_FILE, TEACHER_FILE, read_metadata
+from hybriddepth.checkpoint import DEPTH_FILE, POSE_FILE, TEACHER_FILE, read_card
 from hybriddepth.cli import main
 from hybriddepth.config import load_config
 from hybriddepth.data.kitti import export_ground_truth, read_split_file
 from hybriddepth.data.synthetic import generate_world, resolve_config
 from hybriddepth.errors import ConfigError, DataError
-from hybriddepth.eval import evaluate_checkpoint, load_evaluated_network, predict_disparities
+from hybriddepth.eval import (
+    evaluate_checkpoint,
+    evaluation_dataset,
+    load_evaluated_network,
+    predict_disparities,
+)
 from hybriddepth.eval.metrics import METRIC_NAMES
-from hybriddepth.export import export_bundle
+from hybriddepth.inference import (
+    DepthPredictor,
+    LoadedModel,
+    export_bundle,
+    iter_inputs,
+    predict_files,
+    read_intrinsics,
+)
 from hybriddepth.models import is_multi_frame
-from hybriddepth.predict import DepthPredictor, iter_inputs, predict_files, read_intrinsics
 from hybriddepth.train.run import train
 
 INTRINSICS = Path(__file__).parent / "fixtures" / "real" / "sequence_intrinsics.json"
@@ -81,18 +92,12 @@ def disparities(world: SimpleNamespace) -> dict[str, list[np.ndarray]]:
     """Per-frame disparities of the test split in every matching mode (and with no lookups)."""
     out = {}
     for mode in ("previous", "zero_cost_volume", "static_camera"):
-        evaluated = load_evaluated_network(world.run, mode)
-        out[mode] = predict_disparities(
-            evaluated.net,
-            evaluated.dataset(world.kitti, world.entries),
-            device="cpu",
-            progress=False,
-            pose_net=evaluated.pose_net,
-            mode=mode,
-        )
-    evaluated = load_evaluated_network(world.run)
+        model = load_evaluated_network(world.run, mode)
+        dataset = evaluation_dataset(model, world.kitti, world.entries)
+        out[mode] = predict_disparities(model, dataset, device="cpu", progress=False, mode=mode)
+    alone = LoadedModel(model.net, model.card, model.source)  # no pose net: no lookups
     out["no lookups"] = predict_disparities(
-        evaluated.net, evaluated.dataset(world.kitti, world.entries), device="cpu", progress=False
+        alone, evaluation_dataset(alone, world.kitti, world.entries), device="cpu", progress=False
     )
     return out
 
@@ -144,11 +149,11 @@ def _cli_evaluate(world: SimpleNamespace, *args: str, checkpoint: Path | None = 
 
 def test_the_run_holds_the_depth_pose_and_teacher_nets(world: SimpleNamespace) -> None:
     depth, pose, teacher = (
-        read_metadata(world.run / name) for name in (DEPTH_FILE, POSE_FILE, TEACHER_FILE)
+        read_card(world.run / name) for name in (DEPTH_FILE, POSE_FILE, TEACHER_FILE)
     )
-    assert (depth["name"], depth["matching_frames"]) == ("manydepth_tiny", 1)
-    assert (pose["kind"], pose["name"]) == ("pose", "posenet_tiny")
-    assert (teacher["kind"], teacher["name"]) == ("depth", "monodepth2_tiny")
+    assert (depth.name, depth.matching_frames) == ("manydepth_tiny", 1)
+    assert (pose.kind, pose.name) == ("pose", "posenet_tiny")
+    assert (teacher.kind, teacher.name) == ("depth", "monodepth2_tiny")
     assert is_multi_frame("manydepth_tiny") and not is_multi_frame("monodepth2_tiny")
     # the test split is the whole test drive: only its first frame lacks a previous frame
     assert [e.frame for e in world.entries] == list(range(6))
@@ -239,17 +244,17 @@ def test_the_static_camera_matches_even_the_first_frame_with_itself(
 
 def test_the_evaluated_network_of_each_mode(world: SimpleNamespace) -> None:
     evaluated = load_evaluated_network(world.run)
-    assert evaluated.meta["name"] == "manydepth_tiny" and evaluated.lookups == (-1,)
-    assert evaluated.pose_net is not None and evaluated.path == world.run / DEPTH_FILE
-    dataset = evaluated.dataset(world.kitti, world.entries)
+    assert evaluated.card.name == "manydepth_tiny" and evaluated.lookups == (-1,)
+    assert evaluated.pose_net is not None and evaluated.source == world.run / DEPTH_FILE
+    dataset = evaluation_dataset(evaluated, world.kitti, world.entries)
     assert dataset.frames_present().tolist() == [[True, False]] + [[True, True]] * 5
     teacher = load_evaluated_network(world.run, "teacher")
-    assert (teacher.meta["name"], teacher.pose_net, teacher.lookups) == (
+    assert (teacher.card.name, teacher.pose_net, teacher.lookups) == (
         "monodepth2_tiny",
         None,
         (),
     )
-    assert teacher.path == world.run / TEACHER_FILE
+    assert teacher.source == world.run / TEACHER_FILE
 
 
 # --- evaluation: the CLI -------------------------------------------------------------------
@@ -300,7 +305,7 @@ def test_cli_evaluate_refuses_an_unknown_mode(
 
     err = capsys.readouterr().err
     assert rc == 2
-    assert "hybrid-depth evaluate: error: evaluation mode 'stereo': choose one of" in err
+    assert "hybrid-depth evaluate: error: --mode='stereo': choose one of" in err
     assert "'zero_cost_volume'" in err and "'teacher'" in err
 
 
@@ -339,9 +344,9 @@ def test_a_matching_mode_on_a_single_frame_net_is_refused(
 
 
 def test_an_unknown_mode_is_refused(world: SimpleNamespace) -> None:
-    with pytest.raises(ConfigError, match="evaluation mode 'flow': choose one of"):
+    with pytest.raises(ConfigError, match="--mode='flow': choose one of"):
         evaluate_checkpoint(world.run, world.kitti, world.split, world.gt, mode="flow")
-    with pytest.raises(ConfigError, match="evaluation mode 'flow'"):
+    with pytest.raises(ConfigError, match="--mode='flow'"):
         load_evaluated_network(world.run, "flow")
 
 
@@ -350,9 +355,14 @@ def test_a_depth_file_without_its_pose_net_is_refused(
 ) -> None:
     shutil.copy(world.run / DEPTH_FILE, tmp_path / DEPTH_FILE)
 
-    with pytest.raises(DataError, match=f"{POSE_FILE} not found.*the pose net"):
+    with pytest.raises(
+        DataError, match=f"{POSE_FILE} not found: a multi-frame net runs with its run's pose net"
+    ):
         evaluate_checkpoint(tmp_path, world.kitti, world.split, world.gt, progress=False)
-    with pytest.raises(DataError, match=f"{TEACHER_FILE} not found.*its single-frame teacher"):
+    with pytest.raises(
+        DataError,
+        match=f"{TEACHER_FILE} not found: a multi-frame net runs with its run's single-frame teacher",
+    ):
         evaluate_checkpoint(
             tmp_path / DEPTH_FILE,
             world.kitti,
@@ -361,7 +371,9 @@ def test_a_depth_file_without_its_pose_net_is_refused(
             progress=False,
             mode="teacher",
         )
-    with pytest.raises(DataError, match=f"{POSE_FILE} not found: manydepth_tiny matches previous"):
+    with pytest.raises(
+        DataError, match=f"{POSE_FILE} not found: a multi-frame net runs with its run's pose net"
+    ):
         DepthPredictor.from_checkpoint(tmp_path / DEPTH_FILE, device="cpu")
     with pytest.raises(DataError, match=f"{POSE_FILE} not found"):
         DepthPredictor.from_checkpoint(tmp_path, device="cpu")
@@ -561,7 +573,7 @@ def test_export_refuses_the_multi_frame_run_but_takes_its_teacher(
     assert not (tmp_path / "bundle").exists()
 
     config = export_bundle(world.run / TEACHER_FILE, tmp_path / "teacher")
-    assert config["name"] == "monodepth2_tiny"
+    assert config["card"]["name"] == "monodepth2_tiny"
     bundled = DepthPredictor.from_checkpoint(tmp_path / "teacher", device="cpu")
     teacher = DepthPredictor.from_checkpoint(world.run / TEACHER_FILE, device="cpu")
     np.testing.assert_allclose(

@@ -13,23 +13,23 @@ import pytest
 import torch
 from PIL import Image
 
-from hybriddepth.checkpoint import DEPTH_FILE, save_network, save_stage1
+from hybriddepth.checkpoint import DEPTH_FILE, NetworkCard, save_network, save_stage1
 from hybriddepth.cli import main
 from hybriddepth.errors import DataError
-from hybriddepth.eval import post_process_disparity
-from hybriddepth.export import export_bundle
-from hybriddepth.models import create_depth_net, create_pose_net, list_depth_nets
-from hybriddepth.predict import (
-    PNG16_SCALE,
+from hybriddepth.geometry import post_process_disparity
+from hybriddepth.inference import (
     DepthPredictor,
     DepthResult,
-    backproject,
+    depth_to_points,
+    export_bundle,
     read_intrinsics,
     read_ply,
     save_result,
     to_tensor,
     write_ply,
 )
+from hybriddepth.inference.outputs import PNG16_SCALE
+from hybriddepth.models import create_depth_net, create_pose_net, list_depth_nets
 
 REAL = Path(__file__).parent / "fixtures" / "real"
 KITTI_LIKE = REAL / "kitti_like_test_image.jpg"
@@ -283,7 +283,11 @@ def test_wrongly_shaped_images_are_refused(predictor: DepthPredictor, image) -> 
 
 def test_wrong_checkpoints_say_what_they_are(tmp_path: Path) -> None:
     pose = tmp_path / "pose_net.safetensors"
-    save_network(pose, create_pose_net("posenet_tiny"), "pose", "posenet_tiny", {})
+    save_network(
+        pose,
+        create_pose_net("posenet_tiny"),
+        NetworkCard("pose", "posenet_tiny", {}, height=64, width=192),
+    )
     stage1 = save_stage1(
         tmp_path / "stage1.safetensors", create_depth_net("hybrid_tiny").stage1_modules(), {}
     )
@@ -316,10 +320,43 @@ def test_wrong_checkpoints_say_what_they_are(tmp_path: Path) -> None:
 
 def test_a_bundle_with_a_foreign_config_is_refused(tmp_path: Path) -> None:
     (tmp_path / "config.json").write_text(json.dumps({"format": "other/1", "kind": "depth"}))
-    with pytest.raises(DataError, match="not a hybrid-depth depth bundle"):
+    with pytest.raises(DataError, match="not a hybrid-depth bundle config"):
         DepthPredictor.from_checkpoint(tmp_path, device="cpu")
     (tmp_path / "config.json").write_text("{not json")
     with pytest.raises(DataError, match="unreadable bundle config"):
+        DepthPredictor.from_checkpoint(tmp_path, device="cpu")
+
+
+_CARD = {"kind": "depth", "name": "monodepth2_tiny", "options": {}, "height": 64, "width": 192}
+
+
+@pytest.mark.parametrize(
+    ("config", "message"),
+    [
+        ([1, 2], r"not a hybrid-depth bundle config \(format 'list'"),
+        ("hybriddepth/2", r"not a hybrid-depth bundle config \(format 'str'"),
+        ({"format": "hybriddepth/2"}, r"the network card is a NoneType, not an object"),
+        ({"format": "hybriddepth/2", "card": "x"}, r"the network card is a str, not an object"),
+        (
+            {"format": "hybriddepth/2", "card": _CARD | {"height": None}},
+            r"field 'height' is None, expected a positive integer",
+        ),
+        (
+            {"format": "hybriddepth/2", "card": {k: v for k, v in _CARD.items() if k != "width"}},
+            r"lacks the field\(s\) \['width'\]",
+        ),
+        (
+            {"format": "hybriddepth/2", "card": _CARD | {"kind": "pose", "name": "posenet_tiny"}},
+            r"a bundle of a pose net, not a depth net",
+        ),
+    ],
+    ids=["list", "string", "no-card", "card-not-object", "null-height", "no-width", "pose"],
+)
+def test_a_bundle_config_with_a_bad_card_names_the_file_and_the_field(
+    tmp_path: Path, config, message
+) -> None:
+    (tmp_path / "config.json").write_text(json.dumps(config))
+    with pytest.raises(DataError, match=str(tmp_path / "config.json") + ": .*" + message):
         DepthPredictor.from_checkpoint(tmp_path, device="cpu")
 
 
@@ -373,10 +410,10 @@ def test_bad_intrinsics_are_refused(tmp_path: Path, data) -> None:
         read_intrinsics(tmp_path / "absent.json")
 
 
-def test_backproject_a_constant_depth_in_pixels() -> None:
+def test_depth_to_points_a_constant_depth_in_pixels() -> None:
     camera = {"fx": 100.0, "fy": 100.0, "cx": 2.0, "cy": 1.0, "normalized": False}
 
-    points = backproject(np.full((3, 5), 2.0, np.float32), camera)
+    points = depth_to_points(np.full((3, 5), 2.0, np.float32), camera)
 
     assert points.shape == (3, 5, 3) and points.dtype == np.float32
     expected_x = np.array([-0.04, -0.02, 0.0, 0.02, 0.04])  # (u - 2) * 2 / 100
@@ -387,12 +424,12 @@ def test_backproject_a_constant_depth_in_pixels() -> None:
     assert points[1, 2].tolist() == [0.0, 0.0, 2.0]  # the principal point looks straight ahead
 
 
-def test_backproject_scales_normalised_intrinsics_by_width_and_height() -> None:
+def test_depth_to_points_scales_normalised_intrinsics_by_width_and_height() -> None:
     # fx 0.5 * W 5 = 2.5 px, cx 0.5 * 5 = 2.5; fy 1.0 * H 4 = 4 px, cy 0.25 * 4 = 1.
     camera = {"fx": 0.5, "fy": 1.0, "cx": 0.5, "cy": 0.25, "normalized": True}
     depth = np.arange(1, 21, dtype=np.float32).reshape(4, 5)
 
-    points = backproject(depth, camera)
+    points = depth_to_points(depth, camera)
 
     v, u = np.mgrid[0:4, 0:5]
     np.testing.assert_allclose(points[..., 0], (u - 2.5) * depth / 2.5, rtol=1e-6)
@@ -407,14 +444,14 @@ def test_planes_stay_planar() -> None:
     v, u = np.mgrid[0:height, 0:width].astype(np.float64)
     rays = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], axis=-1)
 
-    fronto = backproject(np.full((height, width), 7.5, np.float32), camera)
+    fronto = depth_to_points(np.full((height, width), 7.5, np.float32), camera)
     assert np.all(fronto[..., 2] == 7.5)
 
     # The plane n . X = d, tilted about both axes: along each ray X = z * ray, so z = d / (n . ray).
     normal, offset = np.array([0.2, -0.6, 0.8]), 4.0
     depth = (offset / (rays @ normal)).astype(np.float32)
     assert depth.min() > 0
-    points = backproject(depth, camera).astype(np.float64)
+    points = depth_to_points(depth, camera).astype(np.float64)
     np.testing.assert_allclose(points @ normal, offset, rtol=2e-6)
 
 
@@ -715,14 +752,7 @@ def test_nan_and_non_uint8_integer_images_are_refused(
 def test_files_without_a_recorded_scale_are_relative_and_export(tmp_path: Path) -> None:
     """Depth files written before the scale was recorded predict and export as relative."""
     old = tmp_path / DEPTH_FILE
-    save_network(
-        old,
-        create_depth_net("monodepth2_tiny"),
-        "depth",
-        "monodepth2_tiny",
-        {},
-        height=64,
-        width=192,
-    )
+    card = NetworkCard("depth", "monodepth2_tiny", {}, height=64, width=192)
+    save_network(old, create_depth_net("monodepth2_tiny"), card)
     assert DepthPredictor.from_checkpoint(old, device="cpu").scale == "relative"
-    assert export_bundle(old, tmp_path / "bundle")["scale"] == "relative"
+    assert export_bundle(old, tmp_path / "bundle")["card"]["scale"] == "relative"

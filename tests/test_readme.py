@@ -9,7 +9,7 @@ README = ROOT / "README.md"
 
 
 def test_readme_python_examples_run(tmp_path, monkeypatch):
-    from hybriddepth.checkpoint import save_network
+    from hybriddepth.checkpoint import NetworkCard, save_network
     from hybriddepth.models import create_depth_net
 
     blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
@@ -17,15 +17,8 @@ def test_readme_python_examples_run(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     # What the inference example expects: the demo's run and a picture.
     run = Path("runs/demo/runs/demo")
-    meta = dict(height=64, width=192, min_depth=0.1, max_depth=100.0, scale="metric")
-    save_network(
-        run / "depth_net.safetensors",
-        create_depth_net("monodepth2_tiny"),
-        "depth",
-        "monodepth2_tiny",
-        {},
-        **meta,
-    )
+    card = NetworkCard("depth", "monodepth2_tiny", {}, height=64, width=192, scale="metric")
+    save_network(run / "depth_net.safetensors", create_depth_net("monodepth2_tiny"), card)
     shutil.copy(ROOT / "tests/fixtures/real/kitti_like_test_image.jpg", "street.jpg")
     for block in blocks:
         namespace = {}

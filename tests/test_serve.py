@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from hybriddepth.checkpoint import save_network
+from hybriddepth.checkpoint import NetworkCard, save_network
+from hybriddepth.inference.predictor import DepthPredictor
+from hybriddepth.inference.serve import build_app, estimate, serve
 from hybriddepth.models import create_depth_net
-from hybriddepth.predict import DepthPredictor
-from hybriddepth.serve import build_app, estimate, serve
 
 IMAGE = Path(__file__).parent / "fixtures" / "real" / "kitti_like_test_image.jpg"
 CHROMIUM = Path("/usr/bin/chromium")
@@ -39,13 +39,7 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return save_network(
         tmp_path_factory.mktemp("serve") / "depth_net.safetensors",
         create_depth_net("monodepth2_tiny"),
-        "depth",
-        "monodepth2_tiny",
-        {},
-        height=64,
-        width=192,
-        min_depth=0.1,
-        max_depth=100.0,
+        NetworkCard("depth", "monodepth2_tiny", {}, height=64, width=192),
     )
 
 
@@ -93,7 +87,7 @@ def test_estimate_on_a_real_image(predictor: DepthPredictor, tmp_path: Path) -> 
 
 
 def test_importing_serve_does_not_import_gradio() -> None:
-    code = "import sys, hybriddepth.serve; assert 'gradio' not in sys.modules"
+    code = "import sys, hybriddepth.inference.serve; assert 'gradio' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True, timeout=TIMEOUT_S)
 
 

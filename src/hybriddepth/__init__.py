@@ -17,7 +17,7 @@ __all__ = [
 def __getattr__(name: str):
     # The predictor pulls in torch and the networks: imported on first use, not with the package.
     if name in ("DepthPredictor", "DepthResult"):
-        from hybriddepth import predict
+        from hybriddepth.inference import predictor
 
-        return getattr(predict, name)
+        return getattr(predictor, name)
     raise AttributeError(f"module 'hybriddepth' has no attribute {name!r}")

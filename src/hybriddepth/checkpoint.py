@@ -1,15 +1,20 @@
-"""Our own weight files: safetensors with the architecture in the metadata, written atomically.
+"""Our own weight files: safetensors whose metadata carries a ``NetworkCard``, written atomically.
 
-A network file holds the state dict plus ``{"format", "kind", "name", "kwargs", ...}`` metadata,
-enough to rebuild the exact architecture by name. Nothing is ever unpickled: Lightning training
-checkpoints are resumed with ``weights_only=True``.
+A network file holds the state dict and, in its metadata, ``{"format": FORMAT, "card": JSON}``:
+the card says which registered net the tensors belong to (name and options, enough to rebuild the
+exact architecture) and how to use it (input size, depth range, scale, matching frames). Cards
+are written and read here only, and validated on read. Nothing is ever unpickled: Lightning
+training checkpoints are resumed with ``weights_only=True``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 import os
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -18,25 +23,145 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, safe_open, save_file
 from torch import nn
 
-from hybriddepth.errors import ConfigError, DataError
-from hybriddepth.models import create_depth_net, create_pose_net, without_weights
+from hybriddepth.config import code_revision
+from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
+from hybriddepth.errors import CheckpointError, ConfigError
+from hybriddepth.models import create_depth_net, create_pose_net, is_multi_frame, without_weights
+from hybriddepth.models.registry import list_depth_nets, list_pose_nets
 from hybriddepth.models.weights import shapes, state_mismatch
 
-FORMAT = "hybriddepth/1"
+FORMAT = "hybriddepth/2"
+FORMAT_V1 = "hybriddepth/1"  # before cards: kind, name, kwargs and the rest as separate keys
 STAGE1_FORMAT = "hybriddepth-stage1/1"
 DEPTH_FILE, POSE_FILE = "depth_net.safetensors", "pose_net.safetensors"
 TEACHER_FILE = "teacher_net.safetensors"  # a multi-frame run's single-frame teacher
 STAGE1_FILE = "stage1.safetensors"  # beside it, stage1.json says what it holds
+KINDS = ("depth", "pose")
+SCALES = ("metric", "relative")  # metric: stereo-trained, depth x5.4 in metres (Monodepth2's S)
+STAGES = ("coarse", "fine")  # coarse: a stage-1 file (towers only); fine: a trained net
 
 
-def parse_device(device: str | None) -> torch.device:
-    """``--device``'s value (cpu, cuda, cuda:1, mps ...) as a torch device; None: CUDA if present."""
-    try:
-        return torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    except RuntimeError as err:
-        raise ConfigError(
-            f"--device {device!r}: not a device ({err}); try cpu, cuda or cuda:0"
-        ) from err
+@dataclass(frozen=True)
+class NetworkCard:
+    """What a network file says of its net (as timm's ``PretrainedCfg`` describes a model).
+
+    ``kind``/``name``/``options``: the registry entry and builder options that rebuild it;
+    ``height``/``width``: its input size; ``min_depth``/``max_depth``: the range its sigmoid
+    disparity maps to; ``scale``: "metric" (stereo-trained: depth x5.4 in metres) or "relative";
+    ``matching_frames``: the previous frames a multi-frame net matches (None otherwise);
+    ``folded``: the inference form of a Hybrid-depth net (prompts folded into ALIGN); ``stage``:
+    "fine" for a trained net, "coarse" for a stage-1 file (towers, no decoder); ``revision``: the
+    code that wrote the file (``code_revision``; "" until written, and in files from before cards);
+    ``seed``/``epoch``/``step``: where in training it was written.
+    """
+
+    kind: str
+    name: str
+    options: dict[str, Any]
+    height: int
+    width: int
+    min_depth: float = MIN_DEPTH
+    max_depth: float = MAX_DEPTH
+    scale: str = "relative"
+    matching_frames: int | None = None
+    folded: bool = False
+    stage: str = "fine"
+    revision: str = ""  # stamped when the file is written
+    seed: int | None = None
+    epoch: int | None = None
+    step: int | None = None
+
+    def __post_init__(self) -> None:
+        problem = card_problem(dataclasses.asdict(self))
+        if problem:
+            raise ConfigError(f"NetworkCard: {problem}")
+
+    @property
+    def multi_frame(self) -> bool:
+        return self.kind == "depth" and is_multi_frame(self.name)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Any, source: str) -> NetworkCard:
+        """The card in ``data`` (as ``to_dict`` wrote it); a missing field, a value of the wrong
+        type or an unknown net stops with ``source`` and the field named."""
+        if not isinstance(data, dict):
+            raise CheckpointError(
+                f"{source}: the network card is a {type(data).__name__}, not an object; "
+                "export the network again"
+            )
+        problem = card_problem(data)
+        if problem:
+            raise CheckpointError(f"{source}: {problem}; export the network again")
+        depths = {k: float(data.get(k, default)) for k, default in _DEPTH_DEFAULTS.items()}
+        return cls(**{**data, **depths})
+
+    def build(self, state: dict[str, torch.Tensor], source: str) -> nn.Module:
+        """The net this card describes with ``state`` loaded, in eval mode. Options that would
+        fetch published weights are switched off: the weights are the file's."""
+        create = create_depth_net if self.kind == "depth" else create_pose_net
+        net = create(self.name, **without_weights(self.options))
+        if self.folded:
+            net = net.for_inference()
+        load_state(net, state, source, f"a {self.name} {self.options}")
+        return net.eval()
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    return (_is_int(value) or isinstance(value, float)) and math.isfinite(value)
+
+
+_REQUIRED = ("kind", "name", "options", "height", "width")
+_DEPTH_DEFAULTS = {"min_depth": MIN_DEPTH, "max_depth": MAX_DEPTH}
+# field -> (test, what a value must be)
+_FIELD_TESTS = {
+    "kind": (lambda v: v in KINDS, f"one of {KINDS}"),
+    "name": (lambda v: isinstance(v, str), "a registered net's name"),
+    "options": (lambda v: isinstance(v, dict), "an object of builder options"),
+    "height": (lambda v: _is_int(v) and v > 0, "a positive integer"),
+    "width": (lambda v: _is_int(v) and v > 0, "a positive integer"),
+    "min_depth": (lambda v: _is_number(v) and v > 0, "a positive number"),
+    "max_depth": (lambda v: _is_number(v) and v > 0, "a positive number"),
+    "scale": (lambda v: v in SCALES, f"one of {SCALES}"),
+    "matching_frames": (lambda v: v is None or (_is_int(v) and v > 0), "a positive integer"),
+    "folded": (lambda v: isinstance(v, bool), "true or false"),
+    "stage": (lambda v: v in STAGES, f"one of {STAGES}"),
+    "revision": (lambda v: isinstance(v, str), "a string"),
+    "seed": (lambda v: v is None or _is_int(v), "an integer"),
+    "epoch": (lambda v: v is None or _is_int(v), "an integer"),
+    "step": (lambda v: v is None or _is_int(v), "an integer"),
+}
+
+
+def card_problem(data: dict[str, Any]) -> str | None:
+    """What is wrong with a card's fields (``None``: nothing): the first missing, unknown or
+    ill-typed field, a name the registry does not know, a depth range out of order."""
+    missing = [k for k in _REQUIRED if k not in data]
+    if missing:
+        return f"the network card lacks the field(s) {missing}"
+    unknown = sorted(set(data) - set(_FIELD_TESTS))
+    if unknown:
+        return f"the network card has unknown field(s) {unknown}"
+    for key, value in data.items():
+        test, expected = _FIELD_TESTS[key]
+        if not test(value):
+            return f"network card field {key!r} is {value!r}, expected {expected}"
+    names = list_depth_nets() if data["kind"] == "depth" else list_pose_nets()
+    if data["name"] not in names:
+        return (
+            f"network card field 'name': no {data['kind']} net {data['name']!r} is registered "
+            f"(registered: {', '.join(names)})"
+        )
+    low, high = data.get("min_depth", MIN_DEPTH), data.get("max_depth", MAX_DEPTH)
+    if not low < high:
+        return f"network card depth range min_depth {low} .. max_depth {high} is not increasing"
+    return None
 
 
 def atomic_write(path: Path, write) -> None:
@@ -53,26 +178,33 @@ def atomic_write(path: Path, write) -> None:
         raise
 
 
-def save_network(
-    path: str | Path, net: nn.Module, kind: str, name: str, kwargs: dict[str, Any], **extra: Any
-) -> Path:
-    """Writes ``net``'s weights and how to rebuild it (``kind`` "depth" or "pose", registry ``name``,
-    builder ``kwargs``; ``extra`` e.g. the training resolution and depth range)."""
+def parse_device(device: str | None) -> torch.device:
+    """``--device``'s value (cpu, cuda, cuda:1, mps ...) as a torch device; None: CUDA if present."""
+    try:
+        return torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    except RuntimeError as err:
+        raise ConfigError(
+            f"--device {device!r}: not a device ({err}); try cpu, cuda or cuda:0"
+        ) from err
+
+
+def card_metadata(card: NetworkCard) -> dict[str, str]:
+    """A card as safetensors metadata (string values), as ``read_card`` reads it back; a card
+    without a revision gets this code's."""
+    return {"format": FORMAT, "card": json.dumps(stamped(card).to_dict())}
+
+
+def stamped(card: NetworkCard) -> NetworkCard:
+    """``card`` with the revision of the code writing it, unless it names one already."""
+    return card if card.revision else dataclasses.replace(card, revision=code_revision())
+
+
+def save_network(path: str | Path, net: nn.Module, card: NetworkCard) -> Path:
+    """Writes ``net``'s weights with its ``card``."""
     path = Path(path)
-    metadata = encode_metadata(
-        {"format": FORMAT, "kind": kind, "name": name, "kwargs": kwargs, **extra}
-    )
     state = {k: v.detach().contiguous().cpu() for k, v in net.state_dict().items()}
-    atomic_write(path, lambda tmp: save_file(state, tmp, metadata=metadata))
+    atomic_write(path, lambda tmp: save_file(state, tmp, metadata=card_metadata(card)))
     return path
-
-
-_PLAIN_KEYS = ("format", "kind", "name")  # stored as themselves; every other value as JSON
-
-
-def encode_metadata(meta: dict[str, Any]) -> dict[str, str]:
-    """A network's metadata as safetensors stores it (string values), for ``read_metadata``."""
-    return {k: (v if k in _PLAIN_KEYS else json.dumps(v)) for k, v in meta.items()}
 
 
 def _raw_metadata(path: Path) -> dict[str, str]:
@@ -81,81 +213,92 @@ def _raw_metadata(path: Path) -> dict[str, str]:
         with safe_open(str(path), framework="pt") as f:
             return f.metadata() or {}
     except (SafetensorError, OSError, ValueError) as err:
-        raise DataError(f"{path}: not a safetensors file ({err})") from err
+        raise CheckpointError(f"{path}: not a safetensors file ({err})") from err
 
 
-def read_metadata(path: str | Path) -> dict[str, Any]:
-    """The metadata of a network file, JSON values decoded."""
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: weights file not found")
-    raw = _raw_metadata(path)
-    if raw.get("format") == STAGE1_FORMAT:
-        raise DataError(
-            f"{path}: a stage-1 (coarse) checkpoint, which holds the towers but no depth decoder; "
-            "train the fine stage from it (hybrid-depth train ... model.init_from=...) and use "
-            f"that run's {DEPTH_FILE}"
-        )
-    if raw.get("format") != FORMAT:
-        raise DataError(
-            f"{path}: not a hybrid-depth network file (metadata format {raw.get('format')!r}, expected {FORMAT!r}); "
-            "export one with hybrid-depth train (it writes depth_net.safetensors into the run directory)"
-        )
-    missing = [k for k in ("kind", "name", "kwargs") if k not in raw]
-    if missing:
-        raise DataError(
-            f"{path}: incomplete hybrid-depth metadata, missing {missing}; re-export the network"
-        )
+def _decode(path: Path, text: str) -> Any:
     try:
-        return {k: (v if k in _PLAIN_KEYS else json.loads(v)) for k, v in raw.items()}
+        return json.loads(text)
     except json.JSONDecodeError as err:
-        raise DataError(
+        raise CheckpointError(
             f"{path}: corrupt hybrid-depth metadata ({err}); re-export the network"
         ) from err
 
 
-def _load_state(
+def read_card(path: str | Path, trained: bool = False) -> NetworkCard:
+    """The card of a network file, validated; a stage-1 file's is of stage "coarse" (its towers
+    and encoder, no decoder), or refused with what to do when a ``trained`` net is needed."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: weights file not found")
+    raw = _raw_metadata(path)
+    fmt = raw.get("format")
+    if fmt == STAGE1_FORMAT and trained:
+        raise CheckpointError(
+            f"{path}: a stage-1 (coarse) checkpoint, which holds the towers but no depth decoder; "
+            "train the fine stage from it (hybrid-depth train ... model.init_from=...) and use "
+            f"that run's {DEPTH_FILE}"
+        )
+    if fmt == FORMAT:
+        if "card" not in raw:
+            raise CheckpointError(f"{path}: hybrid-depth metadata without a network card")
+        return NetworkCard.from_dict(_decode(path, raw["card"]), str(path))
+    if fmt == FORMAT_V1:  # the same facts, one metadata key each
+        plain = ("format", "kind", "name")  # stored as themselves, every other value as JSON
+        data = {k: v if k in plain else _decode(path, v) for k, v in raw.items()}
+        data = {"options": data.pop("kwargs", None), **data}
+        known = {k: v for k, v in data.items() if k in _FIELD_TESTS and v is not None}
+        return NetworkCard.from_dict(known, str(path))
+    if fmt == STAGE1_FORMAT:
+        contents = _decode(path, raw.get("contents", "{}"))
+        return NetworkCard.from_dict(
+            {
+                "kind": "depth",
+                "name": contents.get("depth_net"),
+                "options": contents.get("depth_args"),
+                "height": contents.get("height"),
+                "width": contents.get("width"),
+                "stage": "coarse",
+            },
+            str(path),
+        )
+    raise CheckpointError(
+        f"{path}: not a hybrid-depth network file (metadata format {fmt!r}, expected {FORMAT!r}); "
+        "export one with hybrid-depth train (it writes depth_net.safetensors into the run directory)"
+    )
+
+
+def load_state(
     net: nn.Module, state: dict[str, torch.Tensor], source: str, description: str
 ) -> None:
+    """Loads ``state`` into ``net``; keys or shapes that do not fit stop with ``source`` named."""
     problem = state_mismatch(shapes(net.state_dict()), shapes(state))
     if problem:
-        raise DataError(f"{source}: its weights do not fit {description}: {problem}")
+        raise CheckpointError(f"{source}: its weights do not fit {description}: {problem}")
     net.load_state_dict(state)
 
 
-def load_network(path: str | Path, kind: str = "depth") -> tuple[nn.Module, dict[str, Any]]:
-    """Rebuilds the network stored in ``path`` and loads its weights; returns ``(net, metadata)``."""
+def load_network(path: str | Path, kind: str = "depth") -> tuple[nn.Module, NetworkCard]:
+    """Rebuilds the network stored in ``path`` and loads its weights; returns ``(net, card)``."""
     path = Path(path)
-    meta = read_metadata(path)
-    if meta["kind"] != kind:
-        raise DataError(f"{path}: holds a {meta['kind']} net, expected a {kind} net")
-    return build_network(meta, load_file(str(path)), str(path)), meta
+    card = read_card(path, trained=True)
+    if card.kind != kind:
+        raise CheckpointError(f"{path}: holds a {card.kind} net, expected a {kind} net")
+    return card.build(load_file(str(path)), str(path)), card
 
 
-def load_network_into(net: nn.Module, path: str | Path, kind: str, name: str) -> dict[str, Any]:
+def load_network_into(net: nn.Module, path: str | Path, kind: str, name: str) -> NetworkCard:
     """Loads the weights of network file ``path`` into ``net``, built as the registry's ``name``;
-    a file of another kind, net or shape stops with both named. Returns the file's metadata."""
+    a file of another kind, net or shape stops with both named. Returns the file's card."""
     path = Path(path)
-    meta = read_metadata(path)
-    if meta["kind"] != kind or meta["name"] != name:
-        raise DataError(
-            f"{path}: holds the {meta['kind']} net {meta['name']!r}, not the {kind} net {name!r} "
+    card = read_card(path, trained=True)
+    if card.kind != kind or card.name != name:
+        raise CheckpointError(
+            f"{path}: holds the {card.kind} net {card.name!r}, not the {kind} net {name!r} "
             "it should start; configure that net (with its options) or give a file of this one"
         )
-    _load_state(net, load_file(str(path)), str(path), f"this {name}")
-    return meta
-
-
-def build_network(meta: dict[str, Any], state: dict[str, torch.Tensor], source: str) -> nn.Module:
-    """The net that ``meta`` describes (registry name and options; ``"folded": true`` for the
-    inference form of a Hybrid-depth net) with ``state`` loaded, in eval mode. Options that would
-    fetch published weights are switched off: the weights are the file's."""
-    create = create_depth_net if meta["kind"] == "depth" else create_pose_net
-    net = create(meta["name"], **without_weights(meta["kwargs"]))
-    if meta.get("folded"):
-        net = net.for_inference()
-    _load_state(net, state, source, f"a {meta['name']} {meta['kwargs']}")
-    return net.eval()
+    load_state(net, load_file(str(path)), str(path), f"this {name}")
+    return card
 
 
 def resolve_network_file(checkpoint: str | Path, kind: str = "depth") -> Path:
@@ -164,12 +307,12 @@ def resolve_network_file(checkpoint: str | Path, kind: str = "depth") -> Path:
     if checkpoint.is_dir():
         candidate = checkpoint / (DEPTH_FILE if kind == "depth" else POSE_FILE)
         if not candidate.is_file():
-            raise DataError(
+            raise CheckpointError(
                 f"{checkpoint}: run directory without {candidate.name}; has training finished?"
             )
         return candidate
     if checkpoint.suffix == ".ckpt":
-        raise ConfigError(
+        raise CheckpointError(
             f"{checkpoint}: a Lightning training checkpoint; pass the run directory or its "
             f"{DEPTH_FILE} (exported from the checkpoint at every epoch end)"
         )
@@ -202,14 +345,14 @@ def load_stage1(net: nn.Module, path: str | Path, key: str = "model.init_from") 
     if path.is_dir():
         path = path / STAGE1_FILE
     if not path.is_file():
-        raise DataError(
+        raise CheckpointError(
             f"{path}: stage-1 checkpoint not found; run hybrid-depth coarse first (it writes "
             f"{STAGE1_FILE} into its run directory), or set {key}=null to train "
             "without the coarse stage (the 'w/o co' row)"
         )
     raw = _raw_metadata(path)
     if raw.get("format") != STAGE1_FORMAT:
-        raise DataError(
+        raise CheckpointError(
             f"{path}: not a stage-1 checkpoint (metadata format {raw.get('format')!r}, expected "
             f"{STAGE1_FORMAT!r}); {key} takes the {STAGE1_FILE} of a coarse run"
         )
@@ -233,7 +376,7 @@ def load_stage1(net: nn.Module, path: str | Path, key: str = "model.init_from") 
             problems.append(f"{group}: {problem}")
     if problems:
         built = f"{contents.get('depth_net')} {contents.get('depth_args')}"
-        raise DataError(
+        raise CheckpointError(
             f"{path}: the stage-1 checkpoint (built for {built}) does not fit this "
             f"{type(net).__name__}: " + "; ".join(problems) + ". Give the fine stage the "
             "model.depth_net and depth_args the coarse stage used."

@@ -117,7 +117,7 @@ def _write_json(path: str | None, row: dict) -> None:
 
 
 def _cmd_predict(args: argparse.Namespace) -> int:
-    from hybriddepth.predict import predict_files
+    from hybriddepth.inference.predict import predict_files
 
     formats = [f.strip() for f in args.save.split(",") if f.strip()]
     written, failed = predict_files(
@@ -138,17 +138,17 @@ def _cmd_predict(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> None:
-    from hybriddepth.export import export_bundle
+    from hybriddepth.inference.bundle import export_bundle
 
     config = export_bundle(args.checkpoint, args.out, onnx=args.onnx)
-    files = ", ".join(config["files"].values())
+    files, card = ", ".join(config["files"].values()), config["card"]
     print(
-        f"wrote {args.out}: {files} and config.json ({config['name']}, {config['width']}x{config['height']}, {config['scale']} depth)"
+        f"wrote {args.out}: {files} and config.json ({card['name']}, {card['width']}x{card['height']}, {card['scale']} depth)"
     )
 
 
 def _cmd_serve(args: argparse.Namespace) -> None:
-    from hybriddepth.serve import serve
+    from hybriddepth.inference.serve import serve
 
     serve(args.checkpoint, host=args.host, port=args.port, device=args.device)
 

@@ -9,6 +9,10 @@ This module imports nothing: ``hybriddepth.config`` reads it without pulling in 
 MIN_DEPTH = 0.1
 MAX_DEPTH = 100.0
 
+# Metres per unit of depth of stereo-trained models: they assume a baseline of 0.1 units, and the
+# KITTI rig's is 0.54 m.
+STEREO_SCALE_FACTOR = 5.4
+
 # Stage 1's rank words, farthest first: rank prompt i is meant for lane patch i.
 RANK_WORDS = (
     "very distant",

@@ -33,6 +33,7 @@ from hybriddepth.data.io import read_rgb, read_uint16_png
 from hybriddepth.data.synthetic import generate_world, resolve_config
 from hybriddepth.eval import (
     evaluate_checkpoint,
+    evaluation_dataset,
     format_metrics_table,
     load_evaluated_network,
     predict_disparities,
@@ -279,12 +280,9 @@ def _plot_predictions(
 ) -> Path:
     predictions = {}
     for label, network in networks.items():
-        evaluated = load_evaluated_network(network)
+        model = load_evaluated_network(network)
         predictions[label] = predict_disparities(
-            evaluated.net,
-            evaluated.dataset(data_path, entries),
-            progress=False,
-            pose_net=evaluated.pose_net,
+            model, evaluation_dataset(model, data_path, entries), progress=False
         )
     images = [_image(data_path, entry) for entry in entries]
     depths = [_rendered_depth(data_path, entry) for entry in entries]

@@ -20,9 +20,9 @@ from hybriddepth.eval import (
     evaluate_depth_maps,
     garg_crop,
     get_protocol,
-    post_process_disparity,
     prepare_prediction,
 )
+from hybriddepth.geometry import post_process_disparity
 
 # No crop and a fixed unit scale: what goes in is what is measured, bar the clamp.
 PLAIN = EvalProtocol("plain", crop=None, median_scaling=False)

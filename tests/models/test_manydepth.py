@@ -11,7 +11,7 @@ from hybriddepth.data import kitti
 from hybriddepth.data.io import read_uint16_png
 from hybriddepth.data.synthetic import generate_world, resolve_config
 from hybriddepth.errors import ConfigError
-from hybriddepth.models.manydepth import (
+from hybriddepth.models.matching import (
     DepthBinTracker,
     confidence_mask,
     cost_volume,
@@ -28,7 +28,7 @@ def test_linear_and_inverse_bins():
     # evenly spaced in 1/depth from 1/8 to 1/2, returned nearest first
     torch.testing.assert_close(1 / inverse, torch.tensor([0.5, 0.375, 0.25, 0.125]))
     assert torch.all(inverse[1:] > inverse[:-1])
-    with pytest.raises(ConfigError, match="binning 'log'"):
+    with pytest.raises(ConfigError, match="binning='log'"):
         depth_bins(1.0, 10.0, binning="log")
     with pytest.raises(ConfigError, match="0 < min_depth < max_depth"):
         depth_bins(5.0, 1.0)
@@ -213,14 +213,15 @@ def test_a_multi_frame_net_honours_the_depth_net_contract(name):
 
 
 def test_the_tracked_bin_range_is_saved_and_restored_with_the_net(tmp_path):
-    from hybriddepth.checkpoint import load_network, save_network
+    from hybriddepth.checkpoint import NetworkCard, load_network, save_network
     from hybriddepth.models import create_depth_net
 
     net = create_depth_net("manydepth_tiny", binning="inverse")
     net.tracker.update(torch.full((2, 1, 4, 4), 3.0))
-    path = save_network(
-        tmp_path / "net.safetensors", net, "depth", "manydepth_tiny", {"binning": "inverse"}
+    card = NetworkCard(
+        "depth", "manydepth_tiny", {"binning": "inverse"}, height=64, width=96, matching_frames=1
     )
+    path = save_network(tmp_path / "net.safetensors", net, card)
     loaded, _ = load_network(path)
     assert loaded.tracker.min_depth.item() == net.tracker.min_depth.item() != pytest.approx(0.1)
     assert torch.equal(loaded.bins(), net.bins())
@@ -257,7 +258,7 @@ class _FixedPose(torch.nn.Module):
 
 
 def test_lookup_poses_chain_the_consecutive_pairs_and_zero_the_absent_frames():
-    from hybriddepth.models.manydepth import lookup_frame_ids, lookup_poses
+    from hybriddepth.models.matching import lookup_frame_ids, lookup_poses
 
     assert lookup_frame_ids(3) == (-1, -2, -3)
     with pytest.raises(ConfigError, match="at least 1"):
@@ -282,7 +283,7 @@ def test_lookup_poses_chain_the_consecutive_pairs_and_zero_the_absent_frames():
 
 def test_the_evaluation_modes_match_as_the_reference_does():
     from hybriddepth.models import create_depth_net
-    from hybriddepth.models.manydepth import infer_with_lookups
+    from hybriddepth.models.matching import infer_with_lookups
 
     torch.manual_seed(0)
     net = create_depth_net("manydepth_tiny").eval()

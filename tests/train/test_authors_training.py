@@ -41,7 +41,7 @@ def _yaml(options: dict) -> str:
 
 
 def test_the_authors_stage_2_trains_a_single_relu_scale_and_predicts(world_paths, tmp_path):
-    from hybriddepth.predict import DepthPredictor
+    from hybriddepth.inference import DepthPredictor
 
     overrides = [
         *world_paths,

@@ -8,7 +8,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from hybriddepth.checkpoint import read_metadata
+from hybriddepth.checkpoint import read_card
 from hybriddepth.cli import main
 from hybriddepth.config import config_to_dict, load_config
 from hybriddepth.errors import ConfigError
@@ -30,9 +30,9 @@ def test_the_teacher_and_pose_net_freeze_and_the_schedule_restarts(world_paths, 
     assert main([*args, "optim.epochs=3", "optim.lr_step_epochs=1", "multi.freeze_epoch=2"]) == 0
     for name in ("depth_net", "pose_net", "teacher_net"):
         assert (run / f"{name}.safetensors").is_file(), name
-    meta = read_metadata(run / "depth_net.safetensors")
-    assert meta["name"] == "manydepth_tiny" and meta["matching_frames"] == 1
-    assert read_metadata(run / "teacher_net.safetensors")["name"] == "monodepth2_tiny"
+    card = read_card(run / "depth_net.safetensors")
+    assert card.name == "manydepth_tiny" and card.matching_frames == 1
+    assert read_card(run / "teacher_net.safetensors").name == "monodepth2_tiny"
     epochs = [_checkpoint(run / f"checkpoints/epoch{e:02d}.ckpt") for e in range(3)]
     # trained in epochs 0 and 1, frozen from epoch 2: the teacher's and pose net's weights stop
     # (their BatchNorm statistics still move, as in the reference); the multi-frame net trains on
@@ -130,7 +130,7 @@ def test_training_steps_of_the_variants(world_paths, tmp_path, overrides):
     )
     run = train(config)
     assert (run / "depth_net.safetensors").is_file()
-    frames = read_metadata(run / "depth_net.safetensors")["matching_frames"]
+    frames = read_card(run / "depth_net.safetensors").matching_frames
     assert frames == config.multi.num_matching_frames
 
 

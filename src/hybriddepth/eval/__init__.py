@@ -4,6 +4,7 @@ computes them."""
 from hybriddepth.eval.evaluate import (
     evaluate_checkpoint,
     evaluate_pose_checkpoint,
+    evaluation_dataset,
     load_evaluated_network,
     predict_disparities,
 )
@@ -17,14 +18,12 @@ from hybriddepth.eval.pose import compute_ate, evaluate_pose_snippets, trajector
 from hybriddepth.eval.protocol import (
     GARG_CROP_FRACTIONS,
     PROTOCOLS,
-    STEREO_SCALE_FACTOR,
     EvalProtocol,
     EvalResult,
     eval_mask,
     evaluate_depth_maps,
     garg_crop,
     get_protocol,
-    post_process_disparity,
     prepare_prediction,
 )
 
@@ -32,7 +31,6 @@ __all__ = [
     "GARG_CROP_FRACTIONS",
     "METRIC_NAMES",
     "PROTOCOLS",
-    "STEREO_SCALE_FACTOR",
     "DepthMetricAccumulator",
     "EvalProtocol",
     "EvalResult",
@@ -43,11 +41,11 @@ __all__ = [
     "evaluate_depth_maps",
     "evaluate_pose_checkpoint",
     "evaluate_pose_snippets",
+    "evaluation_dataset",
     "format_metrics_table",
     "garg_crop",
     "get_protocol",
     "load_evaluated_network",
-    "post_process_disparity",
     "predict_disparities",
     "prepare_prediction",
     "trajectory_xyz",

@@ -4,20 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from hybriddepth.checkpoint import (
-    POSE_FILE,
-    TEACHER_FILE,
-    load_network,
-    parse_device,
-    resolve_network_file,
-)
+from hybriddepth.checkpoint import load_network, parse_device, resolve_network_file
 from hybriddepth.data.kitti import (
     KittiOdomDataset,
     KittiRawDataset,
@@ -26,70 +20,54 @@ from hybriddepth.data.kitti import (
     read_poses_file,
     read_split_file,
 )
-from hybriddepth.errors import ConfigError, DataError
+from hybriddepth.errors import ConfigError, DataError, check_choice
 from hybriddepth.eval.pose import evaluate_pose_snippets
-from hybriddepth.eval.protocol import evaluate_depth_maps, get_protocol, post_process_disparity
+from hybriddepth.eval.protocol import evaluate_depth_maps, get_protocol
 from hybriddepth.geometry import transformation_from_parameters
-from hybriddepth.models import is_multi_frame
-from hybriddepth.models.manydepth import (
-    MATCHING_MODES,
-    MATCHING_SCALE,
-    infer_with_lookups,
-    lookup_frame_ids,
-)
+from hybriddepth.inference.loading import LoadedModel, load_model
+from hybriddepth.models.matching import MATCHING_MODES, MATCHING_SCALE
 
 EVAL_MODES = (*MATCHING_MODES, "teacher")  # "teacher": a multi-frame run's single-frame teacher
 
 
-def _device(device: str | None) -> torch.device:
-    return parse_device(device)
-
-
 @torch.no_grad()
 def predict_disparities(
-    net: torch.nn.Module,
+    model: LoadedModel,
     dataset: KittiRawDataset,
     batch_size: int = 8,
     post_process: bool = False,
     device: str | None = None,
     num_workers: int = 0,
     progress: bool = True,
-    pose_net: torch.nn.Module | None = None,
     mode: str = "previous",
 ) -> list[np.ndarray]:
     """Scale-0 sigmoid disparities (h, w) of every sample, optionally post-processed (the average
     with the prediction of the mirrored image, blended at the borders).
 
-    With ``pose_net``, ``net`` is a multi-frame net and the dataset's frames after the first are
-    its lookups (-1, -2, ...), matched as ``mode`` says (see ``infer_with_lookups``).
+    A multi-frame ``model`` takes the dataset's frames after the first as its lookups (-1, -2,
+    ...), matched as ``mode`` says (see ``infer_with_lookups``).
     """
     if batch_size < 1:
         raise ConfigError(f"--batch-size {batch_size}: give 1 or more")
-    device = _device(device)
-    net = net.to(device).eval()
-    if pose_net is not None:
-        pose_net = pose_net.to(device).eval()
+    device = parse_device(device)
+    model.to(device)
     out: list[np.ndarray] = []
     loader = DataLoader(dataset, batch_size=batch_size, num_workers=num_workers)
     for batch in tqdm(loader, desc="predicting", unit="batch", disable=not progress):
         images = batch["color"][0][:, 0].to(device)
-        if pose_net is None:
-            disp = net(images)[0][:, 0]
+        if not model.multi_frame:
+            disp = model.disparity(images, post_process=post_process)
         else:
             present = batch.get("frame_present")
-            disp = infer_with_lookups(
-                net,
-                pose_net,
+            disp = model.disparity(
                 images,
                 batch["color"][0][:, 1:].to(device),
                 batch["K"][:, MATCHING_SCALE].to(device),
                 batch["inv_K"][:, MATCHING_SCALE].to(device),
                 None if present is None else present[:, 1:].to(device),
                 mode,
-            )[0][:, 0]
-        if post_process:
-            disp = post_process_disparity(disp, net(images.flip(-1))[0][:, 0].flip(-1))
-        out.extend(disp.float().cpu().numpy())
+            )
+        out.extend(disp[:, 0].float().cpu().numpy())
     return out
 
 
@@ -134,10 +112,9 @@ def evaluate_checkpoint(
     Returns a results row: the metrics, the scale-ratio statistics and what the row is (model,
     checkpoint, split, resolution, post-processing, protocol, seed, mode).
     """
-    evaluated = load_evaluated_network(checkpoint, mode)
-    net, meta, path = evaluated.net, evaluated.meta, evaluated.path
-    multi_frame = evaluated.pose_net is not None
-    if multi_frame and post_process:
+    model = load_evaluated_network(checkpoint, mode)
+    card = model.card
+    if model.multi_frame and post_process:
         raise ConfigError(
             "post-processing (the flipped prediction) is not defined for a multi-frame net, "
             "as in the reference; evaluate without --post-process (or the teacher with it)"
@@ -145,91 +122,56 @@ def evaluate_checkpoint(
     split_file = Path(split_file)
     entries = read_split_file(split_file)
     _check_gt_matches(Path(gt_path), split_file, entries)
-    dataset = evaluated.dataset(data_path, entries)
+    dataset = evaluation_dataset(model, data_path, entries)
     disps = predict_disparities(
-        net,
-        dataset,
-        batch_size,
-        post_process,
-        device,
-        num_workers,
-        progress,
-        evaluated.pose_net,
-        mode,
+        model, dataset, batch_size, post_process, device, num_workers, progress, mode
     )
     chosen = dataclasses.replace(
-        get_protocol(protocol), model_min_depth=meta["min_depth"], model_max_depth=meta["max_depth"]
+        get_protocol(protocol), model_min_depth=card.min_depth, model_max_depth=card.max_depth
     )
     result = evaluate_depth_maps(disps, load_ground_truth(gt_path), chosen)
     row = {
-        "model": meta["name"],
-        "checkpoint": str(path),
+        "model": card.name,
+        "checkpoint": str(model.source),
         "split": str(split_file),
-        "resolution": f"{meta['width']}x{meta['height']}",
+        "resolution": f"{card.width}x{card.height}",
         "post_process": post_process,
-        "seed": meta.get("seed"),
+        "seed": card.seed,
         **result.to_dict(),
     }
-    if multi_frame or mode == "teacher":
+    if model.multi_frame or mode == "teacher":
         row["mode"] = mode
-    if multi_frame:
+    if model.multi_frame:
         row["frames_without_previous"] = int((~dataset.frames_present()[:, 1]).sum())
     return row
 
 
-class EvaluatedNetwork(NamedTuple):
-    """A depth net as an evaluation runs it: a multi-frame one with its run's pose net."""
-
-    net: torch.nn.Module
-    meta: dict[str, Any]
-    path: Path  # the depth file
-    pose_net: torch.nn.Module | None  # multi-frame nets only
-    lookups: tuple[int, ...]  # the previous frames it matches: -1, ..., -n (none: ())
-
-    def dataset(self, data_path: str | Path, entries) -> KittiRawDataset:
-        """The evaluation samples: each frame, and its previous frames (absent at a drive's
-        start) for a multi-frame net."""
-        return KittiRawDataset(
-            data_path,
-            entries,
-            self.meta["height"],
-            self.meta["width"],
-            frame_ids=(0, *self.lookups),
-            optional_frames=self.lookups,
-        )
+def evaluation_dataset(model: LoadedModel, data_path: str | Path, entries) -> KittiRawDataset:
+    """The evaluation samples at the model's size: each frame, and for a multi-frame net its
+    previous frames (absent at a drive's start)."""
+    return KittiRawDataset(
+        data_path,
+        entries,
+        model.card.height,
+        model.card.width,
+        frame_ids=(0, *model.lookups),
+        optional_frames=model.lookups,
+    )
 
 
-def load_evaluated_network(checkpoint: str | Path, mode: str = "previous") -> EvaluatedNetwork:
+def load_evaluated_network(checkpoint: str | Path, mode: str = "previous") -> LoadedModel:
     """The depth net of a run directory or depth file, as ``mode`` evaluates it (see
-    ``evaluate_checkpoint``)."""
-    if mode not in EVAL_MODES:
-        raise ConfigError(f"evaluation mode {mode!r}: choose one of {EVAL_MODES}")
-    path = resolve_network_file(checkpoint, "depth")
-    net, meta = load_network(path, "depth")
-    multi_frame = is_multi_frame(meta["name"])
-    if mode != "previous" and not multi_frame:
-        raise ConfigError(
-            f"{path}: {meta['name']} is a single-frame net; the {mode} mode is for multi-frame "
-            "(ManyDepth) runs"
-        )
+    ``evaluate_checkpoint``): "teacher" loads a multi-frame run's single-frame teacher."""
+    check_choice("--mode", mode, EVAL_MODES)
     if mode == "teacher":
-        path = _beside(path.parent / TEACHER_FILE, "its single-frame teacher")
-        net, meta = load_network(path, "depth")
-        return EvaluatedNetwork(net, meta, path, None, ())
-    if not multi_frame:
-        return EvaluatedNetwork(net, meta, path, None, ())
-    pose_net, _ = load_network(_beside(path.parent / POSE_FILE, "the pose net"), "pose")
-    lookups = lookup_frame_ids(int(meta.get("matching_frames", 1)))
-    return EvaluatedNetwork(net, meta, path, pose_net, lookups)
-
-
-def _beside(path: Path, what: str) -> Path:
-    if not path.is_file():
-        raise DataError(
-            f"{path} not found: a multi-frame run's depth file is evaluated with {what} of the "
-            "same run beside it; pass the run directory"
+        return load_model(checkpoint, teacher=True)
+    model = load_model(checkpoint)
+    if mode != "previous" and not model.multi_frame:
+        raise ConfigError(
+            f"{model.source}: {model.card.name} is a single-frame net; the {mode} mode is for "
+            "multi-frame (ManyDepth) runs"
         )
-    return path
+    return model
 
 
 @torch.no_grad()
@@ -248,8 +190,8 @@ def evaluate_pose_checkpoint(
     ground truth comes from ``<data_path>/poses/%02d.txt``.
     """
     path = resolve_network_file(checkpoint, "pose")
-    net, meta = load_network(path, "pose")
-    device = _device(device)
+    net, card = load_network(path, "pose")
+    device = parse_device(device)
     net = net.to(device).eval()
     split_file = Path(split_file)
     entries = read_split_file(split_file)
@@ -259,7 +201,7 @@ def evaluate_pose_checkpoint(
         raise DataError(
             f"{split_file}: pose evaluation needs consecutive frames of one sequence, got {sorted(sequences)}"
         )
-    dataset = KittiOdomDataset(data_path, entries, meta["height"], meta["width"], frame_ids=(0, 1))
+    dataset = KittiOdomDataset(data_path, entries, card.height, card.width, frame_ids=(0, 1))
     relative = []
     for batch in tqdm(
         DataLoader(dataset, batch_size=batch_size), desc="poses", unit="batch", disable=not progress
@@ -283,7 +225,7 @@ def evaluate_pose_checkpoint(
         np.concatenate(relative), gt[frames[0] : frames[-1] + 2], snippet_length
     )
     return {
-        "model": meta["name"],
+        "model": card.name,
         "checkpoint": str(path),
         "split": str(split_file),
         "snippet_length": snippet_length,

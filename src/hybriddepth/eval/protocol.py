@@ -11,22 +11,18 @@ import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
-from typing import Literal, TypeVar
+from typing import Literal
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
+from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH, STEREO_SCALE_FACTOR
 from hybriddepth.errors import ConfigError, DataError
 from hybriddepth.eval.metrics import DepthMetricAccumulator, format_metrics_table
 
 GARG_CROP_FRACTIONS = (0.40810811, 0.99189189, 0.03594771, 0.96405229)
 """Garg et al.'s crop as fractions of the GT size: top and bottom rows, left and right columns."""
-
-STEREO_SCALE_FACTOR = 5.4
-"""Metres per unit of depth of stereo-trained models: they assume a baseline of 0.1 units, and the
-KITTI rig's is 0.54 m."""
 
 
 @dataclass(frozen=True)
@@ -269,38 +265,3 @@ def evaluate_depth_maps(
         ratio_median=ratio_median,
         ratio_std=ratio_std,
     )
-
-
-Disparity = TypeVar("Disparity", np.ndarray, torch.Tensor)
-
-
-def post_process_disparity(disp: Disparity, disp_flipped_back: Disparity) -> Disparity:
-    """Blends a disparity with that of the flipped image, Monodepth2's post-processing.
-
-    Ramps over the width: columns in the left 5% take ``disp_flipped_back``, those in the right 5%
-    take ``disp``, the middle 80% the mean of both, with linear ramps over the 5% in between. (A
-    prediction's artefacts lie along its image's left border, pixels no other view sees; flipping
-    moves those of the flipped prediction to the right.)
-
-    Args:
-        disp: (..., H, W) disparity of the images, numpy or torch.
-        disp_flipped_back: (..., H, W) disparity of the horizontally flipped images, flipped back.
-
-    Returns:
-        (..., H, W) blended disparity, of the inputs' type (torch: dtype and device too).
-    """
-    if disp.shape != disp_flipped_back.shape:
-        raise DataError(
-            f"disp and disp_flipped_back must have the same shape; found "
-            f"{tuple(disp.shape)} and {tuple(disp_flipped_back.shape)}"
-        )
-    ramp = np.linspace(0.0, 1.0, disp.shape[-1])
-    left_mask = 1.0 - np.clip(20.0 * (ramp - 0.05), 0.0, 1.0)
-    right_mask = left_mask[::-1].copy()
-    if isinstance(disp, torch.Tensor):
-        left_mask = torch.as_tensor(left_mask, dtype=disp.dtype, device=disp.device)
-        right_mask = torch.as_tensor(right_mask, dtype=disp.dtype, device=disp.device)
-    else:
-        left_mask, right_mask = left_mask.astype(disp.dtype), right_mask.astype(disp.dtype)
-    mean = 0.5 * (disp + disp_flipped_back)
-    return right_mask * disp + left_mask * disp_flipped_back + (1.0 - left_mask - right_mask) * mean

@@ -38,9 +38,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from hybriddepth.errors import ConfigError
+from hybriddepth.errors import ConfigError, check_choice
+from hybriddepth.models.contract import NUM_SCALES, network_input
 from hybriddepth.models.dpt_head import DepthAnythingHead, ResidualConvUnit
-from hybriddepth.models.monodepth2 import NUM_SCALES, network_input
 from hybriddepth.models.registry import register_depth_net
 from hybriddepth.models.towers import ClipVisualTower, DinoTower, TextTower, create_clip
 
@@ -58,8 +58,7 @@ _CHOICES = {
 
 
 def _check_choice(name: str, value: str) -> None:
-    if value not in _CHOICES[name]:
-        raise ConfigError(f"{name}={value!r}: choose one of {_CHOICES[name]}")
+    check_choice(name, value, _CHOICES[name])
 
 
 class DepthPrompts(nn.Module):

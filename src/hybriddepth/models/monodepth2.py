@@ -8,11 +8,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hybriddepth.errors import ConfigError
+from hybriddepth.models.contract import NUM_SCALES, network_input
 from hybriddepth.models.registry import register_depth_net
 from hybriddepth.models.resnet import ResnetEncoder
-
-NUM_SCALES = 4
 
 
 class ConvBlock(nn.Module):
@@ -80,26 +78,6 @@ class EncoderDecoderDepthNet(nn.Module):
     def forward(self, images: torch.Tensor) -> dict[int, torch.Tensor]:
         images = network_input(images, self.input_multiple, type(self).__name__)
         return self.decoder(self.encoder(images))
-
-
-def network_input(images: torch.Tensor, multiple: int, what: str) -> torch.Tensor:
-    """``images`` checked ((B, 3, H, W), H and W multiples of ``multiple``) and contiguous.
-
-    Contiguous (NCHW) because PyTorch 2.14's CPU convolutions corrupt the heap in the backward of
-    some strided convolutions of channels-last activations (a 1x1 stride-2 convolution of 8 to 16
-    channels at 48x160 aborts the process: "double free or corruption"), and channels-last inputs
-    keep every activation channels-last; colour jitter and images permuted from HWC arrays are.
-    """
-    if images.ndim != 4 or images.shape[1] != 3:
-        raise ConfigError(f"{what} takes (B, 3, H, W) images, got shape {tuple(images.shape)}")
-    height, width = images.shape[-2:]
-    if height % multiple or width % multiple:
-        raise ConfigError(
-            f"{what} needs an image height and width that are multiples of {multiple}, "
-            f"got {height}x{width}; resize to e.g. {max(multiple, round(height / multiple) * multiple)}x"
-            f"{max(multiple, round(width / multiple) * multiple)}"
-        )
-    return images.contiguous()
 
 
 def _monodepth2(

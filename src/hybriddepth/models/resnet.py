@@ -8,8 +8,8 @@ import timm
 import torch
 from torch import nn
 
-from hybriddepth.errors import ConfigError
-from hybriddepth.models.weights import shapes, state_mismatch
+from hybriddepth.errors import ConfigError, check_choice
+from hybriddepth.models.weights import read_state_dict, shapes, state_mismatch
 
 # Monodepth2 normalises every input this way (not with the ImageNet mean/std).
 MONODEPTH2_MEAN, MONODEPTH2_STD = 0.45, 0.225
@@ -67,19 +67,7 @@ def _check_weights_file(path: Path, model: nn.Module) -> None:
     """Refuses a weights file that would not fill ``model`` (timm loads non-strictly and only
     warns, which would leave the encoder silently random). The classifier (``fc.*``) may be there;
     the first convolution may have 3 channels where the model has more (timm adapts it)."""
-    from safetensors import safe_open
-
-    try:
-        if path.suffix == ".safetensors":
-            with safe_open(str(path), framework="pt") as f:
-                found = {key: tuple(f.get_slice(key).get_shape()) for key in f.keys()}
-        else:
-            found = shapes(torch.load(path, map_location="cpu", weights_only=True))
-    except Exception as err:  # safetensors, pickle and zip errors come in many types
-        raise ConfigError(
-            f"pretrained weights file {path}: unreadable ({type(err).__name__}: {err}); "
-            "download it again (a .safetensors or a state-dict .pth)"
-        ) from err
+    found = shapes(read_state_dict(path, "download it again (a .safetensors or a state-dict .pth)"))
     expected = shapes(model.state_dict())
     problem = state_mismatch(
         expected, found, allow_unexpected=True, any_shape=[next(iter(expected))]
@@ -110,10 +98,7 @@ class ResnetEncoder(nn.Module):
         **arch_kwargs,
     ):
         super().__init__()
-        if normalisation not in INPUT_NORMALISATIONS:
-            raise ConfigError(
-                f"input_normalisation={normalisation!r}: choose one of {INPUT_NORMALISATIONS}"
-            )
+        check_choice("input_normalisation", normalisation, INPUT_NORMALISATIONS)
         self.body = create_timm_features(arch, pretrained, in_chans, **arch_kwargs)
         self.channels: list[int] = self.body.feature_info.channels()
         self.normalise = normalisation == "monodepth2"

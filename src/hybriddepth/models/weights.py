@@ -1,8 +1,17 @@
-"""Comparing a weights file with the model it is meant for, before loading it."""
+"""Weights files of published towers and trunks: reading them without unpickling, and comparing
+them with the model they are meant for before loading them."""
 
 from __future__ import annotations
 
+import os
 from collections.abc import Collection, Mapping
+from pathlib import Path
+
+import safetensors.torch
+import torch
+from torch import nn
+
+from hybriddepth.errors import ConfigError
 
 
 def state_mismatch(
@@ -47,3 +56,52 @@ def _listing(keys: list[str], shown: list[str] | None = None) -> str:
 def shapes(state: Mapping) -> dict[str, tuple[int, ...]]:
     """Key -> shape of a state dict's tensors."""
     return {k: tuple(v.shape) for k, v in state.items() if hasattr(v, "shape")}
+
+
+WeightsPath = str | os.PathLike[str]
+
+_WEIGHTS_SUFFIXES = (".safetensors", ".pt", ".pth", ".bin")
+
+
+def is_weights_path(weights: WeightsPath) -> bool:
+    """Whether a weights value names a file rather than a library tag."""
+    if isinstance(weights, os.PathLike):
+        return True
+    return weights.endswith(_WEIGHTS_SUFFIXES) or "/" in weights or os.sep in weights
+
+
+def read_state_dict(path: Path, hint: str) -> dict[str, torch.Tensor]:
+    """A flat {name: tensor} dict from a safetensors file or a plain torch state dict."""
+    if not path.is_file():
+        raise ConfigError(f"weights file {path} does not exist; {hint}")
+    try:
+        if path.suffix == ".safetensors":
+            state = safetensors.torch.load_file(str(path))
+        else:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # each format fails in its own way on a corrupt or foreign file
+        raise ConfigError(
+            f"cannot read weights file {path} ({type(err).__name__}): it must be a safetensors "
+            f"file or a plain torch state dict (pickled objects and TorchScript archives are "
+            f"refused, never unpickled); {hint}"
+        ) from err
+    if not isinstance(state, Mapping) or not all(
+        isinstance(value, torch.Tensor) for value in state.values()
+    ):
+        raise ConfigError(f"weights file {path} does not hold a flat state dict of tensors; {hint}")
+    return dict(state)
+
+
+def load_weights_file(model: nn.Module, path: Path, hint: str) -> None:
+    """Strict load of a weights file, refused with the first key that does not fit."""
+    state = read_state_dict(path, hint)
+    problem = state_mismatch(shapes(model.state_dict()), shapes(state))
+    if problem:
+        raise ConfigError(
+            f"weights file {path} does not fit {type(model).__name__} ({problem}): "
+            f"it holds another architecture; {hint}"
+        )
+    model.load_state_dict(state, strict=True)
+
+
+# What a tower subtracts from and divides its [0, 1] input by: CLIP's own statistics (its

@@ -35,7 +35,7 @@ from hybriddepth.checkpoint import POSE_FILE, load_network_into, load_stage1, re
 from hybriddepth.errors import ConfigError
 from hybriddepth.losses import manydepth_loss
 from hybriddepth.models import create_depth_net, is_multi_frame
-from hybriddepth.models.manydepth import (
+from hybriddepth.models.matching import (
     MATCHING_SCALE,
     lookup_frame_ids,
     lookup_poses,

@@ -11,7 +11,7 @@ from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelChec
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.utilities.exceptions import MisconfigurationException, SIGTERMException
 
-from hybriddepth.checkpoint import DEPTH_FILE, POSE_FILE, TEACHER_FILE, save_network
+from hybriddepth.checkpoint import DEPTH_FILE, POSE_FILE, TEACHER_FILE, NetworkCard, save_network
 from hybriddepth.config import CoarseConfig, RunConfig, config_to_dict, save_config
 from hybriddepth.errors import ConfigError, DataError, TrainingError
 from hybriddepth.models import is_multi_frame
@@ -46,7 +46,7 @@ def export_networks(
     ``teacher_net.safetensors``) into ``directory``, each with its registry name and options, the
     training resolution, depth range and seed."""
     model, data = config.model, config.data
-    extra = dict(
+    common = dict(
         height=data.height,
         width=data.width,
         # stereo in training fixes the baseline: depth x5.4 is metric (Monodepth2's S and M+S)
@@ -57,33 +57,16 @@ def export_networks(
         epoch=epoch,
         step=step,
     )
-    matching = (
-        {"matching_frames": config.multi.num_matching_frames}
-        if is_multi_frame(model.depth_net)
-        else {}
-    )
-    save_network(
-        directory / DEPTH_FILE,
-        depth_net,
-        "depth",
-        model.depth_net,
-        model.depth_args,
-        **extra,
-        **matching,
-    )
-    if pose_net is not None:
-        save_network(
-            directory / POSE_FILE, pose_net, "pose", model.pose_net, model.pose_args, **extra
-        )
-    if teacher is not None:
-        save_network(
-            directory / TEACHER_FILE,
-            teacher,
-            "depth",
-            model.teacher_net,
-            model.teacher_args,
-            **extra,
-        )
+    matching = config.multi.num_matching_frames if is_multi_frame(model.depth_net) else None
+    nets = [
+        (DEPTH_FILE, depth_net, "depth", model.depth_net, model.depth_args, matching),
+        (POSE_FILE, pose_net, "pose", model.pose_net, model.pose_args, None),
+        (TEACHER_FILE, teacher, "depth", model.teacher_net, model.teacher_args, None),
+    ]
+    for file, net, kind, name, options, frames in nets:
+        if net is not None:
+            card = NetworkCard(kind, name, options, matching_frames=frames, **common)
+            save_network(directory / file, net, card)
 
 
 class ExportNetworks(Callback):

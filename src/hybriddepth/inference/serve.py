@@ -22,7 +22,7 @@ from hybriddepth.viz import colorize_disparity
 if TYPE_CHECKING:
     import gradio
 
-    from hybriddepth.predict import DepthPredictor
+    from hybriddepth.inference.predictor import DepthPredictor
 
 
 def _import_gradio() -> ModuleType:
@@ -107,7 +107,7 @@ def serve(
 ) -> None:
     """Loads ``checkpoint`` (a ``depth_net.safetensors``, a run directory or an export bundle) and
     serves its demo on ``host:port`` until interrupted. No share link, no analytics."""
-    from hybriddepth.predict import DepthPredictor
+    from hybriddepth.inference.predictor import DepthPredictor
 
     predictor = DepthPredictor.from_checkpoint(checkpoint, device=device)
     build_app(predictor).launch(server_name=host, server_port=port, share=False, show_error=True)

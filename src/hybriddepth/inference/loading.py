@@ -1,0 +1,154 @@
+"""One loader for every form a trained depth net comes in: ``load_model(source) -> LoadedModel``.
+
+``source`` is a training run directory, a depth-net file (``depth_net.safetensors``), an export
+bundle directory (``hybrid-depth export``); anything else (a stage-1 file, a Lightning
+checkpoint, an ONNX graph, a pose net, an empty folder) stops with a ``CheckpointError`` saying
+what it is and what to give instead. A multi-frame (ManyDepth) net comes with the pose net of its
+run, found beside its file; ``teacher=True`` loads a multi-frame run's single-frame teacher.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file
+from torch import Tensor, nn
+
+from hybriddepth.checkpoint import (
+    DEPTH_FILE,
+    POSE_FILE,
+    STAGE1_FILE,
+    TEACHER_FILE,
+    NetworkCard,
+    load_network,
+    read_card,
+)
+from hybriddepth.errors import CheckpointError, ConfigError
+from hybriddepth.geometry import post_process_disparity
+from hybriddepth.inference.bundle import BUNDLE_CONFIG, read_bundle
+from hybriddepth.models.matching import infer_with_lookups, lookup_frame_ids
+
+
+@dataclass
+class LoadedModel:
+    """A depth net ready to run, with what it needs: a multi-frame net's pose net, and its card."""
+
+    net: nn.Module
+    card: NetworkCard
+    source: Path  # the depth file, or the bundle directory
+    pose_net: nn.Module | None = None  # multi-frame nets only
+
+    @property
+    def multi_frame(self) -> bool:
+        return self.pose_net is not None
+
+    @property
+    def lookups(self) -> tuple[int, ...]:
+        """The previous frames it matches: -1, ..., -n (a single-frame net: none)."""
+        return lookup_frame_ids(self.card.matching_frames or 1) if self.multi_frame else ()
+
+    def to(self, device: torch.device) -> LoadedModel:
+        """Moved to ``device``, in eval mode."""
+        self.net = self.net.to(device).eval()
+        if self.pose_net is not None:
+            self.pose_net = self.pose_net.to(device).eval()
+        return self
+
+    def disparity(
+        self,
+        images: Tensor,
+        lookups: Tensor | None = None,
+        K: Tensor | None = None,
+        inv_K: Tensor | None = None,
+        present: Tensor | None = None,
+        mode: str = "previous",
+        post_process: bool = False,
+    ) -> Tensor:
+        """The scale-0 sigmoid disparity (B, 1, H, W) of (B, 3, H, W) images at the net's size.
+
+        A multi-frame net also takes its ``lookups`` (B, L, 3, H, W), frames -1, ..., -L, with
+        ``K``/``inv_K`` (B, 4, 4) in pixels of its matching grid, ``present`` (B, L) (False: the
+        frame does not exist and is skipped) and the matching ``mode`` (``infer_with_lookups``).
+        ``post_process`` averages with the prediction of the mirrored image (single-frame nets).
+        """
+        if not self.multi_frame:
+            disp = self.net(images)[0]
+        else:
+            disp = infer_with_lookups(
+                self.net, self.pose_net, images, lookups, K, inv_K, present, mode
+            )[0]
+        if post_process:
+            disp = post_process_disparity(disp, self.net(images.flip(-1))[0].flip(-1))
+        return disp
+
+
+def load_model(source: str | os.PathLike, teacher: bool = False) -> LoadedModel:
+    """The depth net of a run directory, a depth-net file or an export bundle (see the module)."""
+    path = _depth_file(Path(source))
+    if path.is_dir():  # an export bundle
+        if teacher:
+            raise CheckpointError(
+                f"{path}: an export bundle holds no teacher; pass a run directory"
+            )
+        net, card = read_bundle(path)
+        return LoadedModel(net, card, path)
+    card = read_card(path, trained=True)
+    if card.kind != "depth":
+        raise CheckpointError(
+            f"{path}: holds a {card.kind} net ({card.name}), not a depth net; pass the "
+            f"{DEPTH_FILE} beside it"
+        )
+    if teacher:
+        if not card.multi_frame:  # an option that does not fit the file
+            raise ConfigError(
+                f"{path}: {card.name} is a single-frame net; the teacher mode is for multi-frame "
+                "(ManyDepth) runs"
+            )
+        path = _beside(path, TEACHER_FILE, "its run's single-frame teacher")
+        net, card = load_network(path, "depth")
+        return LoadedModel(net, card, path)
+    net = card.build(load_file(str(path)), str(path))
+    if not card.multi_frame:
+        return LoadedModel(net, card, path)
+    pose_net, _ = load_network(_beside(path, POSE_FILE, "its run's pose net"), "pose")
+    return LoadedModel(net, card, path, pose_net)
+
+
+def _depth_file(path: Path) -> Path:
+    """The depth file a source names (a bundle: its directory), or why it names none."""
+    if path.is_dir():
+        if (path / BUNDLE_CONFIG).is_file():
+            return path
+        if (path / DEPTH_FILE).is_file():
+            return path / DEPTH_FILE
+        if (path / STAGE1_FILE).is_file():
+            return path / STAGE1_FILE  # refused with what to do, once its card is read
+        raise CheckpointError(
+            f"{path}: neither an export bundle ({BUNDLE_CONFIG}) nor a training run "
+            f"({DEPTH_FILE}); pass one of those, or a depth-net .safetensors file"
+        )
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint not found")
+    if path.suffix == ".ckpt":
+        raise CheckpointError(
+            f"{path}: a Lightning training checkpoint (for resuming); pass the run directory or "
+            f"its {DEPTH_FILE}"
+        )
+    if path.suffix == ".onnx":
+        raise CheckpointError(
+            f"{path}: an ONNX graph; run it with onnxruntime, or pass its bundle directory here"
+        )
+    return path
+
+
+def _beside(depth_file: Path, name: str, what: str) -> Path:
+    path = depth_file.parent / name
+    if not path.is_file():
+        raise CheckpointError(
+            f"{path} not found: a multi-frame net runs with {what} beside its depth file; pass "
+            "the run directory"
+        )
+    return path

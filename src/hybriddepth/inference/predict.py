@@ -1,0 +1,78 @@
+"""``hybrid-depth predict``: every input image or video frame through a ``DepthPredictor``, and
+its outputs written (``hybrid-depth.inference.outputs``)."""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from PIL import Image
+
+from hybriddepth.errors import ConfigError, DataError
+from hybriddepth.inference.inputs import iter_inputs, read_intrinsics
+from hybriddepth.inference.outputs import SAVE_FORMATS, save_result
+from hybriddepth.inference.predictor import DepthPredictor
+
+
+def predict_files(
+    checkpoint: str | os.PathLike,
+    inputs: Sequence[str],
+    out: str | os.PathLike,
+    formats: Sequence[str] = ("npy", "color"),
+    batch_size: int = 8,
+    intrinsics: str | os.PathLike | None = None,
+    post_process: bool = False,
+    device: str | None = None,
+    progress: bool = True,
+) -> tuple[list[Path], list[str]]:
+    """``hybrid-depth predict``: writes ``formats`` for every input image or video frame into
+    ``out``; returns the files written and the inputs that failed (each also warned about).
+
+    A multi-frame net is given, for each image, the images before it in the same folder or video
+    (none for the first, or after an unreadable one)."""
+    from tqdm import tqdm
+
+    unknown = sorted(set(formats) - set(SAVE_FORMATS))
+    if unknown or not formats:
+        raise ConfigError(f"--save {','.join(formats)}: choose among {','.join(SAVE_FORMATS)}")
+    camera = read_intrinsics(intrinsics) if intrinsics else None
+    if "ply" in formats and camera is None:
+        raise ConfigError("--save ply needs camera intrinsics: --intrinsics FILE.json")
+    predictor = DepthPredictor.from_checkpoint(checkpoint, device)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise DataError(f"--out {out}: a file, not a folder; give a folder for the predictions")
+    out.mkdir(parents=True, exist_ok=True)
+    written, failed, used = [], [], set()
+
+    def flush(pending: list[tuple[str, Image.Image, list | None]]) -> None:
+        images = [image for _, image, _ in pending]
+        previous = [frames for _, _, frames in pending] if predictor.multi_frame else None
+        results = predictor.infer(images, post_process, batch_size, previous, camera)
+        for (name, image, _), result in zip(pending, results, strict=True):
+            written.extend(save_result(out, name, image, result, formats, camera))
+        pending.clear()
+
+    pending: list[tuple[str, Image.Image, list | None]] = []
+    history: dict[str, list[Image.Image]] = {}  # per sequence, its latest frames, latest first
+    for item in tqdm(iter_inputs(inputs), desc="predicting", unit="image", disable=not progress):
+        if item.image is None:
+            tqdm.write(f"warning: skipped {item.name}: {item.problem}", file=sys.stderr)
+            failed.append(item.name)
+            history.pop(item.sequence, None)
+            continue
+        unique, k = item.name, 1
+        while unique in used:
+            unique, k = f"{item.name}_{k}", k + 1
+        used.add(unique)
+        before = history.get(item.sequence, [])
+        previous = before or None
+        history[item.sequence] = [item.image, *before][: predictor.num_lookups]
+        pending.append((unique, item.image, previous))
+        if len(pending) == batch_size:
+            flush(pending)
+    if pending:
+        flush(pending)
+    return written, failed
