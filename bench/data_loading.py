@@ -27,7 +27,7 @@ from torch.utils.data import DataLoader, RandomSampler
 from hybriddepth.data.io import read_rgb
 from hybriddepth.data.kitti import KittiRawDataset, read_split_file
 from hybriddepth.data.synthetic import generate_world, resolve_config
-from hybriddepth.data.transforms import ColourJitter
+from hybriddepth.data.transforms import ColorAugmentation
 
 
 def _world(directory: Path, ext: str) -> tuple[Path, list]:
@@ -62,11 +62,11 @@ def _stages(dataset: KittiRawDataset, count: int) -> dict[str, float]:
     resize = time.perf_counter() - start
     start = time.perf_counter()
     for pyramid in pyramids:
-        jitter = ColourJitter.sample()
+        jitter = ColorAugmentation.sample()
         for scale in pyramid.values():
             jitter(scale)
-    colour = time.perf_counter() - start
-    return {"decode": decode / count, "resize": resize / count, "jitter": colour / count}
+    color = time.perf_counter() - start
+    return {"decode": decode / count, "resize": resize / count, "jitter": color / count}
 
 
 def main() -> None:

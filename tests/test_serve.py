@@ -70,10 +70,10 @@ def _wait_until_up(url: str) -> None:
 
 def test_estimate_on_a_real_image(predictor: DepthPredictor, tmp_path: Path) -> None:
     image = np.array(Image.open(IMAGE).convert("RGB"))
-    colour, npy_path, summary = estimate(predictor, image, tmp_path)
+    color, npy_path, summary = estimate(predictor, image, tmp_path)
 
-    assert colour.shape == (*image.shape[:2], 3) and colour.dtype == np.uint8
-    assert colour.std() > 0
+    assert color.shape == (*image.shape[:2], 3) and color.dtype == np.uint8
+    assert color.std() > 0
     path = Path(npy_path)
     assert path.parent.parent == tmp_path and path.suffix == ".npy"
     depth = np.load(path, allow_pickle=False)

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from hybriddepth.data.transforms import ColourJitter
+from hybriddepth.data.transforms import ColorAugmentation
 from hybriddepth.data.tusimple import TuSimpleDataset
 from hybriddepth.errors import ConfigError, DataError, check_choice
 
@@ -121,9 +121,9 @@ class LanePatchDataset(Dataset):
                 image = image.flip(-1)
                 # mirrored pixel centres; the authors' corner-based coordinates mirror about W
                 points[..., 0] = width - (self.images.point_scaling == "centres") - points[..., 0]
-            views = [ColourJitter.sample()(image), ColourJitter.sample()(image)]
+            views = [ColorAugmentation.sample()(image), ColorAugmentation.sample()(image)]
         else:
-            views = [image, ColourJitter.sample(seed=index)(image)]
+            views = [image, ColorAugmentation.sample(seed=index)(image)]
         return {"views": torch.stack(views), "points": points, "depths": depths, "index": index}
 
 

@@ -13,14 +13,14 @@ HUE_RANGE = (-0.1, 0.1)
 
 
 @dataclass(frozen=True)
-class ColourJitter:
+class ColorAugmentation:
     """One draw of the colour jitter, applied identically to every image it is called on."""
 
     order: tuple[int, ...]
     factors: tuple[float, float, float, float]  # brightness, contrast, saturation, hue
 
     @classmethod
-    def sample(cls, seed: int | None = None) -> ColourJitter:
+    def sample(cls, seed: int | None = None) -> ColorAugmentation:
         """A random draw from torch's RNG (which a DataLoader seeds per worker, so runs repeat);
         with ``seed``, a draw fixed by it that leaves the global RNG untouched."""
         if seed is not None:

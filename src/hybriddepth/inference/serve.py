@@ -86,7 +86,7 @@ def build_app(predictor: DepthPredictor) -> gradio.Blocks:
                 sources=["upload", "clipboard"],
                 elem_id="input-image",
             )
-            colour = gr.Image(
+            color = gr.Image(
                 label="Disparity (near = bright)",
                 type="numpy",
                 format="png",
@@ -97,7 +97,7 @@ def build_app(predictor: DepthPredictor) -> gradio.Blocks:
         with gr.Row():
             depth_file = gr.File(label="Raw depth (float32 .npy)", elem_id="depth-file")
             summary = gr.Textbox(label="Depth range", interactive=False, elem_id="depth-range")
-        button.click(run, inputs=image, outputs=[colour, depth_file, summary], api_name="estimate")
+        button.click(run, inputs=image, outputs=[color, depth_file, summary], api_name="estimate")
     weakref.finalize(demo, shutil.rmtree, workdir, ignore_errors=True)
     return demo
 

@@ -26,7 +26,7 @@ from hybriddepth.data.kitti.splits import (
     raw_velodyne_path,
     read_split_file,
 )
-from hybriddepth.data.transforms import ColourJitter
+from hybriddepth.data.transforms import ColorAugmentation
 from hybriddepth.errors import ConfigError, DataError
 
 PathLike = str | os.PathLike[str]
@@ -355,8 +355,8 @@ class _KittiDataset(Dataset, abc.ABC):
             images = [image.transpose(Image.Transpose.FLIP_LEFT_RIGHT) for image in images]
         color = self._pyramid(images)
         if jitter:
-            colour_jitter = ColourJitter.sample()
-            color_aug = {scale: colour_jitter(batch) for scale, batch in color.items()}
+            jitter = ColorAugmentation.sample()
+            color_aug = {scale: jitter(batch) for scale, batch in color.items()}
         else:
             color_aug = dict(color)
         k, inv_k = self._scaled_intrinsics(sample.intrinsics, flipped)

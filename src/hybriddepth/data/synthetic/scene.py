@@ -104,7 +104,7 @@ class _BoxList:
         )
 
 
-def _building_colour(rng: np.random.Generator) -> np.ndarray:
+def _building_color(rng: np.random.Generator) -> np.ndarray:
     base = rng.choice(
         [
             [0.72, 0.62, 0.50],
@@ -117,7 +117,7 @@ def _building_colour(rng: np.random.Generator) -> np.ndarray:
     return np.clip(np.asarray(base) * rng.uniform(0.8, 1.15) + rng.normal(0, 0.03, 3), 0.05, 0.95)
 
 
-def _car_colour(rng: np.random.Generator) -> np.ndarray:
+def _car_color(rng: np.random.Generator) -> np.ndarray:
     base = rng.choice(
         [
             [0.75, 0.1, 0.1],
@@ -196,7 +196,7 @@ def _add_buildings(
             (min(x_near, x_far), ground - height, z),
             (max(x_near, x_far), ground, z + length),
             BUILDING,
-            _building_colour(rng),
+            _building_color(rng),
         )
         z += length + rng.uniform(0.0, 1.5)
 
@@ -209,7 +209,7 @@ def _add_car(
         (x - width / 2, ground - height, z),
         (x + width / 2, ground - 0.05, z + length),  # 5 cm ground clearance keeps the road visible
         CAR,
-        _car_colour(rng),
+        _car_color(rng),
         velocity,
     )
 

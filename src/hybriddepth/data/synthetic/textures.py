@@ -87,7 +87,7 @@ def road(points: np.ndarray, footprint: np.ndarray, scene: S.Scene) -> np.ndarra
     seed = scene.noise_seed
     grain = fbm(points, footprint, seed, _ASPHALT)
     patches = _band(value_noise(points, 0.15, seed + 5), 0.72, 2.0, footprint * 0.15)  # repairs
-    colour = np.array([0.30, 0.30, 0.31]) * ((1.0 + grain) * (1.0 - 0.35 * patches))[:, None]
+    color = np.array([0.30, 0.30, 0.31]) * ((1.0 + grain) * (1.0 - 0.35 * patches))[:, None]
     paint = np.zeros(len(points))
     half = S.MARKING_WIDTH / 2
     for xm, dashed in zip(scene.markings, scene.dashed, strict=True):
@@ -96,12 +96,12 @@ def road(points: np.ndarray, footprint: np.ndarray, scene: S.Scene) -> np.ndarra
             line = line * _grid_cells(z, S.DASH_PERIOD, 0.0, S.DASH_LENGTH, footprint)
         paint = np.maximum(paint, line)
     paint *= 0.85 + 0.15 * value_noise(points, 5.0, seed + 3)  # worn paint
-    colour = colour * (1 - paint[:, None]) + np.array([0.92, 0.92, 0.88]) * paint[:, None]
+    color = color * (1 - paint[:, None]) + np.array([0.92, 0.92, 0.88]) * paint[:, None]
     off_road = np.abs(x) > scene.road_half_width + 0.05
     if off_road.any():
         grass = 1.0 + 1.5 * fbm(points[off_road], footprint[off_road], seed + 11, _FINE)
-        colour[off_road] = np.array([0.28, 0.42, 0.18]) * grass[:, None]
-    return colour
+        color[off_road] = np.array([0.28, 0.42, 0.18]) * grass[:, None]
+    return color
 
 
 def sidewalk(
@@ -109,14 +109,14 @@ def sidewalk(
 ) -> np.ndarray:
     """Paving slabs with grout lines on top, plain concrete kerb faces."""
     grain = fbm(points, footprint, seed + 17, _FINE)
-    colour = np.array([0.62, 0.60, 0.56]) * (1.0 + grain)[:, None]
+    color = np.array([0.62, 0.60, 0.56]) * (1.0 + grain)[:, None]
     top = normals[:, 1] < -0.5
     grout = np.maximum(
         1 - _grid_cells(points[:, 0], 0.6, 0.02, 0.58, footprint),
         1 - _grid_cells(points[:, 2], 0.6, 0.02, 0.58, footprint),
     )
-    colour[top] *= (1.0 - 0.45 * grout[top])[:, None]
-    return colour
+    color[top] *= (1.0 - 0.45 * grout[top])[:, None]
+    return color
 
 
 def building(
@@ -129,7 +129,7 @@ def building(
 ) -> np.ndarray:
     """Facade colour with a grid of windows on every vertical face; plain roofs."""
     grain = fbm(points, footprint, seed + 29, _PLASTER)
-    colour = albedo * (1.0 + grain)[:, None]
+    color = albedo * (1.0 + grain)[:, None]
     vertical = np.abs(normals[:, 1]) < 0.5
     along = np.where(np.abs(normals[:, 0]) > 0.5, points[:, 2], points[:, 0])
     height = ground - points[:, 1]
@@ -141,7 +141,7 @@ def building(
         np.array([0.16, 0.21, 0.29])
         * (1.0 + 0.6 * fbm(points, footprint, seed + 31, _FINE[:2]))[:, None]
     )
-    return colour * (1 - window[:, None]) + glass * window[:, None]
+    return color * (1 - window[:, None]) + glass * window[:, None]
 
 
 def car(
@@ -155,13 +155,13 @@ def car(
 ) -> np.ndarray:
     """Body colour, a dark window band in the upper part of the sides, dark sills; ``top``/``bottom`` (N,) box Y extent."""
     grain = fbm(points, footprint, seed + 37, _FINE[1:])
-    colour = albedo * (1.0 + 0.3 * grain)[:, None]
+    color = albedo * (1.0 + 0.3 * grain)[:, None]
     rel = (points[:, 1] - top) / np.maximum(bottom - top, 1e-6)  # 0 at the roof, 1 at the sill
     side = np.abs(normals[:, 1]) < 0.5
     glass = _band(rel, 0.08, 0.42, footprint) * side
     sill = _band(rel, 0.85, 1.01, footprint) * side
-    colour = colour * (1 - glass[:, None]) + np.array([0.08, 0.10, 0.13]) * glass[:, None]
-    return colour * (1 - 0.7 * sill[:, None])
+    color = color * (1 - glass[:, None]) + np.array([0.08, 0.10, 0.13]) * glass[:, None]
+    return color * (1 - 0.7 * sill[:, None])
 
 
 def pole(points: np.ndarray, footprint: np.ndarray, albedo: np.ndarray, seed: int) -> np.ndarray:
@@ -173,9 +173,9 @@ def sky(directions: np.ndarray, seed: int) -> np.ndarray:
     """Sky at infinity: a function of the unit view direction only (consistent under translation)."""
     up = np.clip(-directions[:, 1], -1.0, 1.0)
     t = np.clip(up * 3.0, 0.0, 1.0)[:, None]
-    colour = np.array([0.78, 0.84, 0.90]) * (1 - t) + np.array([0.36, 0.56, 0.86]) * t
+    color = np.array([0.78, 0.84, 0.90]) * (1 - t) + np.array([0.36, 0.56, 0.86]) * t
     clouds = value_noise(directions * 3.0, 1.0, seed + 43) + 0.5 * value_noise(
         directions * 9.0, 1.0, seed + 47
     )
     cover = np.clip((clouds - 0.8) * 2.0, 0.0, 0.7)[:, None]
-    return colour * (1 - cover) + np.array([0.93, 0.93, 0.95]) * cover
+    return color * (1 - cover) + np.array([0.93, 0.93, 0.95]) * cover
