@@ -7,6 +7,7 @@ import torch
 from torch.autograd import gradcheck
 
 from hybriddepth.geometry import (
+    PinholeCamera,
     backproject,
     disp_to_depth,
     project,
@@ -130,7 +131,9 @@ def test_warp_with_identity_pose_reproduces_the_source():
     depth = 0.5 + 20 * torch.rand(2, 1, 6, 9, dtype=DOUBLE, generator=generator)
     K, inv_K = intrinsics(7.0, 7.0, 4.0, 2.5, batch=2)
     identity = torch.eye(4, dtype=DOUBLE).expand(2, 4, 4)
-    torch.testing.assert_close(warp(source, depth, identity, K, inv_K), source, atol=1e-6, rtol=0)
+    torch.testing.assert_close(
+        warp(source, depth, identity, PinholeCamera(K, inv_K)), source, atol=1e-6, rtol=0
+    )
 
 
 def test_warp_under_x_translation_shifts_by_focal_times_baseline_over_depth():
@@ -140,7 +143,7 @@ def test_warp_under_x_translation_shifts_by_focal_times_baseline_over_depth():
     depth = torch.full((1, 1, height, width), depth_value, dtype=DOUBLE)
     K, inv_K = intrinsics(focal, focal, 7.5, 3.5)
     T = translation_matrix(torch.tensor([[[shift * depth_value / focal, 0.0, 0.0]]], dtype=DOUBLE))
-    warped = warp(image, depth, T, K, inv_K)
+    warped = warp(image, depth, T, PinholeCamera(K, inv_K))
     # Target pixel u samples the source at u + shift; the last `shift` columns leave the image.
     # (Up to the 1e-7 added to z before the perspective division.)
     expected = torch.roll(image, shifts=-shift, dims=-1)
@@ -155,10 +158,15 @@ def test_warp_under_x_translation_shifts_by_focal_times_baseline_over_depth():
 def test_warp_keeps_float32_and_rejects_mismatched_sizes():
     K, inv_K = intrinsics(4.0, 4.0, 2.0, 2.0, dtype=torch.float32)
     source = torch.rand(1, 3, 4, 5)
-    out = warp(source, torch.ones(1, 1, 4, 5), torch.eye(4)[None], K, inv_K)
+    out = warp(source, torch.ones(1, 1, 4, 5), torch.eye(4)[None], PinholeCamera(K, inv_K))
     assert out.dtype == torch.float32 and out.shape == source.shape
     with pytest.raises(ValueError, match="share"):
-        warp(torch.rand(1, 3, 8, 10), torch.ones(1, 1, 4, 5), torch.eye(4)[None], K, inv_K)
+        warp(
+            torch.rand(1, 3, 8, 10),
+            torch.ones(1, 1, 4, 5),
+            torch.eye(4)[None],
+            PinholeCamera(K, inv_K),
+        )
 
 
 # --- gradients (double precision, small sizes) --------------------------------------------------
@@ -202,4 +210,4 @@ def test_gradcheck_warp_with_respect_to_depth_and_source():
     ).requires_grad_()
     K, inv_K = intrinsics(4.0, 4.0, 2.0, 1.5)
     T = small_pose(1, generator)
-    assert gradcheck(lambda s, d: warp(s, d, T, K, inv_K), (source, depth))
+    assert gradcheck(lambda s, d: warp(s, d, T, PinholeCamera(K, inv_K)), (source, depth))

@@ -12,7 +12,13 @@ import torch.nn.functional as F
 from hybriddepth.data.io import read_rgb, read_uint16_png
 from hybriddepth.data.kitti import read_calib_file, read_poses_file
 from hybriddepth.data.synthetic import generate_world, resolve_config
-from hybriddepth.geometry import backproject, project, transformation_from_parameters, warp
+from hybriddepth.geometry import (
+    PinholeCamera,
+    backproject,
+    project,
+    transformation_from_parameters,
+    warp,
+)
 from hybriddepth.losses import (
     distance_weighted_cosine_loss,
     edge_aware_smoothness,
@@ -188,8 +194,7 @@ def test_monodepth2_loss_is_finite_and_differentiable_in_disparity_and_pose():
         target,
         sources,
         [transforms[:1], transforms[1:]],
-        K,
-        torch.linalg.inv(K),
+        PinholeCamera.from_K(K),
         pyramid(target),
         generator=generator,
     )
@@ -216,8 +221,7 @@ def test_monodepth2_loss_without_automask_uses_every_pixel():
         target,
         [smooth_texture(generator)],
         [torch.eye(4)[None]],
-        K,
-        torch.linalg.inv(K),
+        PinholeCamera.from_K(K),
         {0: target},
         automask=False,
     )
@@ -234,8 +238,7 @@ def _identity_setup(generator: torch.Generator):
         target=target,
         sources=[smooth_texture(generator)],
         poses=[torch.eye(4)[None]],
-        K=K,
-        inv_K=torch.linalg.inv(K),
+        camera=PinholeCamera.from_K(K),
         target_pyramid={0: target},
     )
     return target, common
@@ -273,14 +276,13 @@ def test_manydepth_teacher_loss_drops_auto_masked_pixels_and_averages_over_the_r
     # half of the pixels are kept, and their mean error is what the loss averages
     big = torch.Generator().manual_seed(9)
     target = smooth_texture(big, 64, 128)
-    K = common["K"] * torch.tensor([4.0, 4.0, 1.0, 1.0])[:, None]
+    K = common["camera"].K * torch.tensor([4.0, 4.0, 1.0, 1.0])[:, None]
     masked = manydepth_loss(
         {0: torch.full((1, 1, 64, 128), 0.5)},
         target,
         [target.flip(-1)],
         [torch.eye(4)[None]],
-        K,
-        torch.linalg.inv(K),
+        PinholeCamera.from_K(K),
         {0: target},
         generator=torch.Generator().manual_seed(0),
     )
@@ -313,8 +315,7 @@ class WorldPair:
         camera2_in_camera0 = np.eye(4)
         camera2_in_camera0[:3, 3] = -np.linalg.inv(P[:, :3]) @ P[:, 3]
         self.camera2_to_world = read_poses_file(self.drive / "poses.txt") @ camera2_in_camera0
-        self.K = torch.tensor(K, dtype=torch.float32)[None]
-        self.inv_K = torch.linalg.inv(self.K)
+        self.camera = PinholeCamera.from_K(torch.tensor(K, dtype=torch.float32)[None])
         depth_png = self.drive / "proj_depth" / "groundtruth" / "image_02" / "0000000002.png"
         depth = read_uint16_png(depth_png).astype(np.float32) / 256  # 0 = sky
         self.depth = torch.from_numpy(depth)[None, None]
@@ -341,11 +342,11 @@ def test_true_depth_and_pose_warp_the_next_frame_onto_the_target(world):
     target, source, T = world.image(2), world.image(3), world.target_to(3)
     depth = world.depth.clamp(min=1e-3)  # sky pixels are masked out below
     height, width = depth.shape[-2:]
-    grid = project(backproject(depth, world.inv_K), world.K, T, height, width)
+    grid = project(backproject(depth, world.camera.inv_K), world.camera.K, T, height, width)
     mask = (world.depth > 0) & (grid.abs() <= 1).all(dim=-1)[:, None]
     assert mask.float().mean() > 0.5
 
-    warped = warp(source, depth, T, world.K, world.inv_K)
+    warped = warp(source, depth, T, world.camera)
     error_warped = photometric_error(warped, target)[mask].mean()
     error_unwarped = photometric_error(source, target)[mask].mean()
     assert error_warped < 0.5 * error_unwarped
@@ -368,8 +369,7 @@ def test_monodepth2_loss_is_lower_for_the_true_disparity(world):
             target,
             [world.image(1), world.image(3)],
             [world.target_to(1), world.target_to(3)],
-            world.K,
-            world.inv_K,
+            world.camera,
             pyramid(target),
             min_depth=min_depth,
             max_depth=max_depth,

@@ -2,8 +2,9 @@
 
 Conventions, as in Monodepth2:
 
-- Intrinsics ``K`` and ``inv_K`` are 4x4 in **pixels** of the image being warped, with pixel
-  centres at integer coordinates (column ``u`` = 0..W-1, row ``v`` = 0..H-1).
+- A ``PinholeCamera`` holds a batch's intrinsics at one resolution: ``K`` and ``inv_K``, 4x4 in
+  **pixels** of the image being warped, with pixel centres at integer coordinates (column ``u`` =
+  0..W-1, row ``v`` = 0..H-1). The primitives ``backproject`` and ``project`` take the matrices.
 - A pose ``T`` (4x4) maps points from the target camera's coordinates to the source camera's
   (x right, y down, z forward; translation in the depth's units, metres for metric depth).
 - Sampling grids are normalised to [-1, 1] with the ``align_corners=True`` convention (the corner
@@ -14,6 +15,8 @@ Every function works on any device and floating dtype; pixel grids are built per
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import TypeVar
 
 import numpy as np
@@ -25,6 +28,7 @@ from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
 from hybriddepth.errors import DataError
 
 __all__ = [
+    "PinholeCamera",
     "backproject",
     "disp_to_depth",
     "post_process_disparity",
@@ -118,6 +122,29 @@ def transformation_from_parameters(
     return translation_matrix(translation) @ rotation
 
 
+@dataclass(frozen=True)
+class PinholeCamera:
+    """The intrinsics of a batch of images at one resolution (as vidar's and kornia's cameras):
+    ``K`` (B, 4, 4) in pixels of that resolution, and its inverse ``inv_K``."""
+
+    K: Tensor
+    inv_K: Tensor
+
+    @classmethod
+    def from_K(cls, K: Tensor) -> PinholeCamera:
+        """The camera of (B, 4, 4) pixel intrinsics ``K``, its inverse computed."""
+        return cls(K, torch.linalg.inv(K))
+
+    @classmethod
+    def from_batch(cls, batch: Mapping[str, Tensor], scale: int) -> PinholeCamera:
+        """The camera of a dataset batch (``"K"``/``"inv_K"``, (B, S, 4, 4)) at pyramid ``scale``."""
+        return cls(batch["K"][:, scale], batch["inv_K"][:, scale])
+
+    def to(self, *args, **kwargs) -> PinholeCamera:
+        """Both matrices moved or cast as ``Tensor.to`` does."""
+        return PinholeCamera(self.K.to(*args, **kwargs), self.inv_K.to(*args, **kwargs))
+
+
 def backproject(depth: Tensor, inv_K: Tensor) -> Tensor:
     """Lifts every pixel to a homogeneous 3-D point in the camera's coordinates.
 
@@ -156,15 +183,14 @@ def project(points: Tensor, K: Tensor, T: Tensor, height: int, width: int) -> Te
     return pixels / size * 2.0 - 1.0
 
 
-def warp(source: Tensor, depth: Tensor, T: Tensor, K: Tensor, inv_K: Tensor) -> Tensor:
+def warp(source: Tensor, depth: Tensor, T: Tensor, camera: PinholeCamera) -> Tensor:
     """Synthesises the target view by sampling the source image at the target's reprojection.
 
     Args:
         source: (B, C, H, W) source image.
         depth: (B, 1, H, W) target depth.
         T: (B, 4, 4) target camera -> source camera transform.
-        K: (B, 4, 4) intrinsics in pixels of (H, W) (shared by both views).
-        inv_K: (B, 4, 4) inverse of ``K``.
+        camera: intrinsics in pixels of (H, W) (shared by both views).
 
     Returns:
         (B, C, H, W) source resampled into the target view; pixels that project outside the
@@ -175,7 +201,7 @@ def warp(source: Tensor, depth: Tensor, T: Tensor, K: Tensor, inv_K: Tensor) -> 
             f"source {tuple(source.shape)} and depth {tuple(depth.shape)} must share (H, W)"
         )
     height, width = depth.shape[-2:]
-    grid = project(backproject(depth, inv_K), K, T, height, width)
+    grid = project(backproject(depth, camera.inv_K), camera.K, T, height, width)
     # align_corners=True matches how project() normalises. Monodepth2 omits the flag and so,
     # on PyTorch >= 1.3, samples with False: a half-pixel misregistration we do not reproduce.
     return F.grid_sample(source, grid, padding_mode="border", align_corners=True)

@@ -11,6 +11,7 @@ from hybriddepth.data import kitti
 from hybriddepth.data.io import read_uint16_png
 from hybriddepth.data.synthetic import generate_world, resolve_config
 from hybriddepth.errors import ConfigError
+from hybriddepth.geometry import PinholeCamera
 from hybriddepth.models.matching import (
     DepthBinTracker,
     confidence_mask,
@@ -88,8 +89,7 @@ def frames(tmp_path_factory) -> dict:
     return {
         "current": sample["color"][2][0],
         "previous": sample["color"][2][1],
-        "K": sample["K"][2],
-        "inv_K": sample["inv_K"][2],
+        "camera": PinholeCamera(sample["K"][2:3], sample["inv_K"][2:3]),
         "pose": torch.from_numpy(pose).float(),
         "depth": depth[2::4, 2::4],  # the stride-4 grid's pixel centres
     }
@@ -100,8 +100,7 @@ def _match(frames: dict, pose: torch.Tensor, bins: torch.Tensor):
         frames["current"][None],
         frames["previous"][None, None],
         pose[None, None],
-        frames["K"][None],
-        frames["inv_K"][None],
+        frames["camera"],
         bins,
     )
 
@@ -156,13 +155,12 @@ def test_missing_values_take_the_pixels_largest_cost(frames):
 # --- the multi-frame nets ---------------------------------------------------------------------
 
 
-def _intrinsics(batch: int, height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _camera(batch: int, height: int, width: int) -> PinholeCamera:
     """KITTI's normalised intrinsics in pixels of a (height, width) grid."""
     K = torch.eye(4)
     K[0, 0], K[0, 2] = 0.58 * width, 0.5 * width
     K[1, 1], K[1, 2] = 1.92 * height, 0.5 * height
-    K = K.expand(batch, 4, 4).clone()
-    return K, torch.linalg.inv(K)
+    return PinholeCamera.from_K(K.expand(batch, 4, 4).clone())
 
 
 def test_the_encoders_split_into_stem_and_trunk_without_changing_the_features():
@@ -191,7 +189,7 @@ def test_a_multi_frame_net_honours_the_depth_net_contract(name):
     net = create_depth_net(name).eval()
     assert is_multi_frame(name) and not is_multi_frame("monodepth2_tiny")
     images = torch.rand(2, 3, 64, 192)
-    K, inv_K = _intrinsics(2, 16, 48)
+    camera = _camera(2, 16, 48)
     with torch.no_grad():
         alone = net(images)
         disps, matching = net.forward_matching(images)
@@ -199,10 +197,10 @@ def test_a_multi_frame_net_honours_the_depth_net_contract(name):
             s: (2, 1, 64 // 2**s, 192 // 2**s) for s in range(4)
         }
         # no lookups is the zero cost volume: every pose zero gives the same disparities
-        zero = net(images, torch.rand(2, 1, 3, 64, 192), torch.zeros(2, 1, 4, 4), K, inv_K)
+        zero = net(images, torch.rand(2, 1, 3, 64, 192), torch.zeros(2, 1, 4, 4), camera)
         pose = torch.eye(4).expand(2, 1, 4, 4).clone()
         pose[..., 2, 3] = -0.3  # the camera moved forward
-        moved = net(images, torch.rand(2, 1, 3, 64, 192), pose, K, inv_K)
+        moved = net(images, torch.rand(2, 1, 3, 64, 192), pose, camera)
     assert all(torch.equal(alone[s], disps[s]) and torch.equal(alone[s], zero[s]) for s in alone)
     assert not torch.equal(alone[0], moved[0])
     assert matching.confidence.shape == (2, 16, 48) and float(matching.confidence.max()) == 0
@@ -288,27 +286,27 @@ def test_the_evaluation_modes_match_as_the_reference_does():
     torch.manual_seed(0)
     net = create_depth_net("manydepth_tiny").eval()
     images, lookups = torch.rand(2, 3, 64, 192), torch.rand(2, 1, 3, 64, 192)
-    K, inv_K = _intrinsics(2, 16, 48)
+    camera = _camera(2, 16, 48)
     with torch.no_grad():
         zero = infer_with_lookups(
-            net, _FixedPose(), images, lookups, K, inv_K, mode="zero_cost_volume"
+            net, _FixedPose(), images, lookups, camera, mode="zero_cost_volume"
         )
-        previous = infer_with_lookups(net, _FixedPose(), images, lookups, K, inv_K)
+        previous = infer_with_lookups(net, _FixedPose(), images, lookups, camera)
         static = infer_with_lookups(
-            net, _FixedPose(), images, lookups, K, inv_K, mode="static_camera"
+            net, _FixedPose(), images, lookups, camera, mode="static_camera"
         )
         same = infer_with_lookups(
-            net, _FixedPose(), images, images[:, None], K, inv_K, mode="previous"
+            net, _FixedPose(), images, images[:, None], camera, mode="previous"
         )
         absent = infer_with_lookups(
-            net, _FixedPose(), images, lookups, K, inv_K, torch.tensor([[False], [True]])
+            net, _FixedPose(), images, lookups, camera, torch.tensor([[False], [True]])
         )
     assert torch.equal(zero[0], net(images)[0])
     assert not torch.equal(previous[0], zero[0])
     assert torch.equal(static[0], same[0])  # the current frame as the lookup
     assert torch.equal(absent[0][0], zero[0][0]) and torch.equal(absent[0][1], previous[0][1])
     with pytest.raises(ConfigError, match="matching mode"):
-        infer_with_lookups(net, _FixedPose(), images, lookups, K, inv_K, mode="future")
+        infer_with_lookups(net, _FixedPose(), images, lookups, camera, mode="future")
 
 
 @pytest.mark.slow
@@ -321,11 +319,11 @@ def test_full_size_multi_frame_nets_match_the_previous_frame_at_640x192(name, st
     assert net.reduce[0].in_channels == stem_channels + 96
     assert net.reduce[0].out_channels == stem_channels
     images, lookups = torch.rand(1, 3, 192, 640), torch.rand(1, 1, 3, 192, 640)
-    K, inv_K = _intrinsics(1, 48, 160)
+    camera = _camera(1, 48, 160)
     pose = torch.eye(4)[None, None].clone()
     pose[..., 2, 3] = -0.2
     with torch.no_grad():
-        disps, matching = net.forward_matching(images, lookups, pose, K, inv_K)
+        disps, matching = net.forward_matching(images, lookups, pose, camera)
     assert {s: tuple(d.shape) for s, d in disps.items()} == {
         s: (1, 1, 192 // 2**s, 640 // 2**s) for s in range(4)
     }
@@ -337,7 +335,7 @@ def test_the_cost_volume_stays_float32_under_bf16_autocast(frames):
     # under autocast the bins and the geometry would otherwise be rounded to bf16
     bins = depth_bins(1.0, 80.0, 96, "inverse")
     current, previous = frames["current"].bfloat16(), frames["previous"].bfloat16()
-    args = (frames["pose"][None, None], frames["K"][None], frames["inv_K"][None], bins)
+    args = (frames["pose"][None, None], frames["camera"], bins)
     exact = cost_volume(current[None].float(), previous[None, None].float(), *args)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         mixed = cost_volume(current[None], previous[None, None], *args)

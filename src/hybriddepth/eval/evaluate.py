@@ -23,7 +23,7 @@ from hybriddepth.data.kitti import (
 from hybriddepth.errors import ConfigError, DataError, check_choice
 from hybriddepth.eval.pose import evaluate_pose_snippets
 from hybriddepth.eval.protocol import evaluate_depth_maps, get_protocol
-from hybriddepth.geometry import transformation_from_parameters
+from hybriddepth.geometry import PinholeCamera, transformation_from_parameters
 from hybriddepth.inference.loading import LoadedModel, load_model
 from hybriddepth.models.matching import MATCHING_MODES, MATCHING_SCALE
 
@@ -62,8 +62,7 @@ def predict_disparities(
             disp = model.disparity(
                 images,
                 batch["color"][0][:, 1:].to(device),
-                batch["K"][:, MATCHING_SCALE].to(device),
-                batch["inv_K"][:, MATCHING_SCALE].to(device),
+                PinholeCamera.from_batch(batch, MATCHING_SCALE).to(device),
                 None if present is None else present[:, 1:].to(device),
                 mode,
             )

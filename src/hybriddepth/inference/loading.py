@@ -27,7 +27,7 @@ from hybriddepth.checkpoint import (
     read_card,
 )
 from hybriddepth.errors import CheckpointError, ConfigError
-from hybriddepth.geometry import post_process_disparity
+from hybriddepth.geometry import PinholeCamera, post_process_disparity
 from hybriddepth.inference.bundle import BUNDLE_CONFIG, read_bundle
 from hybriddepth.models.matching import infer_with_lookups, lookup_frame_ids
 
@@ -61,8 +61,7 @@ class LoadedModel:
         self,
         images: Tensor,
         lookups: Tensor | None = None,
-        K: Tensor | None = None,
-        inv_K: Tensor | None = None,
+        camera: PinholeCamera | None = None,
         present: Tensor | None = None,
         mode: str = "previous",
         post_process: bool = False,
@@ -70,7 +69,7 @@ class LoadedModel:
         """The scale-0 sigmoid disparity (B, 1, H, W) of (B, 3, H, W) images at the net's size.
 
         A multi-frame net also takes its ``lookups`` (B, L, 3, H, W), frames -1, ..., -L, with
-        ``K``/``inv_K`` (B, 4, 4) in pixels of its matching grid, ``present`` (B, L) (False: the
+        the ``camera`` of its matching grid (pixels of it), ``present`` (B, L) (False: the
         frame does not exist and is skipped) and the matching ``mode`` (``infer_with_lookups``).
         ``post_process`` averages with the prediction of the mirrored image (single-frame nets).
         """
@@ -78,7 +77,7 @@ class LoadedModel:
             disp = self.net(images)[0]
         else:
             disp = infer_with_lookups(
-                self.net, self.pose_net, images, lookups, K, inv_K, present, mode
+                self.net, self.pose_net, images, lookups, camera, present, mode
             )[0]
         if post_process:
             disp = post_process_disparity(disp, self.net(images.flip(-1))[0].flip(-1))

@@ -32,7 +32,7 @@ from hybriddepth.checkpoint import parse_device
 from hybriddepth.constants import STEREO_SCALE_FACTOR
 from hybriddepth.data.kitti import DEFAULT_INTRINSICS, pixel_intrinsics
 from hybriddepth.errors import ConfigError
-from hybriddepth.geometry import disp_to_depth
+from hybriddepth.geometry import PinholeCamera, disp_to_depth
 from hybriddepth.inference.inputs import ImageLike, to_tensor
 from hybriddepth.inference.loading import LoadedModel, load_model
 from hybriddepth.models.matching import MATCHING_SCALE
@@ -163,10 +163,10 @@ class DepthPredictor:
             ]
         ).to(self.device)
 
-    def _matching_intrinsics(
+    def _matching_camera(
         self, intrinsics: dict[str, float | bool] | None, sizes: list[tuple[int, int]]
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, 4, 4) K and its inverse in pixels of the net's stride-4 grid, per image."""
+    ) -> PinholeCamera:
+        """The camera of each image in pixels of the net's stride-4 grid."""
         grid_w, grid_h = self.width // 2**MATCHING_SCALE, self.height // 2**MATCHING_SCALE
         matrices = []
         for height, width in sizes:
@@ -177,8 +177,9 @@ class DepthPredictor:
                     fx, cx, fy, cy = fx / width, cx / width, fy / height, cy / height
                 normalised = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
             matrices.append(pixel_intrinsics(normalised, grid_w, grid_h))
-        K = torch.from_numpy(np.stack(matrices))
-        return K.float().to(self.device), torch.linalg.inv(K).float().to(self.device)
+        return PinholeCamera.from_K(torch.from_numpy(np.stack(matrices))).to(
+            self.device, torch.float32
+        )
 
     @torch.inference_mode()
     def _infer_tensors(
@@ -210,8 +211,8 @@ class DepthPredictor:
                 ]
             )
             sizes = [tuple(t.shape[-2:]) for t in tensors]
-            K, inv_K = self._matching_intrinsics(intrinsics, sizes)
-            disp = self.model.disparity(x, frames, K, inv_K, present)
+            camera = self._matching_camera(intrinsics, sizes)
+            disp = self.model.disparity(x, frames, camera, present)
         results = []
         for t, d in zip(tensors, disp, strict=True):
             height, width = t.shape[-2:]

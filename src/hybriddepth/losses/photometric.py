@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
-from hybriddepth.geometry import disp_to_depth, warp
+from hybriddepth.geometry import PinholeCamera, disp_to_depth, warp
 
 _SSIM_C1 = 0.01**2
 _SSIM_C2 = 0.03**2
@@ -143,8 +143,7 @@ def monodepth2_loss(
     target: Tensor,
     sources: Sequence[Tensor],
     poses: Sequence[Tensor],
-    K: Tensor,
-    inv_K: Tensor,
+    camera: PinholeCamera,
     target_pyramid: Mapping[int, Tensor],
     min_depth: float = MIN_DEPTH,
     max_depth: float = MAX_DEPTH,
@@ -164,8 +163,7 @@ def monodepth2_loss(
         target: (B, 3, H, W) un-augmented target frame in [0, 1].
         sources: Un-augmented source frames, each (B, 3, H, W).
         poses: One (B, 4, 4) target camera -> source camera transform per source.
-        K: (B, 4, 4) intrinsics in pixels of (H, W).
-        inv_K: (B, 4, 4) inverse of ``K``.
+        camera: intrinsics in pixels of (H, W).
         target_pyramid: Scale s -> (B, 3, H/2^s, W/2^s) un-augmented target, for smoothness.
         min_depth: Depth at disparity 1 (the depth unit of ``poses``' translations).
         max_depth: Depth at disparity 0.
@@ -186,7 +184,7 @@ def monodepth2_loss(
     terms = {}
     for scale, disp in sorted(disps.items()):
         _, warped, reprojection = _reproject(
-            disp, target, sources, poses, K, inv_K, min_depth, max_depth
+            disp, target, sources, poses, camera, min_depth, max_depth
         )
         per_pixel, warp_chosen = min_reprojection(reprojection, identity, generator)
         terms[scale] = _ScaleTerms(
@@ -223,8 +221,7 @@ def manydepth_loss(
     target: Tensor,
     sources: Sequence[Tensor],
     poses: Sequence[Tensor],
-    K: Tensor,
-    inv_K: Tensor,
+    camera: PinholeCamera,
     target_pyramid: Mapping[int, Tensor],
     min_depth: float = MIN_DEPTH,
     max_depth: float = MAX_DEPTH,
@@ -259,7 +256,7 @@ def manydepth_loss(
     fraction, warped_0 = None, []
     for scale, disp in sorted(disps.items()):
         depth, warped, errors = _reproject(
-            disp, target, sources, poses, K, inv_K, min_depth, max_depth
+            disp, target, sources, poses, camera, min_depth, max_depth
         )
         depths[scale] = depth
         reprojection = errors.min(dim=1, keepdim=True).values
@@ -307,15 +304,14 @@ def _reproject(
     target: Tensor,
     sources: Sequence[Tensor],
     poses: Sequence[Tensor],
-    K: Tensor,
-    inv_K: Tensor,
+    camera: PinholeCamera,
     min_depth: float,
     max_depth: float,
 ) -> tuple[Tensor, list[Tensor], Tensor]:
     """One scale's view synthesis: the disparity upsampled to the target's size as depth
     (B, 1, H, W), every source warped by it, and their photometric errors (B, S, H, W)."""
     _, depth = disp_to_depth(_upsample(disp, target), min_depth, max_depth)
-    warped = [warp(src, depth, T, K, inv_K) for src, T in zip(sources, poses, strict=True)]
+    warped = [warp(src, depth, T, camera) for src, T in zip(sources, poses, strict=True)]
     return depth, warped, torch.cat([photometric_error(w, target) for w in warped], dim=1)
 
 

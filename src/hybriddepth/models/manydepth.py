@@ -9,7 +9,7 @@ map, DINO and the fusion on the current frame (the authors' variant keeps DINO f
 ``dino_trainable="none"``).
 
 A multi-frame net honours the depth-net contract, ``net(images) -> {scale: disparity}``, with an
-empty cost volume (the reference's "zero cost volume"); ``net(images, lookups, poses, K, inv_K)``
+empty cost volume (the reference's "zero cost volume"); ``net(images, lookups, poses, camera)``
 matches the lookup frames, and ``forward_matching`` also returns what the training needs.
 """
 
@@ -22,6 +22,7 @@ import torch
 from torch import Tensor, nn
 
 from hybriddepth.errors import ConfigError
+from hybriddepth.geometry import PinholeCamera
 from hybriddepth.models.contract import NUM_SCALES, network_input
 from hybriddepth.models.hybrid import HybridDepthNet, align_decode, hybrid_rn50_vitb14, hybrid_tiny
 from hybriddepth.models.matching import (
@@ -77,19 +78,17 @@ class MultiFrameDepthNet(nn.Module, abc.ABC):
         images: Tensor,
         lookups: Tensor | None = None,
         poses: Tensor | None = None,
-        K: Tensor | None = None,
-        inv_K: Tensor | None = None,
+        camera: PinholeCamera | None = None,
     ) -> dict[int, Tensor]:
         """{scale: disparity} of ``images``; see ``forward_matching`` for the arguments."""
-        return self.forward_matching(images, lookups, poses, K, inv_K)[0]
+        return self.forward_matching(images, lookups, poses, camera)[0]
 
     def forward_matching(
         self,
         images: Tensor,
         lookups: Tensor | None = None,
         poses: Tensor | None = None,
-        K: Tensor | None = None,
-        inv_K: Tensor | None = None,
+        camera: PinholeCamera | None = None,
     ) -> tuple[dict[int, Tensor], Matching]:
         """Disparities and the matching, from the current frames and their lookup frames.
 
@@ -97,7 +96,7 @@ class MultiFrameDepthNet(nn.Module, abc.ABC):
             images: (B, 3, H, W) current frames in [0, 1].
             lookups: (B, L, 3, H, W) previous frames, or None for an empty cost volume.
             poses: (B, L, 4, 4) current camera -> lookup camera; all-zero marks a missing frame.
-            K, inv_K: (B, 4, 4) intrinsics in pixels of the stride-4 grid (H/4, W/4).
+            camera: intrinsics in pixels of the stride-4 grid (H/4, W/4).
         """
         images = network_input(images, self.input_multiple, type(self).__name__)
         stem_maps = self.stem(images)
@@ -109,11 +108,11 @@ class MultiFrameDepthNet(nn.Module, abc.ABC):
                 cost = current.new_zeros(batch, self.num_depth_bins, height, width)
                 missing = torch.ones_like(cost)
             else:
-                if poses is None or K is None or inv_K is None:
-                    raise ValueError("lookup frames need their poses, K and inv_K")
+                if poses is None or camera is None:
+                    raise ValueError("lookup frames need their poses and camera")
                 flat = self.stem(lookups.flatten(0, 1).contiguous())[-1]
                 cost, missing = cost_volume(
-                    current, flat.unflatten(0, lookups.shape[:2]), poses, K, inv_K, bins
+                    current, flat.unflatten(0, lookups.shape[:2]), poses, camera, bins
                 )
             confidence = confidence_mask(cost, missing)
         lowest = lowest_cost_depth(cost, bins)

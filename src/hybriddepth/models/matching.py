@@ -27,7 +27,12 @@ import torch
 from torch import Tensor, nn
 
 from hybriddepth.errors import ConfigError, check_choice
-from hybriddepth.geometry import backproject, project, transformation_from_parameters
+from hybriddepth.geometry import (
+    PinholeCamera,
+    backproject,
+    project,
+    transformation_from_parameters,
+)
 
 if TYPE_CHECKING:
     from hybriddepth.models.manydepth import MultiFrameDepthNet
@@ -87,7 +92,7 @@ class DepthBinTracker(nn.Module):
 
 
 def cost_volume(
-    current: Tensor, lookups: Tensor, poses: Tensor, K: Tensor, inv_K: Tensor, bins: Tensor
+    current: Tensor, lookups: Tensor, poses: Tensor, camera: PinholeCamera, bins: Tensor
 ) -> tuple[Tensor, Tensor]:
     """Matching costs of the current features against warped lookup features at every depth.
 
@@ -96,7 +101,7 @@ def cost_volume(
         lookups: (B, L, C, h, w) features of the lookup frames.
         poses: (B, L, 4, 4) current camera -> lookup camera transforms; an all-zero pose marks a
             missing lookup frame (the start of a sequence), which is skipped.
-        K, inv_K: (B, 4, 4) intrinsics in pixels of the (h, w) feature grid, and their inverse.
+        camera: intrinsics in pixels of the (h, w) feature grid.
         bins: (D,) hypothesised depths.
 
     Returns:
@@ -107,14 +112,14 @@ def cost_volume(
         frame measured, whose cost is set to the pixel's largest cost.
     """
     with torch.autocast(current.device.type, enabled=False):  # geometry and costs in float32
-        return _cost_volume(current.float(), lookups.float(), poses.float(), K, inv_K, bins)
+        return _cost_volume(current.float(), lookups.float(), poses.float(), camera, bins)
 
 
-def _cost_volume(current, lookups, poses, K, inv_K, bins) -> tuple[Tensor, Tensor]:
+def _cost_volume(current, lookups, poses, camera, bins) -> tuple[Tensor, Tensor]:
     batch, num_lookups, _, height, width = lookups.shape
     num_bins = len(bins)
     depths = bins.to(current)[:, None, None, None].expand(num_bins, 1, height, width)
-    K, inv_K = K.float(), inv_K.float()
+    K, inv_K = camera.K.float(), camera.inv_K.float()
     edge = int(BORDER)
     inner = torch.zeros(height, width, device=current.device, dtype=current.dtype)
     inner[edge:-edge, edge:-edge] = 1.0
@@ -223,8 +228,7 @@ def infer_with_lookups(
     pose_net: nn.Module,
     images: Tensor,
     lookups: Tensor,
-    K: Tensor,
-    inv_K: Tensor,
+    camera: PinholeCamera,
     present: Tensor | None = None,
     mode: str = "previous",
 ) -> dict[int, Tensor]:
@@ -232,7 +236,7 @@ def infer_with_lookups(
 
     Args:
         images: (B, 3, H, W) current frames; lookups: (B, L, 3, H, W) frames -1, ..., -L.
-        K, inv_K: (B, 4, 4) intrinsics in pixels of the stride-4 grid.
+        camera: intrinsics in pixels of the stride-4 grid.
         present: (B, L) False where a lookup frame does not exist (it is skipped: zero pose).
         mode: "previous" (match the lookups), "zero_cost_volume" (all poses zero: single-frame
             mode) or "static_camera" (the current frame as every lookup).
@@ -243,7 +247,7 @@ def infer_with_lookups(
     poses = lookup_poses(pose_net, images, lookups, present)
     if mode == "zero_cost_volume":
         poses = torch.zeros_like(poses)
-    return net(images, lookups, poses, K, inv_K)
+    return net(images, lookups, poses, camera)
 
 
 class Matching(NamedTuple):

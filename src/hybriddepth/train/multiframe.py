@@ -33,6 +33,7 @@ import torch.nn.functional as F
 
 from hybriddepth.checkpoint import POSE_FILE, load_network_into, load_stage1, resolve_network_file
 from hybriddepth.errors import ConfigError
+from hybriddepth.geometry import PinholeCamera
 from hybriddepth.losses import manydepth_loss
 from hybriddepth.models import create_depth_net, is_multi_frame
 from hybriddepth.models.matching import (
@@ -212,8 +213,7 @@ class MultiFrameDepthTask(SelfSupervisedDepthTask):
         common = dict(
             target=target,
             sources=sources,
-            K=batch["K"][:, 0],
-            inv_K=batch["inv_K"][:, 0],
+            camera=PinholeCamera.from_batch(batch, 0),
             target_pyramid={s: color[s][:, 0] for s in teacher_disps},
             min_depth=model.min_depth,
             max_depth=model.max_depth,
@@ -228,8 +228,7 @@ class MultiFrameDepthTask(SelfSupervisedDepthTask):
             color_aug[0][:, 0],
             lookups,
             lookup_poses_,
-            batch["K"][:, MATCHING_SCALE],
-            batch["inv_K"][:, MATCHING_SCALE],
+            PinholeCamera.from_batch(batch, MATCHING_SCALE),
         )
         size = target.shape[-2:]
         mask = torch.ones_like(target[:, :1])

@@ -14,7 +14,7 @@ from hybriddepth.config import ModelConfig, OptimConfig, RunConfig, config_from_
 from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
 from hybriddepth.errors import ConfigError, check_choice
 from hybriddepth.eval import evaluate_depth_maps, get_protocol
-from hybriddepth.geometry import transformation_from_parameters
+from hybriddepth.geometry import PinholeCamera, transformation_from_parameters
 from hybriddepth.losses import monodepth2_loss
 from hybriddepth.models import create_depth_net, create_pose_net
 from hybriddepth.train.data import dataset_frame_ids
@@ -105,8 +105,7 @@ class SelfSupervisedDepthTask(L.LightningModule):
             color[0][:, 0],
             sources,
             poses,
-            batch["K"][:, 0],
-            batch["inv_K"][:, 0],
+            PinholeCamera.from_batch(batch, 0),
             {s: color[s][:, 0] for s in disps},
             min_depth=model.min_depth,
             max_depth=model.max_depth,
