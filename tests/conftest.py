@@ -48,3 +48,11 @@ def relabel():
         return path
 
     return write
+
+
+@pytest.fixture(scope="session")
+def bad_input_env(tmp_path_factory, write_depth_net, relabel):
+    """The read-only inputs of the bad-input matrix (``support.bad_inputs.Env``)."""
+    from support.bad_inputs import build_env
+
+    return build_env(tmp_path_factory.mktemp("bad_inputs"), write_depth_net, relabel)

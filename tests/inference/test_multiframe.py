@@ -42,7 +42,7 @@ from hybriddepth.inference import (
 from hybriddepth.models import is_multi_frame
 from hybriddepth.train.run import train
 
-INTRINSICS = Path(__file__).parent / "fixtures" / "real" / "sequence_intrinsics.json"
+INTRINSICS = Path(__file__).parents[1] / "fixtures" / "real" / "sequence_intrinsics.json"
 MODES = ("previous", "zero_cost_volume", "static_camera", "teacher")
 
 

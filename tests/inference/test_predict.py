@@ -31,7 +31,7 @@ from hybriddepth.inference import (
 from hybriddepth.inference.outputs import PNG16_SCALE
 from hybriddepth.models import create_depth_net, create_pose_net, list_depth_nets
 
-REAL = Path(__file__).parent / "fixtures" / "real"
+REAL = Path(__file__).parents[1] / "fixtures" / "real"
 KITTI_LIKE = REAL / "kitti_like_test_image.jpg"
 SOURCE = REAL / "sequence_source.jpg"
 TARGET = REAL / "sequence_target.jpg"

@@ -20,7 +20,7 @@ from hybriddepth.inference.predictor import DepthPredictor
 from hybriddepth.inference.serve import build_app, estimate, serve
 from hybriddepth.models import create_depth_net
 
-IMAGE = Path(__file__).parent / "fixtures" / "real" / "kitti_like_test_image.jpg"
+IMAGE = Path(__file__).parents[1] / "fixtures" / "real" / "kitti_like_test_image.jpg"
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = [
     "--no-sandbox",
