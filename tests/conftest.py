@@ -8,6 +8,13 @@ os.environ.setdefault(
 import pytest
 
 
+def pytest_collection_modifyitems(items):
+    """Every test not marked e2e or slow is a unit test (see pyproject's markers)."""
+    for item in items:
+        if not any(item.get_closest_marker(m) for m in ("e2e", "slow")):
+            item.add_marker(pytest.mark.unit)
+
+
 @pytest.fixture(scope="session")
 def write_depth_net():
     """``write(path, name, kwargs=None, **card) -> net``: a random-weight depth net (seed 0) saved

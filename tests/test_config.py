@@ -66,11 +66,34 @@ _FINE_ONLY_OPTIONS |= {"num_depth_bins", "binning"}  # the multi-frame nets'
 _SINGLE_FRAME = {"manydepth_hybrid": "hybrid_rn50_vitb14", "manydepth_hybrid_tiny": "hybrid_tiny"}
 
 
-@pytest.mark.parametrize("preset", FINE_PRESETS)
+def _init_from(preset: str) -> str | None:
+    return load_config(preset).model.init_from
+
+
+STAGED_PRESETS = [p for p in FINE_PRESETS if _init_from(p) is not None]
+# Hybrid-depth presets that start without a stage-1 run, on purpose: the "w/o co" ablation and the
+# tiny nets of the tests and the quick demo.
+UNSTAGED_HYBRID_PRESETS = {
+    "demo_hybrid_wo_co",
+    "monodepth2_hybrid_wo_co",
+    "hybrid_tiny",
+    "manydepth_hybrid_tiny",
+}
+
+
+def test_a_hybrid_preset_starts_from_stage_1_unless_it_is_meant_not_to():
+    unstaged = {
+        p
+        for p in FINE_PRESETS
+        if _init_from(p) is None and "hybrid" in load_config(p).model.depth_net
+    }
+    assert unstaged == UNSTAGED_HYBRID_PRESETS
+    assert len(STAGED_PRESETS) >= 10
+
+
+@pytest.mark.parametrize("preset", STAGED_PRESETS)
 def test_fine_presets_start_from_a_coarse_run_of_the_same_encoder(preset):
     config = load_config(preset)
-    if config.model.init_from is None:
-        return
     name = coarse_run_name(config.model.init_from)
     assert name, config.model.init_from
     coarse = load_config(name, kind=CoarseConfig)
@@ -478,6 +501,7 @@ def test_config_from_dict_checks_like_load_config():
         config_from_dict({"optim": {"epochs": "many"}})
 
 
+@pytest.mark.e2e
 def test_the_config_module_imports_no_deep_learning_library():
     """Reading a config must not pull in torch, timm or open_clip (seconds of start-up)."""
     import subprocess

@@ -4,6 +4,10 @@ import re
 import shutil
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.e2e  # runs of the commands, end to end
+
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 

@@ -266,6 +266,7 @@ def test_tusimple_labels_follow_the_painted_lines(world):
                     assert depth[y, round(x)] == pytest.approx(z, rel=0.05)
 
 
+@pytest.mark.e2e
 def test_cli_synth_then_export_gt(tmp_path):
     out = tmp_path / "w"
     assert main(["synth", "--preset", "tiny", "--out", str(out), "--frames", "3"]) == 0
@@ -279,6 +280,7 @@ def test_cli_synth_then_export_gt(tmp_path):
     assert (dense[0] > 0).mean() > 0.5
 
 
+@pytest.mark.e2e
 def test_bad_world_config_is_refused(capsys):
     with pytest.raises(ConfigError, match="drives=2"):
         resolve_config("tiny", drives=2)

@@ -162,6 +162,7 @@ def test_onnx_matches_torch(request, which: str, batch: int) -> None:
     np.testing.assert_allclose(found, expected, atol=1e-4, rtol=0)
 
 
+@pytest.mark.e2e
 def test_the_cli_export_refuses_stage1_and_pose_files(tmp_path: Path, capsys) -> None:
     stage1 = save_stage1(
         tmp_path / "stage1.safetensors", create_depth_net("hybrid_tiny").stage1_modules(), {}

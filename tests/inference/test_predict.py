@@ -540,6 +540,7 @@ def _bad_image(path: Path) -> Path:
     return path
 
 
+@pytest.mark.e2e
 def test_cli_predict_writes_every_format(mono_file: Path, tmp_path: Path, capsys) -> None:
     out = tmp_path / "out"
     inputs = list(REAL_SIZES)
@@ -578,6 +579,7 @@ def test_cli_predict_writes_every_format(mono_file: Path, tmp_path: Path, capsys
     )
 
 
+@pytest.mark.e2e
 def test_cli_predict_takes_globs_and_folders(mono_file: Path, tmp_path: Path) -> None:
     folder = tmp_path / "images"
     folder.mkdir()
@@ -598,6 +600,7 @@ def test_cli_predict_takes_globs_and_folders(mono_file: Path, tmp_path: Path) ->
     assert np.load(tmp_path / "f" / "b_depth.npy").shape == REAL_SIZES[SOURCE]
 
 
+@pytest.mark.e2e
 def test_cli_predict_skips_bad_inputs_and_exits_1(mono_file: Path, tmp_path: Path, capsys) -> None:
     bad = _bad_image(tmp_path / "broken.jpg")
     missing = tmp_path / "missing.jpg"
@@ -618,6 +621,7 @@ def test_cli_predict_skips_bad_inputs_and_exits_1(mono_file: Path, tmp_path: Pat
     assert "not found" in err and "no file matches" in err
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize(
     ("options", "words"),
     [
@@ -641,6 +645,7 @@ def test_cli_predict_refuses_bad_options_with_exit_2(
     assert not (tmp_path / "out").exists() or not os.listdir(tmp_path / "out")
 
 
+@pytest.mark.e2e
 def test_cli_predict_refuses_a_wrong_checkpoint_with_exit_2(tmp_path: Path, capsys) -> None:
     code = _predict("--checkpoint", tmp_path / "nothing", KITTI_LIKE, "--out", tmp_path / "out")
     assert code == 2
@@ -663,6 +668,7 @@ def _write_video(path: Path, frames: int = 3) -> Path:
     return path
 
 
+@pytest.mark.e2e
 def test_cli_predict_a_video_frame_by_frame(mono_file: Path, tmp_path: Path) -> None:
     video = _write_video(tmp_path / "drive.mp4")
     out = tmp_path / "out"
@@ -674,6 +680,7 @@ def test_cli_predict_a_video_frame_by_frame(mono_file: Path, tmp_path: Path) -> 
         assert np.load(out / f"drive_00000{k}_depth.npy").shape == (64, 96)
 
 
+@pytest.mark.e2e
 def test_cli_predict_gives_duplicate_stems_distinct_names(mono_file: Path, tmp_path: Path) -> None:
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
@@ -701,6 +708,7 @@ def test_to_tensor_scales_uint8_and_keeps_floats() -> None:
     np.testing.assert_array_equal(tensor[:, 0, 0].numpy(), [0.25, 0.5, 0.75])
 
 
+@pytest.mark.e2e
 def test_a_file_whose_name_looks_like_a_pattern_is_read_as_itself(
     mono_file: Path, tmp_path: Path
 ) -> None:
@@ -711,6 +719,7 @@ def test_a_file_whose_name_looks_like_a_pattern_is_read_as_itself(
     assert os.listdir(out) == ["frame[1]_depth.npy"]
 
 
+@pytest.mark.e2e
 def test_a_video_file_without_a_video_stream_is_skipped(
     mono_file: Path, tmp_path: Path, capsys
 ) -> None:

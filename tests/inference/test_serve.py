@@ -20,6 +20,8 @@ from hybriddepth.inference.predictor import DepthPredictor
 from hybriddepth.inference.serve import build_app, estimate, serve
 from hybriddepth.models import create_depth_net
 
+pytestmark = pytest.mark.e2e  # runs of the commands, end to end
+
 IMAGE = Path(__file__).parents[1] / "fixtures" / "real" / "kitti_like_test_image.jpg"
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = [

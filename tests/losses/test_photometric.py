@@ -213,18 +213,21 @@ def test_monodepth2_loss_without_automask_uses_every_pixel():
     generator = torch.Generator().manual_seed(6)
     target = smooth_texture(generator)
     K = torch.tensor([[[16.0, 0, 15.5, 0], [0, 16.0, 7.5, 0], [0, 0, 1, 0], [0, 0, 0, 1]]])
+    source = smooth_texture(generator)
     out = monodepth2_loss(
         {0: torch.full((1, 1, 16, 32), 0.5)},
         target,
-        [smooth_texture(generator)],
+        [source],
         [torch.eye(4)[None]],
         PinholeCamera.from_K(K),
         {0: target},
         automask=False,
     )
     assert out["automask_fraction"].item() == 1.0
-    # Identity pose: the warp is the source itself, and the loss its photometric error.
-    expected = photometric_error(out["warped"][0], target).mean()
+    # Identity pose: the warp is the source itself, and the loss its photometric error; both
+    # expected values come from the source, not from what the loss warped.
+    torch.testing.assert_close(out["warped"][0], source, atol=1e-5, rtol=0)
+    expected = photometric_error(source, target).mean()
     torch.testing.assert_close(out["photometric"], expected)
 
 

@@ -53,7 +53,17 @@ def test_the_registries_hold_the_documented_nets():
     assert {"posenet_r18", "posenet_tiny"} <= set(list_pose_nets())
 
 
-@pytest.mark.parametrize("name", list_depth_nets())
+def _full_size_towers(name: str) -> bool:
+    return "hybrid" in name and not name.endswith("_tiny")  # CLIP RN50 and DINOv2 ViT-B
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        pytest.param(n, marks=pytest.mark.slow) if _full_size_towers(n) else n
+        for n in list_depth_nets()
+    ],
+)
 def test_depth_net_forward_backward(name):
     torch.manual_seed(0)
     batch, height, width = _batch(name), HEIGHT, WIDTH
@@ -219,6 +229,7 @@ print("ok")
 """
 
 
+@pytest.mark.e2e
 def test_channels_last_inputs_train_without_corrupting_the_heap():
     """PyTorch 2.14's CPU backward of some strided convolutions of channels-last activations
     aborts the process ("double free or corruption"): the nets make their input contiguous. Run

@@ -13,6 +13,8 @@ from hybriddepth.models import create_depth_net
 from hybriddepth.train import train
 from hybriddepth.train.multiframe import MultiFrameDepthTask
 
+pytestmark = pytest.mark.e2e  # runs of the commands, end to end
+
 # monodepth2_hybrid_authors' net options on the tiny net (its own token count)
 STAGE2 = (
     "{align: concat, align_scale: 100.0, text_norm: frobenius, fusion: authors, "

@@ -19,7 +19,7 @@ from hybriddepth.train.coarse import CoarseDepthTask, LanePatchDataModule, train
 from hybriddepth.train.task import SelfSupervisedDepthTask
 
 # One worker for the module: its tests share the stage-1 run, which each worker would train again.
-pytestmark = pytest.mark.xdist_group("coarse_stage")
+pytestmark = [pytest.mark.e2e, pytest.mark.xdist_group("coarse_stage")]
 
 
 @pytest.fixture(scope="module")
@@ -126,7 +126,6 @@ def test_init_from_problems_are_clear(world, stage1, tmp_path):
     "override, message",
     [
         ("loss.intramodal=cosine", r"loss\.intramodal='cosine': choose one of"),
-        ("loss.language_weight=0.0", None),  # fine alone ("w/ L_i")
         ("model.prompt_order=upside_down", r"prompt_order='upside_down'"),
         ("model.rank_words=[far]", r"at least 2 rank words"),
         ("model.depth_net=monodepth2_tiny", r"has none \(model\.depth_net must be hybrid"),
@@ -140,11 +139,17 @@ def test_init_from_problems_are_clear(world, stage1, tmp_path):
 def test_bad_coarse_config_values_stop_naming_the_key(world, tmp_path, override, message):
     overrides = [override] + (["model.depth_args={}"] if "monodepth2" in override else [])
     config = _coarse(world, tmp_path, *overrides)
-    if message is None:
-        CoarseDepthTask(config_to_dict(config))
-        return
     with pytest.raises(ConfigError, match=message):
         CoarseDepthTask(config_to_dict(config))
+
+
+@pytest.mark.parametrize("weights", ["loss.language_weight=0.0", "loss.intramodal_weight=0.0"])
+def test_one_loss_weight_zero_is_a_valid_ablation(world, tmp_path, weights):
+    """The "w/ L_i" and "w/ L_c" rows: one loss alone builds a task that computes that loss."""
+    config = _coarse(world, tmp_path, weights)
+    task = CoarseDepthTask(config_to_dict(config))
+    assert (task.config.loss.language_weight == 0) == ("language" in weights)
+    assert (task.config.loss.intramodal_weight == 0) == ("intramodal" in weights)
 
 
 def test_both_loss_weights_zero_is_refused(world, tmp_path):

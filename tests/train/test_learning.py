@@ -96,7 +96,7 @@ def _check_learnt(before: dict, run: Path, world: dict) -> None:
 
 
 # One worker runs the module: its tests share the world and the stereo run.
-pytestmark = pytest.mark.xdist_group("learning")
+pytestmark = [pytest.mark.e2e, pytest.mark.xdist_group("learning")]
 
 
 @pytest.mark.slow

@@ -15,6 +15,8 @@ from hybriddepth.errors import ConfigError
 from hybriddepth.train.multiframe import MultiFrameDepthTask
 from hybriddepth.train.run import train
 
+pytestmark = pytest.mark.e2e  # runs of the commands, end to end
+
 
 def _checkpoint(path: Path) -> dict:
     return torch.load(path, map_location="cpu", weights_only=True)

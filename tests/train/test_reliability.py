@@ -13,6 +13,8 @@ from hybriddepth.config import load_config
 from hybriddepth.errors import TrainingError
 from hybriddepth.train.run import train
 
+pytestmark = pytest.mark.e2e  # runs of the commands, end to end
+
 
 def _losses(run: Path) -> list[float]:
     return _losses_of(run / "csv/version_0/metrics.csv")

@@ -13,6 +13,8 @@ from hybriddepth.errors import ConfigError, DataError
 from hybriddepth.eval import evaluate_checkpoint
 from hybriddepth.train.task import SelfSupervisedDepthTask
 
+pytestmark = pytest.mark.e2e  # runs of the commands, end to end
+
 
 def test_train_cli_writes_run_directory_and_resumes(world_paths, tmp_path):
     run = tmp_path / "run"
