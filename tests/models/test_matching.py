@@ -142,6 +142,27 @@ def test_a_missing_lookup_frame_is_skipped(frames):
     assert bool(missing[..., :2, :].all()) and bool(missing[..., :, -2:].all())
 
 
+def test_the_cost_volume_measures_exactly_the_pixels_two_inside_every_border():
+    """Constant features, the lookup one higher, one depth bin (2 m) and a pose that moves every
+    pixel by half a pixel right and down (fx * t / z = 8 * 0.125 / 2): each pixel of the current
+    grid lands well inside the lookup, so what is measured is the reference's mask of the current
+    frame alone: rows and columns 2 .. n-3, at a cost of exactly 1."""
+    height, width = 8, 10
+    current = torch.full((1, 3, height, width), 0.3)
+    camera = PinholeCamera.from_K(
+        torch.tensor([[[8.0, 0, 4.5, 0], [0, 8.0, 3.5, 0], [0, 0, 1, 0], [0, 0, 0, 1]]])
+    )
+    pose = torch.eye(4)
+    pose[0, 3] = pose[1, 3] = 0.125
+    cost, missing = cost_volume(
+        current, (current + 1)[:, None], pose[None, None], camera, torch.tensor([2.0])
+    )
+    measured = torch.zeros(height, width, dtype=torch.bool)
+    measured[2 : height - 2, 2 : width - 2] = True
+    assert torch.equal(missing[0, 0] == 0, measured)
+    torch.testing.assert_close(cost[0, 0][measured], torch.ones(int(measured.sum())))
+
+
 def test_missing_values_take_the_pixels_largest_cost(frames):
     bins = depth_bins(1.0, 80.0, 96, "inverse")
     cost, missing = _match(frames, frames["pose"], bins)

@@ -1,0 +1,220 @@
+"""Does the suite catch a broken core? Deliberate faults in the geometry, the losses, the metrics,
+the evaluation protocol and the cost volume, each run against the tests of its module.
+
+    .venv/bin/python tests/mutation_check.py [--only NAME ...] [--json OUT]
+
+Each mutant replaces one exact snippet of one file (a sign, an off-by-one border, swapped
+arguments, a wrong constant) in a copy of ``src/``; the tests named for it then run on that copy
+(``PYTHONPATH`` puts it first) and must fail. The unmutated copy runs the same tests first and must
+pass, so a mutant counts as caught only when the fault is what fails. The score is caught /
+mutants; the script exits 1 when a mutant survives.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass(frozen=True)
+class Mutant:
+    name: str
+    file: str  # under src/hybriddepth/
+    original: str  # must occur exactly once in the file
+    mutated: str
+    tests: tuple[str, ...]  # pytest node ids or files, relative to the repository
+
+
+GEOMETRY = ("tests/test_geometry.py", "tests/losses/test_photometric.py")
+LOSSES = ("tests/losses/test_photometric.py",)
+METRICS = ("tests/eval/test_metrics.py", "tests/eval/test_protocol.py")
+MATCHING = ("tests/models/test_matching.py",)
+
+MUTANTS = (
+    Mutant(
+        "project: grid offset sign",
+        "geometry.py",
+        "return pixels / size * 2.0 - 1.0",
+        "return pixels / size * 2.0 + 1.0",
+        GEOMETRY,
+    ),
+    Mutant(
+        "backproject: transposed inverse intrinsics",
+        "geometry.py",
+        "rays = inv_K[:, :3, :3] @ _pixel_coordinates",
+        "rays = inv_K[:, :3, :3].transpose(1, 2) @ _pixel_coordinates",
+        GEOMETRY,
+    ),
+    Mutant(
+        "disp_to_depth: depth range swapped",
+        "geometry.py",
+        "scaled_disp = min_disp + (max_disp - min_disp) * disp",
+        "scaled_disp = max_disp + (min_disp - max_disp) * disp",
+        GEOMETRY,
+    ),
+    Mutant(
+        "inverted pose: translation sign",
+        "geometry.py",
+        "return rotation.transpose(1, 2) @ translation_matrix(-translation)",
+        "return rotation.transpose(1, 2) @ translation_matrix(translation)",
+        GEOMETRY,
+    ),
+    Mutant(
+        "warp: zero padding instead of the border",
+        "geometry.py",
+        'padding_mode="border", align_corners=True)',
+        'padding_mode="zeros", align_corners=True)',
+        GEOMETRY,
+    ),
+    Mutant(
+        "warp: target and source swapped in project",
+        "geometry.py",
+        "grid = project(backproject(depth, camera.inv_K), camera.K, T, height, width)",
+        "grid = project(backproject(depth, camera.inv_K), camera.K, torch.linalg.inv(T), height, width)",
+        GEOMETRY,
+    ),
+    Mutant(
+        "warp: the result rolled by 3 pixels",
+        "geometry.py",
+        'return F.grid_sample(source, grid, padding_mode="border", align_corners=True)',
+        'return F.grid_sample(source, grid, padding_mode="border", align_corners=True).roll(3, -1)',
+        GEOMETRY,
+    ),
+    Mutant(
+        "photometric error: SSIM and L1 weights swapped",
+        "losses/photometric.py",
+        "return alpha * structural + (1 - alpha) * l1",
+        "return (1 - alpha) * structural + alpha * l1",
+        LOSSES,
+    ),
+    Mutant(
+        "SSIM: C2 constant off by a square",
+        "losses/photometric.py",
+        "_SSIM_C2 = 0.03**2",
+        "_SSIM_C2 = 0.03",
+        LOSSES,
+    ),
+    Mutant(
+        "smoothness: differences two pixels apart",
+        "losses/photometric.py",
+        "return (x[..., :, :-1] - x[..., :, 1:]).abs(), (x[..., :-1, :] - x[..., 1:, :]).abs()",
+        "return (x[..., :, :-2] - x[..., :, 2:]).abs(), (x[..., :-1, :] - x[..., 1:, :]).abs()",
+        LOSSES,
+    ),
+    Mutant(
+        "auto-mask: the identity error left out of the minimum",
+        "losses/photometric.py",
+        "combined = torch.cat([identity + noise * _TIE_BREAK_STD, reprojection], dim=1)",
+        "combined = torch.cat([identity + 1e3, reprojection], dim=1)",
+        LOSSES,
+    ),
+    Mutant(
+        "abs_rel divided by the prediction",
+        "eval/metrics.py",
+        '"abs_rel": float(np.mean(np.abs(diff) / g)),',
+        '"abs_rel": float(np.mean(np.abs(diff) / p)),',
+        METRICS,
+    ),
+    Mutant(
+        "a2 threshold off by one power",
+        "eval/metrics.py",
+        '"a2": float(np.mean(ratio < 1.25**2)),',
+        '"a2": float(np.mean(ratio < 1.25**3)),',
+        METRICS,
+    ),
+    Mutant(
+        "median scaling ratio inverted",
+        "eval/protocol.py",
+        "ratio = float(np.median(gt) / np.median(pred))",
+        "ratio = float(np.median(pred) / np.median(gt))",
+        METRICS,
+    ),
+    Mutant(
+        "Garg crop: one row short",
+        "eval/protocol.py",
+        "crop[top:bottom, left:right] = True",
+        "crop[top + 1 : bottom, left:right] = True",
+        METRICS,
+    ),
+    Mutant(
+        "cost volume: inner border one pixel narrower",
+        "models/matching.py",
+        "inner[edge:-edge, edge:-edge] = 1.0",
+        "inner[edge + 1 : -edge, edge:-edge] = 1.0",
+        MATCHING,
+    ),
+    Mutant(
+        "cost volume: the highest cost taken for the lowest",
+        "models/matching.py",
+        "return bins.to(cost.device)[costs.argmin(1)]",
+        "return bins.to(cost.device)[costs.argmax(1)]",
+        MATCHING,
+    ),
+    Mutant(
+        "motion mask: 50% instead of 100%",
+        "models/matching.py",
+        "return ((matching_depth - teacher_depth) / teacher_depth < 1.0) & (",
+        "return ((matching_depth - teacher_depth) / teacher_depth < 0.5) & (",
+        MATCHING,
+    ),
+)
+
+
+def run_tests(src: Path, tests: tuple[str, ...]) -> tuple[bool, float]:
+    """Whether ``tests`` pass with ``src`` as the package source, and how long they took."""
+    env = {**os.environ, "PYTHONPATH": str(src), "HF_HUB_OFFLINE": "1"}
+    command = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests]
+    start = time.perf_counter()
+    done = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True)
+    return done.returncode == 0, time.perf_counter() - start
+
+
+def check(mutant: Mutant, workdir: Path) -> dict:
+    src = workdir / "src"
+    shutil.rmtree(src, ignore_errors=True)
+    shutil.copytree(ROOT / "src", src, ignore=shutil.ignore_patterns("*.egg-info", "__pycache__"))
+    target = src / "hybriddepth" / mutant.file
+    text = target.read_text()
+    count = text.count(mutant.original)
+    if count != 1:
+        raise SystemExit(f"{mutant.name}: the snippet occurs {count} times in {mutant.file}")
+    baseline, _ = run_tests(src, mutant.tests)
+    if not baseline:
+        raise SystemExit(f"{mutant.name}: {mutant.tests} fail without the mutation")
+    target.write_text(text.replace(mutant.original, mutant.mutated))
+    passed, seconds = run_tests(src, mutant.tests)
+    return {"mutant": mutant.name, "file": mutant.file, "caught": not passed, "seconds": seconds}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--only", nargs="*", help="names (substrings) of the mutants to run")
+    parser.add_argument("--json", type=Path, help="write the results here")
+    args = parser.parse_args()
+    chosen = [m for m in MUTANTS if not args.only or any(o in m.name for o in args.only)]
+    results = []
+    with tempfile.TemporaryDirectory(prefix="mutants-") as workdir:
+        for mutant in chosen:
+            result = check(mutant, Path(workdir))
+            results.append(result)
+            verdict = "caught" if result["caught"] else "SURVIVED"
+            print(f"{verdict:8}  {mutant.file:24}  {mutant.name}  ({result['seconds']:.0f} s)")
+    caught = sum(r["caught"] for r in results)
+    print(f"score: {caught}/{len(results)} mutants caught")
+    if args.json:
+        args.json.write_text(json.dumps({"caught": caught, "mutants": results}, indent=2) + "\n")
+    return 0 if caught == len(results) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
