@@ -9,7 +9,6 @@ import ast
 import json
 from typing import Any
 
-import pytest
 import torch
 from safetensors.torch import save_file
 
@@ -26,12 +25,9 @@ from hybriddepth.train.run import start_run
 from support.bad_inputs import (
     SRC,
     TINY_CARD,
-    Case,
     case,
-    cases_of,
-    check_case,
-    check_matrix,
     cli,
+    matrix_tests,
     predictor,
     start_teacher,
     task,
@@ -287,16 +283,11 @@ case(
 )
 
 
-CATEGORIES = {"checkpoint"}
-
-
-def test_the_matrix_covers_every_kind_of_input_here() -> None:
-    check_matrix(CATEGORIES, 31)
-
-
-@pytest.mark.parametrize("case", cases_of(*CATEGORIES), ids=lambda c: c.id)
-def test_a_bad_input_gets_a_specific_helpful_message(case: Case, bad_input_env, tmp_path) -> None:
-    check_case(case, bad_input_env, tmp_path)
+# the module's part of the matrix: its categories and how many cases they hold
+(
+    test_the_matrix_covers_every_kind_of_input_here,
+    test_a_bad_input_gets_a_specific_helpful_message,
+) = matrix_tests({"checkpoint"}, 31)
 
 
 # --- nothing unpickles ------------------------------------------------------------------------

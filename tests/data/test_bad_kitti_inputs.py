@@ -8,7 +8,6 @@ import re
 import shutil
 
 import numpy as np
-import pytest
 
 from hybriddepth.data.kitti import (
     KittiOdomDataset,
@@ -25,16 +24,13 @@ from support.bad_inputs import (
     DECODE,
     DRIVE,
     RESTORE,
-    Case,
     case,
-    cases_of,
-    check_case,
-    check_matrix,
     cli,
     edit_calib,
     frame_file,
     label_line,
     labels,
+    matrix_tests,
     png_bytes,
     predictor,
     raw_dataset,
@@ -312,13 +308,8 @@ def _(tmp, env):
     )
 
 
-CATEGORIES = {"lidar", "calib", "split", "image"}
-
-
-def test_the_matrix_covers_every_kind_of_input_here() -> None:
-    check_matrix(CATEGORIES, 30)
-
-
-@pytest.mark.parametrize("case", cases_of(*CATEGORIES), ids=lambda c: c.id)
-def test_a_bad_input_gets_a_specific_helpful_message(case: Case, bad_input_env, tmp_path) -> None:
-    check_case(case, bad_input_env, tmp_path)
+# the module's part of the matrix: its categories and how many cases they hold
+(
+    test_the_matrix_covers_every_kind_of_input_here,
+    test_a_bad_input_gets_a_specific_helpful_message,
+) = matrix_tests({"lidar", "calib", "split", "image"}, 30)

@@ -4,19 +4,14 @@ The machinery and the shared inputs are in ``support/bad_inputs.py``."""
 
 from __future__ import annotations
 
-import pytest
-
 from hybriddepth.data.lanes import LanePatchDataset
 from hybriddepth.data.tusimple import TuSimpleDataset, read_tusimple_labels
 from hybriddepth.errors import DataError
 from support.bad_inputs import (
-    Case,
     case,
-    cases_of,
-    check_case,
-    check_matrix,
     label_line,
     labels,
+    matrix_tests,
     png_bytes,
     write,
 )
@@ -99,13 +94,8 @@ def _(tmp, env):
     LanePatchDataset(tmp, labels(tmp, label_line()), 64, 192)
 
 
-CATEGORIES = {"tusimple"}
-
-
-def test_the_matrix_covers_every_kind_of_input_here() -> None:
-    check_matrix(CATEGORIES, 12)
-
-
-@pytest.mark.parametrize("case", cases_of(*CATEGORIES), ids=lambda c: c.id)
-def test_a_bad_input_gets_a_specific_helpful_message(case: Case, bad_input_env, tmp_path) -> None:
-    check_case(case, bad_input_env, tmp_path)
+# the module's part of the matrix: its categories and how many cases they hold
+(
+    test_the_matrix_covers_every_kind_of_input_here,
+    test_a_bad_input_gets_a_specific_helpful_message,
+) = matrix_tests({"tusimple"}, 12)

@@ -4,17 +4,12 @@ The machinery and the shared inputs are in ``support/bad_inputs.py``."""
 
 from __future__ import annotations
 
-import pytest
-
 from hybriddepth.errors import ConfigError, DataError
 from support.bad_inputs import (
-    Case,
     case,
-    cases_of,
-    check_case,
-    check_matrix,
     cli,
     evaluate,
+    matrix_tests,
     write,
 )
 
@@ -110,13 +105,8 @@ case("evaluate/batch-size-zero", ConfigError, r"--batch-size 0: give 1 or more")
 )
 
 
-CATEGORIES = {"evaluate"}
-
-
-def test_the_matrix_covers_every_kind_of_input_here() -> None:
-    check_matrix(CATEGORIES, 12)
-
-
-@pytest.mark.parametrize("case", cases_of(*CATEGORIES), ids=lambda c: c.id)
-def test_a_bad_input_gets_a_specific_helpful_message(case: Case, bad_input_env, tmp_path) -> None:
-    check_case(case, bad_input_env, tmp_path)
+# the module's part of the matrix: its categories and how many cases they hold
+(
+    test_the_matrix_covers_every_kind_of_input_here,
+    test_a_bad_input_gets_a_specific_helpful_message,
+) = matrix_tests({"evaluate"}, 12)

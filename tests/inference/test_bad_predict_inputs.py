@@ -5,19 +5,14 @@ The machinery and the shared inputs are in ``support/bad_inputs.py``."""
 
 from __future__ import annotations
 
-import pytest
-
 from hybriddepth.errors import ConfigError, DataError
 from hybriddepth.inference import DepthPredictor, predict_files, read_intrinsics
 from support.bad_inputs import (
     DECODE,
-    Case,
     case,
-    cases_of,
-    check_case,
-    check_matrix,
     cli,
     intrinsics,
+    matrix_tests,
     predict_cli,
     write,
 )
@@ -150,13 +145,8 @@ case("predict/bad-device", ConfigError, r"--device 'tpu9': not a device")(
 )
 
 
-CATEGORIES = {"intrinsics", "predict"}
-
-
-def test_the_matrix_covers_every_kind_of_input_here() -> None:
-    check_matrix(CATEGORIES, 21)
-
-
-@pytest.mark.parametrize("case", cases_of(*CATEGORIES), ids=lambda c: c.id)
-def test_a_bad_input_gets_a_specific_helpful_message(case: Case, bad_input_env, tmp_path) -> None:
-    check_case(case, bad_input_env, tmp_path)
+# the module's part of the matrix: its categories and how many cases they hold
+(
+    test_the_matrix_covers_every_kind_of_input_here,
+    test_a_bad_input_gets_a_specific_helpful_message,
+) = matrix_tests({"intrinsics", "predict"}, 21)

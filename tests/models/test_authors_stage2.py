@@ -14,6 +14,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from hybriddepth.geometry import PinholeCamera
 from hybriddepth.models import create_depth_net, create_pose_net
 from hybriddepth.models.dpt_head import DepthAnythingHead
 from hybriddepth.models.towers import DinoTower
@@ -608,7 +609,7 @@ def test_multi_frame_net_with_the_authors_head():
     pose[..., 2, 3] = -0.3  # the camera moved forward
     with torch.no_grad():
         alone = net(images)
-        moved = net(images, lookups, pose, K, torch.linalg.inv(K))
+        moved = net(images, lookups, pose, PinholeCamera.from_K(K))
     for out in (alone, moved):
         assert sorted(out) == [0] and out[0].shape == (1, 1, 224, 448)
         assert torch.isfinite(out[0]).all() and float(out[0].min()) >= 0

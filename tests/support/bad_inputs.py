@@ -286,6 +286,23 @@ def check_matrix(categories: set[str], minimum: int) -> None:
     assert len(mine) >= minimum
 
 
+def matrix_tests(categories: set[str], count: int):
+    """The two tests of a module's part of the matrix, to be bound to ``test_*`` names there: its
+    ``categories`` hold ``count`` cases (and ids are unique), and each case gets its message."""
+
+    def test_the_matrix_covers_every_kind_of_input_here() -> None:
+        check_matrix(categories, count)
+
+    @pytest.mark.parametrize("case", cases_of(*categories), ids=lambda c: c.id)
+    def test_a_bad_input_gets_a_specific_helpful_message(case: Case, bad_input_env, tmp_path):
+        check_case(case, bad_input_env, tmp_path)
+
+    return (
+        test_the_matrix_covers_every_kind_of_input_here,
+        test_a_bad_input_gets_a_specific_helpful_message,
+    )
+
+
 def check_case(case: Case, env: Env, tmp_path: Path) -> None:
     """Builds the bad input of ``case`` and checks the error class (or exit status) and message."""
     if isinstance(case.expect, int):  # the command: an exit status and its stderr

@@ -7,22 +7,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import pytest
-
 from hybriddepth.config import load_config
 from hybriddepth.errors import ConfigError
 from hybriddepth.train.data import make_loader
 from hybriddepth.train.multiframe import MultiFrameDepthTask
 from hybriddepth.train.run import make_trainer
 from support.bad_inputs import (
-    Case,
     Env,
     case,
-    cases_of,
-    check_case,
-    check_matrix,
     cli,
     coarse_task,
+    matrix_tests,
     task,
     write,
 )
@@ -426,13 +421,8 @@ for _key, _value, _want in (
     )
 
 
-CATEGORIES = {"config"}
-
-
-def test_the_matrix_covers_every_kind_of_input_here() -> None:
-    check_matrix(CATEGORIES, 69)
-
-
-@pytest.mark.parametrize("case", cases_of(*CATEGORIES), ids=lambda c: c.id)
-def test_a_bad_input_gets_a_specific_helpful_message(case: Case, bad_input_env, tmp_path) -> None:
-    check_case(case, bad_input_env, tmp_path)
+# the module's part of the matrix: its categories and how many cases they hold
+(
+    test_the_matrix_covers_every_kind_of_input_here,
+    test_a_bad_input_gets_a_specific_helpful_message,
+) = matrix_tests({"config"}, 69)
