@@ -147,6 +147,13 @@ def _cmd_export(args: argparse.Namespace) -> None:
     )
 
 
+def _cmd_import_weights(args: argparse.Namespace) -> None:
+    from hybriddepth.published import import_weights
+
+    written = import_weights(args.format, args.source, args.out)
+    print(f"wrote {args.out}: {', '.join(p.name for p in written)}")
+
+
 def _cmd_serve(args: argparse.Namespace) -> None:
     from hybriddepth.inference.serve import serve
 
@@ -319,6 +326,20 @@ def build_parser() -> argparse.ArgumentParser:
     bundle.add_argument("--out", required=True, help="bundle folder")
     bundle.add_argument("--onnx", action="store_true", help="also write model.onnx")
     bundle.set_defaults(func=_cmd_export)
+
+    imports = sub.add_parser(
+        "import-weights",
+        help="a published model (Monodepth2's, the Hybrid-depth authors') as a run directory",
+    )
+    imports.add_argument(
+        "--format",
+        required=True,
+        help="monodepth2 | hybrid-depth-authors (weights folders) | hybrid-depth-authors-stage1 "
+        "(their stage1.ckpt)",
+    )
+    imports.add_argument("source", help="the published weights folder (or the stage-1 file)")
+    imports.add_argument("--out", required=True, help="a new folder: the run directory to write")
+    imports.set_defaults(func=_cmd_import_weights)
 
     serve = sub.add_parser(
         "serve", help="a local web demo (Gradio): upload an image, see its depth"

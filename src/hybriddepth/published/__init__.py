@@ -1,0 +1,145 @@
+"""Published weights as our run directories: ``hybrid-depth import-weights``.
+
+``import_weights(format, source, out)`` reads a published folder or file (``formats``), maps
+every tensor onto our net (each source key lands once or is dropped for a stated reason, every
+target key is filled: ``mapping.KeyMap``), and writes into ``out`` what a training run would:
+``depth_net.safetensors`` and ``pose_net.safetensors`` with their network cards, or for a stage-1
+checkpoint ``stage1.safetensors`` (for ``model.init_from``), plus ``IMPORTED.md`` naming the
+source files, their SHA-256 and every dropped key. Nothing is unpickled (``reading``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+from hybriddepth.checkpoint import (
+    DEPTH_FILE,
+    POSE_FILE,
+    STAGE1_FILE,
+    NetworkCard,
+    atomic_write,
+    load_state,
+    save_network,
+    save_stage1,
+)
+from hybriddepth.errors import CheckpointError, ConfigError, check_choice
+from hybriddepth.published.formats import (
+    DEFAULT_DEPTH_RANGE,
+    Imported,
+    build_net,
+    read_authors,
+    read_authors_stage1,
+    read_monodepth2,
+)
+
+FORMATS = ("monodepth2", "hybrid-depth-authors", "hybrid-depth-authors-stage1")
+IMPORTED_FILE = "IMPORTED.md"
+_FOLDER_FORMATS = {"monodepth2": read_monodepth2, "hybrid-depth-authors": read_authors}
+
+
+def sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _check_out(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: a file, not a folder; give a new folder for the run")
+    if out.is_dir() and any(out.iterdir()):
+        raise ConfigError(f"--out {out}: not empty; give a new folder, so no run is overwritten")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConfigError(f"--out {out}: cannot be created ({err})") from err
+    if not os.access(out, os.W_OK):
+        raise ConfigError(f"--out {out}: not writable")
+
+
+def import_weights(format: str, source: str | os.PathLike, out: str | os.PathLike) -> list[Path]:
+    """Imports ``source`` (a folder, or the stage-1 file) of ``format`` into the new folder ``out``;
+    returns the files written."""
+    check_choice("--format", format, FORMATS)
+    source, out = Path(source), Path(out)
+    if format in _FOLDER_FORMATS and not source.is_dir():
+        raise CheckpointError(f"{source}: not a folder; --format {format} reads a weights folder")
+    if format not in _FOLDER_FORMATS and not source.is_file():
+        raise CheckpointError(f"{source}: not a file; --format {format} reads the stage1.ckpt")
+    _check_out(out)
+    if format in _FOLDER_FORMATS:
+        imported = _FOLDER_FORMATS[format](source)
+        written = _write_nets(out, imported)
+        files, dropped = imported.sources, imported.dropped
+        summary = [
+            f"{DEPTH_FILE}: {imported.depth_name} {imported.depth_options}, "
+            f"{imported.width}x{imported.height}, {imported.scale} depth"
+        ] + ([f"{POSE_FILE}: {imported.pose[0]} {imported.pose[1]}"] if imported.pose else [])
+    else:
+        name, options, groups, dropped, config = read_authors_stage1(source)
+        net = build_net("depth", name, options)
+        modules = net.stage1_modules()
+        for group, module in modules.items():
+            load_state(module, groups[group], str(source), f"the {group} of a {name}")
+        contents = {
+            "depth_net": name,
+            "depth_args": options,
+            "height": config.data.height,
+            "width": config.data.width,
+            "imported_from": source.name,
+        }
+        written = [save_stage1(out / STAGE1_FILE, modules, contents)]
+        files = [source]
+        summary = [f"{STAGE1_FILE}: the encoder and text tower of {name} {options}"]
+    report = out / IMPORTED_FILE
+    text = _report(format, files, summary, dropped)
+    atomic_write(report, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+    return [*written, report]
+
+
+def _write_nets(out: Path, imported: Imported) -> list[Path]:
+    low, high = DEFAULT_DEPTH_RANGE
+    common = dict(
+        height=imported.height,
+        width=imported.width,
+        min_depth=low,
+        max_depth=high,
+        scale=imported.scale,
+    )
+    net = build_net("depth", imported.depth_name, imported.depth_options)
+    load_state(net, imported.depth_state, "the imported depth net", imported.depth_name)
+    card = NetworkCard("depth", imported.depth_name, imported.depth_options, **common)
+    written = [save_network(out / DEPTH_FILE, net, card)]
+    if imported.pose:
+        name, options, state = imported.pose
+        pose = build_net("pose", name, options)
+        load_state(pose, state, "the imported pose net", name)
+        written.append(
+            save_network(out / POSE_FILE, pose, NetworkCard("pose", name, options, **common))
+        )
+    return written
+
+
+def _report(format: str, files: list[Path], summary: list[str], dropped: dict[str, str]) -> str:
+    lines = [
+        "# Imported weights",
+        "",
+        f"Format `{format}`, read by `hybrid-depth import-weights` without unpickling.",
+        "",
+        "| source file | SHA-256 |",
+        "| --- | --- |",
+        *(f"| `{f}` | `{sha256(f)}` |" for f in files),
+        "",
+        "Written:",
+        "",
+        *(f"- {line}" for line in summary),
+        "",
+        "Source tensors not imported (unused by the published network's forward):",
+        "",
+        *(f"- `{key}`: {why}" for key, why in dropped.items()),
+        "",
+    ]
+    return "\n".join(lines)

@@ -1,0 +1,262 @@
+"""The published layouts ``hybrid-depth import-weights`` reads, each as key maps onto our nets.
+
+- ``monodepth2``: a Monodepth2 weights folder (``mono_640x192`` ...): ``encoder.pth`` (a
+  torchvision ResNet under ``encoder.``, plus ``height``, ``width``, ``use_stereo``),
+  ``depth.pth`` (``decoder.<i>``: the convolutions in the order the decoder builds them) and,
+  where present, ``pose_encoder.pth`` and ``pose.pth``.
+- ``hybrid-depth-authors``: the authors' stage-2 folder (Monodepth2's file names; the encoder
+  holds ``dinov2.*``, ``clip.*``, ``clip_align_conv.*`` and one ``extra_tkns_learnables_depth.<i>``
+  per depth token; ``depth.pth`` the DPT head as ``depth_head.*``), built as the
+  ``monodepth2_hybrid_authors`` preset's net with the file's number of tokens.
+- ``hybrid-depth-authors-stage1``: the authors' Lightning ``stage1.ckpt`` (``model.*``), as a
+  stage-1 file of the ``coarse_authors`` preset's net, for ``model.init_from``.
+
+The facts (file contents, which tensors their forward uses) come from the published code and
+the authors' files' key listings; no published code is imported.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
+from hybriddepth.errors import CheckpointError
+from hybriddepth.models import create_depth_net, create_pose_net
+from hybriddepth.models.registry import without_weights
+from hybriddepth.models.weights import shapes
+from hybriddepth.published.mapping import KeyMap, State
+from hybriddepth.published.reading import read_archive_state_dict, read_torch_file
+
+ENCODER, DEPTH = "encoder.pth", "depth.pth"
+POSE_ENCODER, POSE = "pose_encoder.pth", "pose.pth"
+SIZE_KEYS = ("height", "width", "use_stereo")  # the plain values Monodepth2 saves with the encoder
+
+_FC = (r"encoder\.fc\.(weight|bias)", "torchvision's ImageNet classifier, unused by the encoder")
+
+
+def _monodepth2_decoder_renames() -> tuple[tuple[str, str], ...]:
+    """Monodepth2's ``decoder.<j>``: j = 0..9 the (upconv i, 0) and (upconv i, 1) blocks for
+    i = 4..0, then j = 10..13 the disparity convolutions of scales 0..3."""
+    renames = []
+    for j in range(10):
+        part = "up_in" if j % 2 == 0 else "up_out"
+        renames.append(
+            (rf"decoder\.{j}\.conv\.conv\.(weight|bias)", rf"decoder.{part}.{4 - j // 2}.conv.\1")
+        )
+    for s in range(4):
+        renames.append((rf"decoder\.{10 + s}\.conv\.(weight|bias)", rf"decoder.heads.{s}.\1"))
+    return tuple(renames)
+
+
+def _first_frame_pose(state: State) -> State:
+    """Monodepth2's pose decoder predicts 2 frames (12 channels) and its training reads only the
+    first (``axisangle[:, 0]``): our decoder keeps that frame's 6 output channels."""
+    state = dict(state)
+    for key in ("net.3.weight", "net.3.bias"):
+        if key in state and state[key].shape[0] == 12:
+            state[key] = state[key][:6]
+    return state
+
+
+MONODEPTH2_DEPTH = KeyMap(
+    renames=((r"encoder\.(.*)", r"encoder.body.\1"), *_monodepth2_decoder_renames()),
+    dropped=(_FC,),
+)
+MONODEPTH2_POSE = KeyMap(
+    renames=(
+        (r"encoder\.(.*)", r"encoder.body.\1"),
+        *((rf"net\.{i}\.(weight|bias)", rf"decoder.net.{2 * i}.\1") for i in range(4)),
+    ),
+    dropped=(_FC,),
+    prepare=_first_frame_pose,
+)
+
+
+def _stack_depth_tokens(state: State, prefix: str = "") -> State:
+    """The authors keep one (1, 512) parameter per depth token (``extra_tkns_learnables_depth.<i>``);
+    ours is one (N, 512) parameter, rows in token order."""
+    pattern = re.compile(rf"{re.escape(prefix)}extra_tkns_learnables_depth\.(\d+)")
+    tokens = {int(m.group(1)): v for k, v in state.items() if (m := pattern.fullmatch(k))}
+    if not tokens:
+        return dict(state)
+    if sorted(tokens) != list(range(len(tokens))):
+        raise CheckpointError(f"depth tokens {sorted(tokens)[:5]}...: not numbered 0..N-1")
+    out = {k: v for k, v in state.items() if not pattern.fullmatch(k)}
+    out[f"{prefix}extra_tkns_learnables_depth"] = torch.cat([tokens[i] for i in range(len(tokens))])
+    return out
+
+
+def _authors_encoder_renames(source: str, encoder: str, text: str) -> tuple[tuple[str, str], ...]:
+    """Their encoder's towers and fusion under ``source``, onto ours under ``encoder`` / ``text``."""
+    s = re.escape(source)
+    return (
+        (rf"{s}dinov2\.(.*)", rf"{encoder}dino.model.\1"),
+        (rf"{s}clip\.visual\.(.*)", rf"{encoder}clip.\1"),
+        (rf"{s}clip_align_conv\.(\d)\.(weight|bias)", rf"{encoder}clip_proj.\1.\2"),
+        (rf"{s}clip\.transformer\.(.*)", rf"{text}transformer.\1"),
+        (rf"{s}clip\.(positional_embedding|text_projection)", rf"{text}\1"),
+        (rf"{s}clip\.(token_embedding|ln_final)\.(weight|bias)", rf"{text}\1.\2"),
+    )
+
+
+def _authors_encoder_dropped(source: str) -> tuple[tuple[str, str], ...]:
+    s = re.escape(source)
+    return (
+        (rf"{s}dinov2\.mask_token", "DINOv2's mask token, used only in its own pretraining"),
+        (rf"{s}clip\.visual\.attnpool\..*", "CLIP's attention pool: the stage outputs are used"),
+        (rf"{s}clip\.logit_scale", "CLIP's contrastive temperature, unused by the depth net"),
+    )
+
+
+AUTHORS_DEPTH = KeyMap(
+    renames=(
+        *_authors_encoder_renames("", "encoder.", "prompts.text."),
+        (r"extra_tkns_learnables_depth", "prompts.tokens"),
+        (r"depth_head\.(.*)", r"decoder.\1"),
+    ),
+    dropped=(
+        *_authors_encoder_dropped(""),
+        (r"depth_head\.projects\.4\..*", "a fifth projection their DPT head never calls"),
+        (
+            r"depth_head\.scratch\.refinenet4\.resConfUnit1\..*",
+            "the first refinenet's skip unit, given no skip",
+        ),
+    ),
+    prepare=_stack_depth_tokens,
+)
+AUTHORS_STAGE1 = KeyMap(
+    renames=_authors_encoder_renames("model.", "encoder.", "text."),
+    dropped=(
+        *_authors_encoder_dropped("model."),
+        (r"model\.depth_head\..*", "stage 1's own decoder head, which stage 2 does not load"),
+    ),
+)
+
+
+@dataclass
+class Imported:
+    """What a format read: our nets with their registry names, options and input size."""
+
+    depth_name: str
+    depth_options: dict[str, Any]
+    depth_state: State
+    height: int
+    width: int
+    scale: str  # "metric" (stereo-trained) or "relative"
+    pose: tuple[str, dict[str, Any], State] | None  # (name, options, state)
+    dropped: dict[str, str]  # source file:key -> why
+    sources: list[Path]
+
+
+def build_net(kind: str, name: str, options: dict[str, Any]) -> nn.Module:
+    create = create_depth_net if kind == "depth" else create_pose_net
+    return create(name, **without_weights(options))
+
+
+def _mapped(keymap: KeyMap, source: State, net: nn.Module, what: str, dropped: dict) -> State:
+    state, drops = keymap.apply(source, shapes(net.state_dict()), what)
+    dropped.update({f"{what}: {k}": why for k, why in drops.items()})
+    return state
+
+
+def _sizes(path: Path, encoder: dict[str, Any]) -> tuple[int, int, bool]:
+    values = [encoder.pop(k, None) for k in SIZE_KEYS]
+    height, width, stereo = values
+    ok = all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in (height, width))
+    if not ok or not isinstance(stereo, bool):
+        raise CheckpointError(
+            f"{path}: expected the training size and stereo flag Monodepth2 saves with the encoder "
+            f"(height, width, use_stereo), found {dict(zip(SIZE_KEYS, values, strict=True))}"
+        )
+    return height, width, stereo
+
+
+def _tensors(path: Path, data: dict[str, Any]) -> State:
+    odd = [k for k, v in data.items() if not isinstance(v, torch.Tensor)]
+    if odd:
+        raise CheckpointError(f"{path}: non-tensor entries {odd[:5]} where tensors were expected")
+    return data
+
+
+def _pose(folder: Path, options: dict[str, Any], dropped: dict) -> tuple | None:
+    files = [folder / POSE_ENCODER, folder / POSE]
+    if not any(f.is_file() for f in files):
+        return None
+    source = {}
+    for file in files:
+        source.update(_tensors(file, read_torch_file(file)))
+    if "encoder.layer1.0.conv3.weight" in source:
+        raise CheckpointError(f"{files[0]}: a ResNet-50 pose encoder; only ResNet-18 ones are read")
+    net = build_net("pose", "posenet_r18", options)
+    return "posenet_r18", options, _mapped(MONODEPTH2_POSE, source, net, "pose net", dropped)
+
+
+def read_monodepth2(folder: Path) -> Imported:
+    encoder = read_torch_file(folder / ENCODER)
+    height, width, stereo = _sizes(folder / ENCODER, encoder)
+    source = {
+        **_tensors(folder / ENCODER, encoder),
+        **_tensors(folder / DEPTH, read_torch_file(folder / DEPTH)),
+    }
+    name = "monodepth2_r50" if "encoder.layer1.0.conv3.weight" in source else "monodepth2_r18"
+    dropped: dict[str, str] = {}
+    state = _mapped(MONODEPTH2_DEPTH, source, build_net("depth", name, {}), "depth net", dropped)
+    pose = _pose(folder, {}, dropped)
+    files = [folder / f for f in (ENCODER, DEPTH, POSE_ENCODER, POSE) if (folder / f).is_file()]
+    return Imported(
+        name, {}, state, height, width, "metric" if stereo else "relative", pose, dropped, files
+    )
+
+
+def read_authors(folder: Path) -> Imported:
+    from hybriddepth.config import load_config
+
+    preset = load_config("monodepth2_hybrid_authors").model
+    encoder = read_torch_file(folder / ENCODER)
+    height, width, stereo = _sizes(folder / ENCODER, encoder)
+    source = {
+        **_tensors(folder / ENCODER, encoder),
+        **_tensors(folder / DEPTH, read_torch_file(folder / DEPTH)),
+    }
+    tokens = sum(1 for k in source if k.startswith("extra_tkns_learnables_depth."))
+    options = {**without_weights(preset.depth_args), "num_tokens": tokens}
+    dropped: dict[str, str] = {}
+    net = build_net("depth", preset.depth_net, options)
+    state = _mapped(AUTHORS_DEPTH, source, net, "depth net", dropped)
+    pose = _pose(folder, dict(preset.pose_args), dropped)
+    files = [folder / f for f in (ENCODER, DEPTH, POSE_ENCODER, POSE) if (folder / f).is_file()]
+    scale = "metric" if stereo else "relative"
+    return Imported(preset.depth_net, options, state, height, width, scale, pose, dropped, files)
+
+
+def read_authors_stage1(path: Path) -> tuple[str, dict[str, Any], dict[str, State], dict, Any]:
+    """The authors' ``stage1.ckpt`` as our stage-1 groups: ``(net, options, {group: state},
+    dropped, config)``, the net and options those of the ``coarse_authors`` preset."""
+    from hybriddepth.config import CoarseConfig, load_config
+
+    config = load_config("coarse_authors", kind=CoarseConfig)
+    options = without_weights(config.model.depth_args)
+    net = build_net("depth", config.model.depth_net, options)
+    expected = {
+        f"{group}.{k}": v
+        for group, module in net.stage1_modules().items()
+        for k, v in shapes(module.state_dict()).items()
+    }
+    state, drops = AUTHORS_STAGE1.apply(read_archive_state_dict(path), expected, str(path))
+    groups: dict[str, State] = {}
+    for key, value in state.items():
+        group, _, rest = key.partition(".")
+        groups.setdefault(group, {})[rest] = value
+    return config.model.depth_net, options, groups, drops, config
+
+
+DEFAULT_DEPTH_RANGE = (
+    MIN_DEPTH,
+    MAX_DEPTH,
+)  # Monodepth2's and the authors' disp_to_depth(0.1, 100)

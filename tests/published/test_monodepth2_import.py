@@ -1,0 +1,335 @@
+"""A Monodepth2 weights folder imported: the files are written here in Monodepth2's layout (its
+key names and shapes written down as data, random weights, the plain values it saves with the
+encoder), and the imported nets must compute what Monodepth2's nets compute with those tensors,
+by a reference written here on torchvision's ResNet (the library Monodepth2 builds on)."""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+import torchvision
+
+from hybriddepth.checkpoint import DEPTH_FILE, POSE_FILE, read_card
+from hybriddepth.cli import main
+from hybriddepth.errors import CheckpointError, ConfigError
+from hybriddepth.inference import load_model
+from hybriddepth.published import IMPORTED_FILE, import_weights
+
+HEIGHT, WIDTH = 64, 192
+ENC = [64, 64, 128, 256, 512]  # Monodepth2's num_ch_enc for ResNet-18
+DEC = [16, 32, 64, 128, 256]  # its num_ch_dec
+
+
+def _decoder_layout() -> dict[str, tuple[int, ...]]:
+    """depth.pth: ``decoder.<j>`` in the order Monodepth2's DepthDecoder builds its convolutions:
+    (upconv i 0), (upconv i 1) for i = 4..0 (ConvBlock: ``.conv.conv``), then (dispconv s) for
+    s = 0..3 (Conv3x3: ``.conv``)."""
+    layout, j = {}, 0
+    for i in range(4, -1, -1):
+        c_in = ENC[-1] if i == 4 else DEC[i + 1]
+        layout[f"decoder.{j}.conv.conv.weight"] = (DEC[i], c_in, 3, 3)
+        layout[f"decoder.{j}.conv.conv.bias"] = (DEC[i],)
+        c_in = DEC[i] + (ENC[i - 1] if i > 0 else 0)
+        layout[f"decoder.{j + 1}.conv.conv.weight"] = (DEC[i], c_in, 3, 3)
+        layout[f"decoder.{j + 1}.conv.conv.bias"] = (DEC[i],)
+        j += 2
+    for s in range(4):
+        layout[f"decoder.{10 + s}.conv.weight"] = (1, DEC[s], 3, 3)
+        layout[f"decoder.{10 + s}.conv.bias"] = (1,)
+    return layout
+
+
+POSE_LAYOUT = {
+    "net.0.weight": (256, 512, 1, 1),
+    "net.0.bias": (256,),
+    "net.1.weight": (256, 256, 3, 3),
+    "net.1.bias": (256,),
+    "net.2.weight": (256, 256, 3, 3),
+    "net.2.bias": (256,),
+    "net.3.weight": (12, 256, 1, 1),  # two frames' poses; Monodepth2 reads the first
+    "net.3.bias": (12,),
+}
+
+
+def _resnet18_state(in_channels: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """torchvision's ResNet-18 (as Monodepth2's encoders hold it, classifier included), weights
+    and BatchNorm statistics random."""
+    net = torchvision.models.resnet18()
+    if in_channels != 3:
+        net.conv1 = torch.nn.Conv2d(in_channels, 64, 7, 2, 3, bias=False)
+    state = {}
+    for key, value in net.state_dict().items():
+        if value.is_floating_point():
+            value = torch.rand(value.shape, generator=generator) * 0.2 + (
+                0.5 if "running_var" in key else -0.1
+            )
+        state[f"encoder.{key}"] = value
+    return state
+
+
+def _random(layout: dict, generator: torch.Generator) -> dict[str, torch.Tensor]:
+    return {k: torch.randn(shape, generator=generator) * 0.05 for k, shape in layout.items()}
+
+
+def write_monodepth2_folder(folder: Path, stereo: bool = False, seed: int = 0) -> dict:
+    """The four files of a Monodepth2 weights folder; returns their contents."""
+    generator = torch.Generator().manual_seed(seed)
+    folder.mkdir(parents=True, exist_ok=True)
+    files = {
+        "encoder.pth": {
+            **_resnet18_state(3, generator),
+            "height": HEIGHT,
+            "width": WIDTH,
+            "use_stereo": stereo,
+        },
+        "depth.pth": _random(_decoder_layout(), generator),
+        "pose_encoder.pth": _resnet18_state(6, generator),
+        "pose.pth": _random(POSE_LAYOUT, generator),
+    }
+    for name, content in files.items():
+        torch.save(content, folder / name)
+    return files
+
+
+def _encoder_features(state: dict, images: torch.Tensor, in_channels: int) -> list[torch.Tensor]:
+    """Monodepth2's ResnetEncoder.forward on torchvision's ResNet: (x - 0.45) / 0.225, then
+    relu(bn1(conv1)), layer1(maxpool(.)), layer2, layer3, layer4."""
+    net = torchvision.models.resnet18()
+    if in_channels != 3:
+        net.conv1 = torch.nn.Conv2d(in_channels, 64, 7, 2, 3, bias=False)
+    net.load_state_dict(
+        {k[len("encoder.") :]: v for k, v in state.items() if k.startswith("encoder.")}
+    )
+    net.eval()
+    x = (images - 0.45) / 0.225
+    features = [net.relu(net.bn1(net.conv1(x)))]
+    features.append(net.layer1(net.maxpool(features[-1])))
+    for layer in (net.layer2, net.layer3, net.layer4):
+        features.append(layer(features[-1]))
+    return features
+
+
+def _conv3x3(x, state, key):
+    return F.conv2d(
+        F.pad(x, (1, 1, 1, 1), mode="reflect"), state[f"{key}.weight"], state[f"{key}.bias"]
+    )
+
+
+def reference_disparities(files: dict, images: torch.Tensor) -> dict[int, torch.Tensor]:
+    """Monodepth2's DepthDecoder.forward, from depth.pth's tensors."""
+    features = _encoder_features(files["encoder.pth"], images, 3)
+    state, x, out = files["depth.pth"], features[-1], {}
+    for n, i in enumerate(range(4, -1, -1)):
+        x = F.elu(_conv3x3(x, state, f"decoder.{2 * n}.conv.conv"))
+        x = [F.interpolate(x, scale_factor=2, mode="nearest")]
+        if i > 0:
+            x.append(features[i - 1])
+        x = F.elu(_conv3x3(torch.cat(x, 1), state, f"decoder.{2 * n + 1}.conv.conv"))
+        if i < 4:
+            out[i] = torch.sigmoid(_conv3x3(x, state, f"decoder.{10 + i}.conv"))
+    return out
+
+
+def reference_pose(files: dict, pair: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Monodepth2's pose encoder (6 input channels) and PoseDecoder(num_frames_to_predict_for=2),
+    frame 0 of its output, as its trainer reads it."""
+    feature = _encoder_features(files["pose_encoder.pth"], pair, 6)[-1]
+    state = files["pose.pth"]
+    x = F.relu(F.conv2d(feature, state["net.0.weight"], state["net.0.bias"]))
+    x = F.relu(F.conv2d(x, state["net.1.weight"], state["net.1.bias"], padding=1))
+    x = F.relu(F.conv2d(x, state["net.2.weight"], state["net.2.bias"], padding=1))
+    x = F.conv2d(x, state["net.3.weight"], state["net.3.bias"])
+    out = 0.01 * x.mean(3).mean(2).view(-1, 2, 1, 6)
+    return out[:, 0, :, :3], out[:, 0, :, 3:]
+
+
+@pytest.fixture(scope="module")
+def imported(tmp_path_factory) -> tuple[Path, Path, dict]:
+    root = tmp_path_factory.mktemp("monodepth2")
+    files = write_monodepth2_folder(root / "mono_192x64")
+    import_weights("monodepth2", root / "mono_192x64", root / "run")
+    return root / "mono_192x64", root / "run", files
+
+
+def test_the_imported_depth_net_computes_what_monodepth2_computes(imported) -> None:
+    _, run, files = imported
+    model = load_model(run)
+    images = torch.rand(2, 3, HEIGHT, WIDTH, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        found, expected = model.net(images), reference_disparities(files, images)
+    assert sorted(found) == sorted(expected) == [0, 1, 2, 3]
+    for scale in expected:
+        torch.testing.assert_close(found[scale], expected[scale], atol=1e-5, rtol=1e-4)
+    assert float((expected[0] - 0.5).abs().max()) > 1e-3  # the weights matter
+
+
+def test_the_imported_pose_net_computes_what_monodepth2_computes(imported) -> None:
+    _, run, files = imported
+    model = load_model(run)  # a single-frame net: the pose net is read on its own here
+    from hybriddepth.checkpoint import load_network
+
+    pose, card = load_network(run / POSE_FILE, "pose")
+    pair = torch.rand(2, 6, HEIGHT, WIDTH, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        axisangle, translation = pose(pair)
+        want_axisangle, want_translation = reference_pose(files, pair)
+    torch.testing.assert_close(axisangle, want_axisangle, atol=1e-6, rtol=1e-4)
+    torch.testing.assert_close(translation, want_translation, atol=1e-6, rtol=1e-4)
+    assert (card.height, card.width) == (model.card.height, model.card.width)
+
+
+def test_the_cards_and_the_report(imported) -> None:
+    folder, run, _ = imported
+    card = read_card(run / DEPTH_FILE)
+    assert (card.name, card.options, card.height, card.width) == ("monodepth2_r18", {}, 64, 192)
+    assert (card.scale, card.min_depth, card.max_depth, card.stage) == (
+        "relative",
+        0.1,
+        100.0,
+        "fine",
+    )
+    report = (run / IMPORTED_FILE).read_text()
+    for name in ("encoder.pth", "depth.pth", "pose_encoder.pth", "pose.pth"):
+        digest = hashlib.sha256((folder / name).read_bytes()).hexdigest()
+        assert f"| `{folder / name}` | `{digest}` |" in report
+    # each dropped tensor is named with its reason: torchvision's classifier, in both encoders
+    assert report.count("encoder.fc.weight`: torchvision's ImageNet classifier") == 2
+    assert sorted(p.name for p in run.iterdir()) == sorted([DEPTH_FILE, IMPORTED_FILE, POSE_FILE])
+
+
+def test_a_stereo_model_is_metric_and_the_cli_imports_it(tmp_path, capsys) -> None:
+    write_monodepth2_folder(tmp_path / "stereo", stereo=True, seed=3)
+    code = main(
+        [
+            "import-weights",
+            "--format",
+            "monodepth2",
+            str(tmp_path / "stereo"),
+            "--out",
+            str(tmp_path / "run"),
+        ]
+    )
+    assert code == 0, capsys.readouterr().err
+    assert read_card(tmp_path / "run" / DEPTH_FILE).scale == "metric"
+
+
+# --- what is refused, by class of fault --------------------------------------------------------
+
+
+def _edit(folder: Path, name: str, change) -> None:
+    content = torch.load(folder / name, weights_only=True)
+    change(content)
+    torch.save(content, folder / name)
+
+
+class _NotATensor:
+    pass
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (
+            lambda f: _edit(
+                f,
+                "depth.pth",
+                lambda c: c.update({"decoder.99.conv.weight": c.pop("decoder.13.conv.weight")}),
+            ),
+            r"depth net: not the published layout this format reads: 1 keys with no place in our "
+            r"net: 'decoder\.99\.conv\.weight'; 1 missing keys: 'decoder\.heads\.3\.weight'",
+        ),
+        (
+            lambda f: _edit(f, "depth.pth", lambda c: c.pop("decoder.0.conv.conv.bias")),
+            r"1 missing keys: 'decoder\.up_in\.4\.conv\.bias'",
+        ),
+        (
+            lambda f: _edit(
+                f, "depth.pth", lambda c: c.update({"decoder.10.conv.bias": torch.zeros(2)})
+            ),
+            r"mis-shaped keys: 'decoder\.heads\.0\.bias' \(2,\) in the file, \(1,\) in the model",
+        ),
+        (
+            lambda f: _edit(f, "encoder.pth", lambda c: c.pop("height")),
+            r"encoder\.pth: expected the training size and stereo flag .*'height': None",
+        ),
+        (
+            lambda f: _edit(f, "encoder.pth", lambda c: c.update({"use_stereo": 1})),
+            r"encoder\.pth: expected the training size and stereo flag .*'use_stereo': 1",
+        ),
+        (
+            lambda f: (f / "depth.pth").write_bytes((f / "depth.pth").read_bytes()[:5000]),
+            r"depth\.pth: cannot be read as a plain state dict",
+        ),
+        (
+            lambda f: torch.save({"decoder": _NotATensor()}, f / "depth.pth"),
+            r"depth\.pth: cannot be read as a plain state dict \(it pickles "
+            r"test_monodepth2_import\._NotATensor\); a file that needs code to load is refused",
+        ),
+        (lambda f: (f / "encoder.pth").unlink(), r"encoder\.pth: not found"),
+    ],
+    ids=[
+        "renamed-key",
+        "missing-key",
+        "mis-shaped",
+        "no-height",
+        "int-flag",
+        "truncated",
+        "pickled-object",
+        "no-encoder",
+    ],
+)
+def test_a_folder_not_in_the_published_layout_stops_naming_what(tmp_path, change, message) -> None:
+    folder = tmp_path / "weights"
+    write_monodepth2_folder(folder)
+    change(folder)
+    with pytest.raises(CheckpointError, match=message):
+        import_weights("monodepth2", folder, tmp_path / "run")
+    assert not (tmp_path / "run" / DEPTH_FILE).exists()
+
+
+def test_a_bad_destination_or_format_stops_before_reading(tmp_path) -> None:
+    folder = tmp_path / "weights"
+    write_monodepth2_folder(folder)
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x").write_text("x")
+    (tmp_path / "file").write_text("x")
+    for out, pattern in (
+        (tmp_path / "full", "not empty"),
+        (tmp_path / "file", "a file, not a folder"),
+    ):
+        with pytest.raises(ConfigError, match=re.escape(f"--out {out}: {pattern}")):
+            import_weights("monodepth2", folder, out)
+    with pytest.raises(ConfigError, match=r"--format='caffe': choose one of"):
+        import_weights("caffe", folder, tmp_path / "run")
+    with pytest.raises(
+        CheckpointError, match=r"not a folder; --format monodepth2 reads a weights folder"
+    ):
+        import_weights("monodepth2", folder / "encoder.pth", tmp_path / "run")
+
+
+@pytest.mark.e2e
+def test_evaluate_predict_and_export_take_the_imported_run(
+    imported, bad_input_env, tmp_path
+) -> None:
+    from hybriddepth.eval import evaluate_checkpoint
+
+    _, run, _ = imported
+    env = bad_input_env  # a tiny procedural world with its test split and ground truth
+    row = evaluate_checkpoint(
+        run, env.world / "kitti", env.test_split, env.gt, progress=False, device="cpu"
+    )
+    assert row["model"] == "monodepth2_r18" and row["resolution"] == "192x64"
+    assert 0 < row["metrics"]["abs_rel"] < 10
+    image = Path(__file__).parents[1] / "fixtures" / "real" / "kitti_like_test_image.jpg"
+    assert (
+        main(["predict", "--checkpoint", str(run), str(image), "--out", str(tmp_path / "depth")])
+        == 0
+    )
+    assert (tmp_path / "depth" / "kitti_like_test_image_depth.npy").is_file()
+    assert main(["export", "--checkpoint", str(run), "--out", str(tmp_path / "bundle")]) == 0
+    assert read_card(tmp_path / "bundle" / "model.safetensors").name == "monodepth2_r18"
