@@ -334,7 +334,8 @@ def build_parser() -> argparse.ArgumentParser:
     imports.add_argument(
         "--format",
         required=True,
-        help="monodepth2 | hybrid-depth-authors (weights folders) | hybrid-depth-authors-stage1 "
+        help="monodepth2 | manydepth | hybrid-depth-authors (weights folders) | "
+        "hybrid-depth-authors-stage1 "
         "(their stage1.ckpt)",
     )
     imports.add_argument("source", help="the published weights folder (or the stage-1 file)")

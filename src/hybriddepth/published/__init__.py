@@ -18,6 +18,7 @@ from hybriddepth.checkpoint import (
     DEPTH_FILE,
     POSE_FILE,
     STAGE1_FILE,
+    TEACHER_FILE,
     NetworkCard,
     atomic_write,
     load_state,
@@ -31,12 +32,17 @@ from hybriddepth.published.formats import (
     build_net,
     read_authors,
     read_authors_stage1,
+    read_manydepth,
     read_monodepth2,
 )
 
-FORMATS = ("monodepth2", "hybrid-depth-authors", "hybrid-depth-authors-stage1")
+FORMATS = ("monodepth2", "manydepth", "hybrid-depth-authors", "hybrid-depth-authors-stage1")
 IMPORTED_FILE = "IMPORTED.md"
-_FOLDER_FORMATS = {"monodepth2": read_monodepth2, "hybrid-depth-authors": read_authors}
+_FOLDER_FORMATS = {
+    "monodepth2": read_monodepth2,
+    "manydepth": read_manydepth,
+    "hybrid-depth-authors": read_authors,
+}
 
 
 def sha256(path: Path) -> str:
@@ -78,6 +84,8 @@ def import_weights(format: str, source: str | os.PathLike, out: str | os.PathLik
             f"{DEPTH_FILE}: {imported.depth_name} {imported.depth_options}, "
             f"{imported.width}x{imported.height}, {imported.scale} depth"
         ] + ([f"{POSE_FILE}: {imported.pose[0]} {imported.pose[1]}"] if imported.pose else [])
+        if imported.teacher:
+            summary.append(f"{TEACHER_FILE}: {imported.teacher[0]} (the single-frame teacher)")
     else:
         name, options, groups, dropped, config = read_authors_stage1(source)
         net = build_net("depth", name, options)
@@ -111,8 +119,21 @@ def _write_nets(out: Path, imported: Imported) -> list[Path]:
     )
     net = build_net("depth", imported.depth_name, imported.depth_options)
     load_state(net, imported.depth_state, "the imported depth net", imported.depth_name)
-    card = NetworkCard("depth", imported.depth_name, imported.depth_options, **common)
+    card = NetworkCard(
+        "depth",
+        imported.depth_name,
+        imported.depth_options,
+        matching_frames=imported.matching_frames,
+        **common,
+    )
     written = [save_network(out / DEPTH_FILE, net, card)]
+    if imported.teacher:
+        name, options, state = imported.teacher
+        teacher = build_net("depth", name, options)
+        load_state(teacher, state, "the imported teacher", name)
+        written.append(
+            save_network(out / TEACHER_FILE, teacher, NetworkCard("depth", name, options, **common))
+        )
     if imported.pose:
         name, options, state = imported.pose
         pose = build_net("pose", name, options)

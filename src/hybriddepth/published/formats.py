@@ -4,6 +4,10 @@
   torchvision ResNet under ``encoder.``, plus ``height``, ``width``, ``use_stereo``),
   ``depth.pth`` (``decoder.<i>``: the convolutions in the order the decoder builds them) and,
   where present, ``pose_encoder.pth`` and ``pose.pth``.
+- ``manydepth``: a ManyDepth weights folder (``KITTI_MR`` ...): ``encoder.pth`` (the matching
+  ResNet: ``layer0`` .. ``layer4``, ``reduce_conv``, plus ``height``, ``width`` and the tracked
+  ``min_depth_bin`` / ``max_depth_bin``), ``depth.pth``, ``mono_encoder.pth`` and ``mono_depth.pth``
+  (the single-frame teacher, Monodepth2's layout), ``pose_encoder.pth`` and ``pose.pth``.
 - ``hybrid-depth-authors``: the authors' stage-2 folder (Monodepth2's file names; the encoder
   holds ``dinov2.*``, ``clip.*``, ``clip_align_conv.*`` and one ``extra_tkns_learnables_depth.<i>``
   per depth token; ``depth.pth`` the DPT head as ``depth_head.*``), built as the
@@ -75,6 +79,26 @@ MONODEPTH2_POSE = KeyMap(
     ),
     dropped=(_FC,),
     prepare=_first_frame_pose,
+)
+
+
+MANYDEPTH_DEPTH = KeyMap(
+    renames=(
+        (r"layer0\.0\.weight", "encoder.body.conv1.weight"),
+        (r"layer0\.1\.(.*)", r"encoder.body.bn1.\1"),
+        (r"layer1\.1\.(.*)", r"encoder.body.layer1.\1"),  # layer1 = (maxpool, ResNet's layer1)
+        (r"layer([234])\.(.*)", r"encoder.body.layer\1.\2"),
+        (r"reduce_conv\.0\.(weight|bias)", r"reduce.0.\1"),
+        (r"(min|max)_depth_bin", r"tracker.\1_depth"),
+        *_monodepth2_decoder_renames(),
+    ),
+    dropped=(
+        (r"prematching_conv\..*", "a convolution ManyDepth's encoder defines and never calls"),
+        (
+            r"backprojector\.(id_coords|ones|pix_coords)",
+            "the matching grid's pixel coordinates, rebuilt from its size",
+        ),
+    ),
 )
 
 
@@ -152,6 +176,8 @@ class Imported:
     pose: tuple[str, dict[str, Any], State] | None  # (name, options, state)
     dropped: dict[str, str]  # source file:key -> why
     sources: list[Path]
+    teacher: tuple[str, dict[str, Any], State] | None = None  # a multi-frame net's
+    matching_frames: int | None = None  # a multi-frame net's
 
 
 def build_net(kind: str, name: str, options: dict[str, Any]) -> nn.Module:
@@ -165,16 +191,32 @@ def _mapped(keymap: KeyMap, source: State, net: nn.Module, what: str, dropped: d
     return state
 
 
-def _sizes(path: Path, encoder: dict[str, Any]) -> tuple[int, int, bool]:
-    values = [encoder.pop(k, None) for k in SIZE_KEYS]
-    height, width, stereo = values
-    ok = all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in (height, width))
-    if not ok or not isinstance(stereo, bool):
+def _plain(path: Path, encoder: dict[str, Any], keys: tuple[str, ...], ok, what: str) -> list:
+    """Pops the plain values ``keys`` a published encoder file saves beside its tensors."""
+    values = [encoder.pop(k, None) for k in keys]
+    if not all(ok(v) for v in values):
         raise CheckpointError(
-            f"{path}: expected the training size and stereo flag Monodepth2 saves with the encoder "
-            f"(height, width, use_stereo), found {dict(zip(SIZE_KEYS, values, strict=True))}"
+            f"{path}: expected {what} saved with the encoder ({', '.join(keys)}), found "
+            f"{dict(zip(keys, values, strict=True))}"
         )
-    return height, width, stereo
+    return values
+
+
+def _size(path: Path, encoder: dict[str, Any]) -> tuple[int, int]:
+    height, width = _plain(
+        path,
+        encoder,
+        ("height", "width"),
+        lambda v: isinstance(v, int) and not isinstance(v, bool) and v > 0,
+        "the training size",
+    )
+    return height, width
+
+
+def _stereo(path: Path, encoder: dict[str, Any]) -> bool:
+    return _plain(path, encoder, ("use_stereo",), lambda v: isinstance(v, bool), "the stereo flag")[
+        0
+    ]
 
 
 def _tensors(path: Path, data: dict[str, Any]) -> State:
@@ -199,7 +241,8 @@ def _pose(folder: Path, options: dict[str, Any], dropped: dict) -> tuple | None:
 
 def read_monodepth2(folder: Path) -> Imported:
     encoder = read_torch_file(folder / ENCODER)
-    height, width, stereo = _sizes(folder / ENCODER, encoder)
+    height, width = _size(folder / ENCODER, encoder)
+    stereo = _stereo(folder / ENCODER, encoder)
     source = {
         **_tensors(folder / ENCODER, encoder),
         **_tensors(folder / DEPTH, read_torch_file(folder / DEPTH)),
@@ -214,12 +257,58 @@ def read_monodepth2(folder: Path) -> Imported:
     )
 
 
+def read_manydepth(folder: Path) -> Imported:
+    encoder = read_torch_file(folder / ENCODER)
+    keys = ("min_depth_bin", "max_depth_bin")
+    bins = _plain(
+        folder / ENCODER,
+        encoder,
+        keys,
+        lambda v: isinstance(v, (float, torch.Tensor)) and torch.as_tensor(v).numel() == 1,
+        "the tracked depth range",
+    )
+    encoder.update({k: torch.as_tensor(float(v)) for k, v in zip(keys, bins, strict=True)})
+    height, width = _size(folder / ENCODER, encoder)
+    source = {
+        **_tensors(folder / ENCODER, encoder),
+        **_tensors(folder / DEPTH, read_torch_file(folder / DEPTH)),
+    }
+    dropped: dict[str, str] = {}
+    state = _mapped(
+        MANYDEPTH_DEPTH, source, build_net("depth", "manydepth_r18", {}), "depth net", dropped
+    )
+    teacher_files = [folder / "mono_encoder.pth", folder / "mono_depth.pth"]
+    teacher = {}
+    for file in teacher_files:
+        data = read_torch_file(file)
+        for key in SIZE_KEYS:
+            data.pop(key, None)
+        teacher.update(_tensors(file, data))
+    teacher_state = _mapped(
+        MONODEPTH2_DEPTH, teacher, build_net("depth", "monodepth2_r18", {}), "teacher", dropped
+    )
+    pose = _pose(folder, {}, dropped)
+    if pose is None:
+        raise CheckpointError(
+            f"{folder}: no {POSE_ENCODER} and {POSE}; ManyDepth matches frames with its pose net"
+        )
+    files = [
+        folder / f
+        for f in (ENCODER, DEPTH, "mono_encoder.pth", "mono_depth.pth", POSE_ENCODER, POSE)
+    ]
+    imported = Imported("manydepth_r18", {}, state, height, width, "relative", pose, dropped, files)
+    imported.teacher = ("monodepth2_r18", {}, teacher_state)
+    imported.matching_frames = 1
+    return imported
+
+
 def read_authors(folder: Path) -> Imported:
     from hybriddepth.config import load_config
 
     preset = load_config("monodepth2_hybrid_authors").model
     encoder = read_torch_file(folder / ENCODER)
-    height, width, stereo = _sizes(folder / ENCODER, encoder)
+    height, width = _size(folder / ENCODER, encoder)
+    stereo = _stereo(folder / ENCODER, encoder)
     source = {
         **_tensors(folder / ENCODER, encoder),
         **_tensors(folder / DEPTH, read_torch_file(folder / DEPTH)),
