@@ -274,8 +274,9 @@ case(
 case(
     "checkpoint/pretrained-file-corrupt",
     ConfigError,
-    r"cannot read weights file {tmp}/r18\.safetensors \(.*\): it must be a safetensors file or a "
-    r"plain torch state dict .*; download it again",
+    r"cannot read weights file {tmp}/r18\.safetensors \(.*\): it must be a safetensors file, a "
+    r"plain torch state dict or a TorchScript archive, read without running pickled code; "
+    r"download it again",
 )(
     lambda tmp, env: create_depth_net(
         "monodepth2_r18", pretrained=str(write(tmp / "r18.safetensors", b"not safetensors"))

@@ -256,6 +256,36 @@ def test_dino_weights_file_round_trip(tmp_path):
         assert torch.equal(value, reference[key]), key
 
 
+def test_openai_torchscript_clip_archive_loads_without_running_its_code(tmp_path):
+    """OpenAI publishes CLIP as a TorchScript archive (RN50.pt): a tiny CLIP traced to one stands
+    in. Its tensors are read from the archive (nothing of its code or pickles runs) and its
+    constant attention mask, which open_clip rebuilds, is dropped."""
+    source = create_clip(tiny=True).eval()
+    scripted = torch.jit.trace_module(source, {"encode_image": torch.rand(1, 3, 64, 64)})
+    path = tmp_path / "RN50.pt"
+    scripted.save(str(path))
+    assert "attn_mask" in scripted.state_dict()  # what the archive holds beyond open_clip's keys
+
+    torch.manual_seed(1)  # a different random init, so equality comes from the file
+    loaded = create_clip(tiny=True, weights=path)
+
+    assert loaded.state_dict().keys() == source.state_dict().keys()
+    for key, value in source.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value), key
+
+
+def test_meta_dinov2_layout_loads(tmp_path):
+    """Meta's dinov2_vitb14_pretrain.pth: timm's layout plus the pretraining's mask token."""
+    source = timm.create_model("vit_base_patch14_dinov2", **TINY_DINO)
+    path = tmp_path / "dinov2_vitb14_pretrain.pth"
+    torch.save({**source.state_dict(), "mask_token": torch.zeros(1, 32)}, path)
+
+    tower = DinoTower(weights=path, indices=(0, 1, 2, 3), **TINY_DINO)
+
+    for key, value in tower.model.state_dict().items():
+        assert torch.equal(value, source.state_dict()[key]), key
+
+
 def test_weights_of_another_architecture_are_refused_naming_the_file(tmp_path):
     other = timm.create_model("vit_base_patch14_dinov2", embed_dim=32, depth=2, num_heads=2)
     path = tmp_path / "depth2.safetensors"
@@ -281,7 +311,11 @@ def test_a_mis_shaped_key_is_named(tmp_path):
 def test_pickled_objects_and_missing_files_are_refused(tmp_path):
     path = tmp_path / "module.pt"
     torch.save({"model": nn.Linear(2, 2)}, path)  # loading it would need unpickling code
-    with pytest.raises(ConfigError, match="never unpickled"):
+    with pytest.raises(
+        ConfigError,
+        match=r"it pickles torch\.nn\.modules\.linear\.Linear, which needs code to load\): it must "
+        r"be a safetensors file, a plain torch state dict or a TorchScript archive",
+    ):
         create_clip(tiny=True, weights=path)
     with pytest.raises(ConfigError, match="does not exist"):
         create_clip(tiny=True, weights=tmp_path / "absent.safetensors")

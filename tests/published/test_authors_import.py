@@ -17,8 +17,8 @@ from hybriddepth.checkpoint import DEPTH_FILE, POSE_FILE, load_network, load_sta
 from hybriddepth.errors import CheckpointError
 from hybriddepth.inference import load_model
 from hybriddepth.models import create_depth_net
+from hybriddepth.models.weights import archive_state_dict
 from hybriddepth.published import IMPORTED_FILE, import_weights
-from hybriddepth.published.reading import read_archive_state_dict
 
 KEYS = Path(__file__).parents[1] / "fixtures" / "authors_keys"
 DTYPES = {"float32": torch.float32, "int64": torch.int64}
@@ -217,7 +217,7 @@ def test_the_archive_reader_rebuilds_tensors_and_runs_nothing(tmp_path) -> None:
         {"state_dict": state, "trap": _Trap(marker), "hyper_parameters": _Hyperparameters()},
         tmp_path / "x.ckpt",
     )
-    found = read_archive_state_dict(tmp_path / "x.ckpt")
+    found = archive_state_dict(tmp_path / "x.ckpt")
     assert not marker.exists()
     assert list(found) == list(state)
     for key, value in state.items():
@@ -239,4 +239,4 @@ def test_the_archive_reader_refuses_what_is_not_a_checkpoint(tmp_path, content, 
     else:
         path.write_bytes(content)
     with pytest.raises(CheckpointError, match=message):
-        read_archive_state_dict(path)
+        archive_state_dict(path)

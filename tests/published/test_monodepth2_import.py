@@ -146,7 +146,7 @@ class _NotATensor:
         (
             lambda f: torch.save({"decoder": _NotATensor()}, f / "depth.pth"),
             r"depth\.pth: cannot be read as a plain state dict \(it pickles "
-            r"test_monodepth2_import\._NotATensor\); a file that needs code to load is refused",
+            r"test_monodepth2_import\._NotATensor, which needs code to load\); nothing in it was run",
         ),
         (lambda f: (f / "encoder.pth").unlink(), r"encoder\.pth: not found"),
     ],

@@ -33,9 +33,8 @@ from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
 from hybriddepth.errors import CheckpointError
 from hybriddepth.models import create_depth_net, create_pose_net
 from hybriddepth.models.registry import without_weights
-from hybriddepth.models.weights import shapes
+from hybriddepth.models.weights import archive_state_dict, read_torch_file, shapes
 from hybriddepth.published.mapping import KeyMap, State
-from hybriddepth.published.reading import read_archive_state_dict, read_torch_file
 
 ENCODER, DEPTH = "encoder.pth", "depth.pth"
 POSE_ENCODER, POSE = "pose_encoder.pth", "pose.pth"
@@ -337,7 +336,7 @@ def read_authors_stage1(path: Path) -> tuple[str, dict[str, Any], dict[str, Stat
         for group, module in net.stage1_modules().items()
         for k, v in shapes(module.state_dict()).items()
     }
-    state, drops = AUTHORS_STAGE1.apply(read_archive_state_dict(path), expected, str(path))
+    state, drops = AUTHORS_STAGE1.apply(archive_state_dict(path), expected, str(path))
     groups: dict[str, State] = {}
     for key, value in state.items():
         group, _, rest = key.partition(".")

@@ -19,9 +19,13 @@ from hybriddepth.models.weights import (
     load_weights_file,
 )
 
+RN50_URL = (
+    "https://openaipublic.azureedge.net/clip/models/"
+    "afeb0e10f9e5a86da6080e35cf09123aca3b358a0c3e3b6c78a7b63bc04b6762/RN50.pt"
+)
 _CLIP_WEIGHTS_HINT = (
-    "for the paper's weights (OpenAI's CLIP RN50 release in open_clip's layout, open_clip tag "
-    "'openai') download open_clip_model.safetensors (or open_clip_pytorch_model.bin) from "
+    f"for the paper's weights (OpenAI's CLIP RN50, open_clip tag 'openai') download OpenAI's "
+    f"RN50.pt ({RN50_URL}) or open_clip_model.safetensors from "
     "https://huggingface.co/timm/resnet50_clip.openai and pass its path as the weights"
 )
 _STEM = ("conv1", "bn1", "act1", "conv2", "bn2", "act2", "conv3", "bn3", "act3", "avgpool")
@@ -63,8 +67,21 @@ def create_clip(
             return _published_clip(arch, str(weights), quick_gelu)
         model = open_clip.create_model(arch, pretrained=None, force_quick_gelu=quick_gelu)
     if weights is not None:
-        load_weights_file(model, Path(weights), _CLIP_WEIGHTS_HINT)
+        load_weights_file(model, Path(weights), _CLIP_WEIGHTS_HINT, _from_openai_layout)
     return model
+
+
+_OPENAI_METADATA = ("input_resolution", "context_length", "vocab_size")
+
+
+def _from_openai_layout(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """OpenAI's released CLIP (``RN50.pt``, a TorchScript archive, half precision) has open_clip's
+    key layout plus three sizes and the constant causal attention masks (which open_clip rebuilds,
+    as its own OpenAI loader drops them); an open_clip file passes unchanged. The tensors are cast
+    to float32 by the load."""
+    return {
+        k: v for k, v in state.items() if k not in _OPENAI_METADATA and not k.endswith("attn_mask")
+    }
 
 
 def _tiny_clip(quick_gelu: bool) -> open_clip.CLIP:

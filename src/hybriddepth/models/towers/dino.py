@@ -167,7 +167,7 @@ def _create_timm(model_name: str, weights: WeightsPath | bool | None, kwargs: di
         hint = (
             f"save the state dict of timm.create_model({model_name!r}) or {_timm_hint(model_name)}"
         )
-        load_weights_file(model, Path(weights), hint)
+        load_weights_file(model, Path(weights), hint, _from_meta_layout)
         return model
     name = model_name if weights is True else f"{model_name}.{weights}"
     try:
@@ -183,6 +183,12 @@ def _create_timm(model_name: str, weights: WeightsPath | bool | None, kwargs: di
         raise ConfigError(
             f"could not fetch timm weights {name!r} ({err}); without internet {_timm_hint(name)}"
         ) from err
+
+
+def _from_meta_layout(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Meta's released DINOv2 (``dinov2_vitb14_pretrain.pth``) has timm's key layout plus the mask
+    token of its pretraining, which timm's own conversion drops too; a timm file passes unchanged."""
+    return {k: v for k, v in state.items() if k != "mask_token"}
 
 
 def _timm_hint(name: str) -> str:
