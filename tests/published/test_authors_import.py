@@ -124,7 +124,7 @@ def test_every_released_tensor_lands_where_their_forward_reads_it(stage2) -> Non
     for unused in ("dinov2.mask_token", "clip.logit_scale", "depth_head.projects.4.weight"):
         assert f"`depth net: {unused}`" in report
     pose, pose_card = load_network(run / POSE_FILE, "pose")
-    assert pose_card.options == {"pretrained": True, "input_normalisation": "none"}
+    assert pose_card.options == {"pretrained": False, "input_normalisation": "none"}
     torch.testing.assert_close(
         pose.state_dict()["decoder.net.6.weight"],
         files["pose.pth"]["net.3.weight"][:6],

@@ -162,3 +162,25 @@ def test_the_imported_run_evaluates_in_every_mode(imported, bad_input_env) -> No
             mode=mode,
         )
         assert row["mode"] == mode and 0 < row["metrics"]["abs_rel"] < 10
+
+
+def test_a_folder_given_with_another_format_stops_naming_the_keys(tmp_path, imported) -> None:
+    """The ManyDepth folder read as Monodepth2's, and Monodepth2's as the authors': neither fits."""
+    from hybriddepth.errors import CheckpointError
+    from support.monodepth2_files import write_monodepth2_folder
+
+    folder = tmp_path / "KITTI_MR"
+    folder.mkdir()
+    for name, content in imported[1].items():
+        torch.save(content, folder / name)
+    with pytest.raises(
+        CheckpointError, match=r"encoder\.pth: non-tensor entries \['min_depth_bin'\]"
+    ):
+        import_weights("monodepth2", folder, tmp_path / "a")
+    write_monodepth2_folder(tmp_path / "mono")
+    with pytest.raises(CheckpointError, match=r"0 depth tokens .*not the encoder of the authors'"):
+        import_weights("hybrid-depth-authors", tmp_path / "mono", tmp_path / "b")
+    with pytest.raises(
+        CheckpointError, match=r"non-tensor entries \['use_stereo'\] .*check --format"
+    ):
+        import_weights("manydepth", tmp_path / "mono", tmp_path / "c")

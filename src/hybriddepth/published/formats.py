@@ -190,21 +190,21 @@ def _mapped(keymap: KeyMap, source: State, net: nn.Module, what: str, dropped: d
     return state
 
 
-def _plain(path: Path, encoder: dict[str, Any], keys: tuple[str, ...], ok, what: str) -> list:
-    """Pops the plain values ``keys`` a published encoder file saves beside its tensors."""
-    values = [encoder.pop(k, None) for k in keys]
-    if not all(ok(v) for v in values):
+def _plain(path: Path, values: dict[str, Any], keys: tuple[str, ...], ok, what: str) -> list:
+    """The plain values ``keys`` a published encoder file saves beside its tensors, checked."""
+    found = [values.get(k) for k in keys]
+    if not all(ok(v) for v in found):
         raise CheckpointError(
             f"{path}: expected {what} saved with the encoder ({', '.join(keys)}), found "
-            f"{dict(zip(keys, values, strict=True))}"
+            f"{dict(zip(keys, found, strict=True))}"
         )
-    return values
+    return found
 
 
-def _size(path: Path, encoder: dict[str, Any]) -> tuple[int, int]:
+def _size(path: Path, values: dict[str, Any]) -> tuple[int, int]:
     height, width = _plain(
         path,
-        encoder,
+        values,
         ("height", "width"),
         lambda v: isinstance(v, int) and not isinstance(v, bool) and v > 0,
         "the training size",
@@ -212,114 +212,127 @@ def _size(path: Path, encoder: dict[str, Any]) -> tuple[int, int]:
     return height, width
 
 
-def _stereo(path: Path, encoder: dict[str, Any]) -> bool:
-    return _plain(path, encoder, ("use_stereo",), lambda v: isinstance(v, bool), "the stereo flag")[
+def _stereo(path: Path, values: dict[str, Any]) -> bool:
+    return _plain(path, values, ("use_stereo",), lambda v: isinstance(v, bool), "the stereo flag")[
         0
     ]
+
+
+def _read_pair(
+    folder: Path, encoder: str = ENCODER, depth: str = DEPTH, plain: tuple[str, ...] = ()
+) -> tuple[dict[str, Any], State]:
+    """An encoder file and a depth file as one source state, and the encoder's plain values
+    ``plain`` apart (any other non-tensor entry stops the import)."""
+    data = read_torch_file(folder / encoder)
+    values = {k: data.pop(k, None) for k in plain}
+    source = {
+        **_tensors(folder / encoder, data),
+        **_tensors(folder / depth, read_torch_file(folder / depth)),
+    }
+    return values, source
+
+
+def _present(folder: Path, names: tuple[str, ...]) -> list[Path]:
+    return [folder / name for name in names if (folder / name).is_file()]
 
 
 def _tensors(path: Path, data: dict[str, Any]) -> State:
     odd = [k for k, v in data.items() if not isinstance(v, torch.Tensor)]
     if odd:
-        raise CheckpointError(f"{path}: non-tensor entries {odd[:5]} where tensors were expected")
+        raise CheckpointError(
+            f"{path}: non-tensor entries {odd[:5]} where this format has tensors; check --format"
+        )
     return data
 
 
 def _pose(folder: Path, options: dict[str, Any], dropped: dict) -> tuple | None:
-    files = [folder / POSE_ENCODER, folder / POSE]
-    if not any(f.is_file() for f in files):
+    """A folder's pose net (Monodepth2's layout), or None when it has no pose files."""
+    if not any((folder / f).is_file() for f in (POSE_ENCODER, POSE)):
         return None
-    source = {}
-    for file in files:
-        source.update(_tensors(file, read_torch_file(file)))
+    _, source = _read_pair(folder, POSE_ENCODER, POSE)
     if "encoder.layer1.0.conv3.weight" in source:
-        raise CheckpointError(f"{files[0]}: a ResNet-50 pose encoder; only ResNet-18 ones are read")
+        raise CheckpointError(
+            f"{folder / POSE_ENCODER}: a ResNet-50 pose encoder; only ResNet-18 ones are read"
+        )
     net = build_net("pose", "posenet_r18", options)
     return "posenet_r18", options, _mapped(MONODEPTH2_POSE, source, net, "pose net", dropped)
 
 
 def read_monodepth2(folder: Path) -> Imported:
-    encoder = read_torch_file(folder / ENCODER)
-    height, width = _size(folder / ENCODER, encoder)
-    stereo = _stereo(folder / ENCODER, encoder)
-    source = {
-        **_tensors(folder / ENCODER, encoder),
-        **_tensors(folder / DEPTH, read_torch_file(folder / DEPTH)),
-    }
+    values, source = _read_pair(folder, plain=SIZE_KEYS)
+    height, width = _size(folder / ENCODER, values)
+    scale = "metric" if _stereo(folder / ENCODER, values) else "relative"
     name = "monodepth2_r50" if "encoder.layer1.0.conv3.weight" in source else "monodepth2_r18"
     dropped: dict[str, str] = {}
     state = _mapped(MONODEPTH2_DEPTH, source, build_net("depth", name, {}), "depth net", dropped)
     pose = _pose(folder, {}, dropped)
-    files = [folder / f for f in (ENCODER, DEPTH, POSE_ENCODER, POSE) if (folder / f).is_file()]
-    return Imported(
-        name, {}, state, height, width, "metric" if stereo else "relative", pose, dropped, files
-    )
+    files = _present(folder, (ENCODER, DEPTH, POSE_ENCODER, POSE))
+    return Imported(name, {}, state, height, width, scale, pose, dropped, files)
 
 
 def read_manydepth(folder: Path) -> Imported:
-    encoder = read_torch_file(folder / ENCODER)
-    keys = ("min_depth_bin", "max_depth_bin")
-    bins = _plain(
+    bins = ("min_depth_bin", "max_depth_bin")
+    values, source = _read_pair(folder, plain=("height", "width", *bins))
+    height, width = _size(folder / ENCODER, values)
+    low, high = _plain(
         folder / ENCODER,
-        encoder,
-        keys,
+        values,
+        bins,
         lambda v: isinstance(v, (float, torch.Tensor)) and torch.as_tensor(v).numel() == 1,
         "the tracked depth range",
     )
-    encoder.update({k: torch.as_tensor(float(v)) for k, v in zip(keys, bins, strict=True)})
-    height, width = _size(folder / ENCODER, encoder)
-    source = {
-        **_tensors(folder / ENCODER, encoder),
-        **_tensors(folder / DEPTH, read_torch_file(folder / DEPTH)),
+    source |= {
+        "min_depth_bin": torch.as_tensor(float(low)),
+        "max_depth_bin": torch.as_tensor(float(high)),
     }
     dropped: dict[str, str] = {}
-    state = _mapped(
-        MANYDEPTH_DEPTH, source, build_net("depth", "manydepth_r18", {}), "depth net", dropped
-    )
-    teacher_files = [folder / "mono_encoder.pth", folder / "mono_depth.pth"]
-    teacher = {}
-    for file in teacher_files:
-        data = read_torch_file(file)
-        for key in SIZE_KEYS:
-            data.pop(key, None)
-        teacher.update(_tensors(file, data))
-    teacher_state = _mapped(
-        MONODEPTH2_DEPTH, teacher, build_net("depth", "monodepth2_r18", {}), "teacher", dropped
-    )
+    net = build_net("depth", "manydepth_r18", {})
+    state = _mapped(MANYDEPTH_DEPTH, source, net, "depth net", dropped)
+    _, teacher = _read_pair(folder, "mono_encoder.pth", "mono_depth.pth")
+    net = build_net("depth", "monodepth2_r18", {})
+    teacher_state = _mapped(MONODEPTH2_DEPTH, teacher, net, "teacher", dropped)
     pose = _pose(folder, {}, dropped)
     if pose is None:
         raise CheckpointError(
             f"{folder}: no {POSE_ENCODER} and {POSE}; ManyDepth matches frames with its pose net"
         )
-    files = [
-        folder / f
-        for f in (ENCODER, DEPTH, "mono_encoder.pth", "mono_depth.pth", POSE_ENCODER, POSE)
-    ]
-    imported = Imported("manydepth_r18", {}, state, height, width, "relative", pose, dropped, files)
-    imported.teacher = ("monodepth2_r18", {}, teacher_state)
-    imported.matching_frames = 1
-    return imported
+    files = _present(
+        folder, (ENCODER, DEPTH, "mono_encoder.pth", "mono_depth.pth", POSE_ENCODER, POSE)
+    )
+    return Imported(
+        "manydepth_r18",
+        {},
+        state,
+        height,
+        width,
+        "relative",
+        pose,
+        dropped,
+        files,
+        teacher=("monodepth2_r18", {}, teacher_state),
+        matching_frames=1,
+    )
 
 
 def read_authors(folder: Path) -> Imported:
     from hybriddepth.config import load_config
 
     preset = load_config("monodepth2_hybrid_authors").model
-    encoder = read_torch_file(folder / ENCODER)
-    height, width = _size(folder / ENCODER, encoder)
-    stereo = _stereo(folder / ENCODER, encoder)
-    source = {
-        **_tensors(folder / ENCODER, encoder),
-        **_tensors(folder / DEPTH, read_torch_file(folder / DEPTH)),
-    }
+    values, source = _read_pair(folder, plain=SIZE_KEYS)
+    height, width = _size(folder / ENCODER, values)
+    scale = "metric" if _stereo(folder / ENCODER, values) else "relative"
     tokens = sum(1 for k in source if k.startswith("extra_tkns_learnables_depth."))
+    if tokens < 2:
+        raise CheckpointError(
+            f"{folder / ENCODER}: {tokens} depth tokens (extra_tkns_learnables_depth.<i>): not the "
+            "encoder of the authors' stage-2 folder"
+        )
     options = {**without_weights(preset.depth_args), "num_tokens": tokens}
     dropped: dict[str, str] = {}
     net = build_net("depth", preset.depth_net, options)
     state = _mapped(AUTHORS_DEPTH, source, net, "depth net", dropped)
-    pose = _pose(folder, dict(preset.pose_args), dropped)
-    files = [folder / f for f in (ENCODER, DEPTH, POSE_ENCODER, POSE) if (folder / f).is_file()]
-    scale = "metric" if stereo else "relative"
+    pose = _pose(folder, without_weights(preset.pose_args), dropped)
+    files = _present(folder, (ENCODER, DEPTH, POSE_ENCODER, POSE))
     return Imported(preset.depth_net, options, state, height, width, scale, pose, dropped, files)
 
 
