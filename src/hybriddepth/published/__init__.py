@@ -21,7 +21,6 @@ from hybriddepth.checkpoint import (
     TEACHER_FILE,
     NetworkCard,
     atomic_write,
-    load_state,
     save_network,
     save_stage1,
 )
@@ -29,7 +28,6 @@ from hybriddepth.errors import CheckpointError, ConfigError, check_choice
 from hybriddepth.published.formats import (
     DEFAULT_DEPTH_RANGE,
     Imported,
-    build_net,
     read_authors,
     read_authors_stage1,
     read_manydepth,
@@ -80,18 +78,18 @@ def import_weights(format: str, source: str | os.PathLike, out: str | os.PathLik
         imported = _FOLDER_FORMATS[format](source)
         written = _write_nets(out, imported)
         files, dropped = imported.sources, imported.dropped
+        depth, pose, teacher = imported.depth, imported.pose, imported.teacher
         summary = [
-            f"{DEPTH_FILE}: {imported.depth_name} {imported.depth_options}, "
-            f"{imported.width}x{imported.height}, {imported.scale} depth"
-        ] + ([f"{POSE_FILE}: {imported.pose[0]} {imported.pose[1]}"] if imported.pose else [])
-        if imported.teacher:
-            summary.append(f"{TEACHER_FILE}: {imported.teacher[0]} (the single-frame teacher)")
+            f"{DEPTH_FILE}: {depth.name} {depth.options}, {imported.width}x{imported.height}, "
+            f"{imported.scale} depth"
+        ]
+        if pose:
+            summary.append(f"{POSE_FILE}: {pose.name} {pose.options}")
+        if teacher:
+            summary.append(f"{TEACHER_FILE}: {teacher.name} (the single-frame teacher)")
     else:
-        name, options, groups, dropped, config = read_authors_stage1(source)
-        net = build_net("depth", name, options)
+        (name, options, net), dropped, config = read_authors_stage1(source)
         modules = net.stage1_modules()
-        for group, module in modules.items():
-            load_state(module, groups[group], str(source), f"the {group} of a {name}")
         contents = {
             "depth_net": name,
             "depth_args": options,
@@ -110,37 +108,24 @@ def import_weights(format: str, source: str | os.PathLike, out: str | os.PathLik
 
 def _write_nets(out: Path, imported: Imported) -> list[Path]:
     low, high = DEFAULT_DEPTH_RANGE
-    common = dict(
-        height=imported.height,
-        width=imported.width,
-        min_depth=low,
-        max_depth=high,
-        scale=imported.scale,
-    )
-    net = build_net("depth", imported.depth_name, imported.depth_options)
-    load_state(net, imported.depth_state, "the imported depth net", imported.depth_name)
-    card = NetworkCard(
-        "depth",
-        imported.depth_name,
-        imported.depth_options,
-        matching_frames=imported.matching_frames,
-        **common,
-    )
-    written = [save_network(out / DEPTH_FILE, net, card)]
-    if imported.teacher:
-        name, options, state = imported.teacher
-        teacher = build_net("depth", name, options)
-        load_state(teacher, state, "the imported teacher", name)
-        written.append(
-            save_network(out / TEACHER_FILE, teacher, NetworkCard("depth", name, options, **common))
-        )
-    if imported.pose:
-        name, options, state = imported.pose
-        pose = build_net("pose", name, options)
-        load_state(pose, state, "the imported pose net", name)
-        written.append(
-            save_network(out / POSE_FILE, pose, NetworkCard("pose", name, options, **common))
-        )
+    size = dict(height=imported.height, width=imported.width, scale=imported.scale)
+    written = []
+    for file, kind, part, frames in (
+        (DEPTH_FILE, "depth", imported.depth, imported.matching_frames),
+        (TEACHER_FILE, "depth", imported.teacher, None),
+        (POSE_FILE, "pose", imported.pose, None),
+    ):
+        if part is not None:
+            card = NetworkCard(
+                kind,
+                part.name,
+                part.options,
+                min_depth=low,
+                max_depth=high,
+                matching_frames=frames,
+                **size,
+            )
+            written.append(save_network(out / file, part.net, card))
     return written
 
 

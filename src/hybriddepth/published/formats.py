@@ -24,11 +24,12 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import nn
 
+from hybriddepth.checkpoint import load_state
 from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
 from hybriddepth.errors import CheckpointError
 from hybriddepth.models import create_depth_net, create_pose_net
@@ -162,20 +163,26 @@ AUTHORS_STAGE1 = KeyMap(
 )
 
 
+class ImportedNet(NamedTuple):
+    """One of our nets with a published file's weights loaded, and how to rebuild it."""
+
+    name: str
+    options: dict[str, Any]
+    net: nn.Module
+
+
 @dataclass
 class Imported:
-    """What a format read: our nets with their registry names, options and input size."""
+    """What a format read: our nets, their input size and scale, and what was not imported."""
 
-    depth_name: str
-    depth_options: dict[str, Any]
-    depth_state: State
+    depth: ImportedNet
     height: int
     width: int
     scale: str  # "metric" (stereo-trained) or "relative"
-    pose: tuple[str, dict[str, Any], State] | None  # (name, options, state)
-    dropped: dict[str, str]  # source file:key -> why
+    pose: ImportedNet | None
+    dropped: dict[str, str]  # "<net>: <source key>" -> why
     sources: list[Path]
-    teacher: tuple[str, dict[str, Any], State] | None = None  # a multi-frame net's
+    teacher: ImportedNet | None = None  # a multi-frame net's
     matching_frames: int | None = None  # a multi-frame net's
 
 
@@ -184,10 +191,16 @@ def build_net(kind: str, name: str, options: dict[str, Any]) -> nn.Module:
     return create(name, **without_weights(options))
 
 
-def _mapped(keymap: KeyMap, source: State, net: nn.Module, what: str, dropped: dict) -> State:
+def _load(
+    keymap: KeyMap, source: State, kind: str, name: str, options: dict, what: str, dropped: dict
+) -> ImportedNet:
+    """Our ``name`` net with ``source`` mapped onto it by ``keymap`` and loaded; what the map
+    dropped is added to ``dropped``."""
+    net = build_net(kind, name, options)
     state, drops = keymap.apply(source, shapes(net.state_dict()), what)
+    load_state(net, state, what, name)
     dropped.update({f"{what}: {k}": why for k, why in drops.items()})
-    return state
+    return ImportedNet(name, options, net)
 
 
 def _plain(path: Path, values: dict[str, Any], keys: tuple[str, ...], ok, what: str) -> list:
@@ -254,8 +267,7 @@ def _pose(folder: Path, options: dict[str, Any], dropped: dict) -> tuple | None:
         raise CheckpointError(
             f"{folder / POSE_ENCODER}: a ResNet-50 pose encoder; only ResNet-18 ones are read"
         )
-    net = build_net("pose", "posenet_r18", options)
-    return "posenet_r18", options, _mapped(MONODEPTH2_POSE, source, net, "pose net", dropped)
+    return _load(MONODEPTH2_POSE, source, "pose", "posenet_r18", options, "pose net", dropped)
 
 
 def read_monodepth2(folder: Path) -> Imported:
@@ -264,10 +276,10 @@ def read_monodepth2(folder: Path) -> Imported:
     scale = "metric" if _stereo(folder / ENCODER, values) else "relative"
     name = "monodepth2_r50" if "encoder.layer1.0.conv3.weight" in source else "monodepth2_r18"
     dropped: dict[str, str] = {}
-    state = _mapped(MONODEPTH2_DEPTH, source, build_net("depth", name, {}), "depth net", dropped)
+    depth = _load(MONODEPTH2_DEPTH, source, "depth", name, {}, "depth net", dropped)
     pose = _pose(folder, {}, dropped)
     files = _present(folder, (ENCODER, DEPTH, POSE_ENCODER, POSE))
-    return Imported(name, {}, state, height, width, scale, pose, dropped, files)
+    return Imported(depth, height, width, scale, pose, dropped, files)
 
 
 def read_manydepth(folder: Path) -> Imported:
@@ -286,11 +298,11 @@ def read_manydepth(folder: Path) -> Imported:
         "max_depth_bin": torch.as_tensor(float(high)),
     }
     dropped: dict[str, str] = {}
-    net = build_net("depth", "manydepth_r18", {})
-    state = _mapped(MANYDEPTH_DEPTH, source, net, "depth net", dropped)
-    _, teacher = _read_pair(folder, "mono_encoder.pth", "mono_depth.pth")
-    net = build_net("depth", "monodepth2_r18", {})
-    teacher_state = _mapped(MONODEPTH2_DEPTH, teacher, net, "teacher", dropped)
+    depth = _load(MANYDEPTH_DEPTH, source, "depth", "manydepth_r18", {}, "depth net", dropped)
+    _, teacher_source = _read_pair(folder, "mono_encoder.pth", "mono_depth.pth")
+    teacher = _load(
+        MONODEPTH2_DEPTH, teacher_source, "depth", "monodepth2_r18", {}, "teacher", dropped
+    )
     pose = _pose(folder, {}, dropped)
     if pose is None:
         raise CheckpointError(
@@ -300,17 +312,7 @@ def read_manydepth(folder: Path) -> Imported:
         folder, (ENCODER, DEPTH, "mono_encoder.pth", "mono_depth.pth", POSE_ENCODER, POSE)
     )
     return Imported(
-        "manydepth_r18",
-        {},
-        state,
-        height,
-        width,
-        "relative",
-        pose,
-        dropped,
-        files,
-        teacher=("monodepth2_r18", {}, teacher_state),
-        matching_frames=1,
+        depth, height, width, "relative", pose, dropped, files, teacher=teacher, matching_frames=1
     )
 
 
@@ -329,35 +331,32 @@ def read_authors(folder: Path) -> Imported:
         )
     options = {**without_weights(preset.depth_args), "num_tokens": tokens}
     dropped: dict[str, str] = {}
-    net = build_net("depth", preset.depth_net, options)
-    state = _mapped(AUTHORS_DEPTH, source, net, "depth net", dropped)
+    depth = _load(AUTHORS_DEPTH, source, "depth", preset.depth_net, options, "depth net", dropped)
     pose = _pose(folder, without_weights(preset.pose_args), dropped)
     files = _present(folder, (ENCODER, DEPTH, POSE_ENCODER, POSE))
-    return Imported(preset.depth_net, options, state, height, width, scale, pose, dropped, files)
+    return Imported(depth, height, width, scale, pose, dropped, files)
 
 
-def read_authors_stage1(path: Path) -> tuple[str, dict[str, Any], dict[str, State], dict, Any]:
-    """The authors' ``stage1.ckpt`` as our stage-1 groups: ``(net, options, {group: state},
-    dropped, config)``, the net and options those of the ``coarse_authors`` preset."""
+def read_authors_stage1(path: Path) -> tuple[ImportedNet, dict[str, str], Any]:
+    """The authors' ``stage1.ckpt`` on the ``coarse_authors`` preset's net, its encoder and text
+    tower loaded (the parts a stage-1 file holds); also what was dropped, and the preset."""
     from hybriddepth.config import CoarseConfig, load_config
 
     config = load_config("coarse_authors", kind=CoarseConfig)
     options = without_weights(config.model.depth_args)
     net = build_net("depth", config.model.depth_net, options)
+    modules = net.stage1_modules()
     expected = {
         f"{group}.{k}": v
-        for group, module in net.stage1_modules().items()
+        for group, module in modules.items()
         for k, v in shapes(module.state_dict()).items()
     }
-    state, drops = AUTHORS_STAGE1.apply(archive_state_dict(path), expected, str(path))
-    groups: dict[str, State] = {}
-    for key, value in state.items():
-        group, _, rest = key.partition(".")
-        groups.setdefault(group, {})[rest] = value
-    return config.model.depth_net, options, groups, drops, config
+    state, dropped = AUTHORS_STAGE1.apply(archive_state_dict(path), expected, str(path))
+    for group, module in modules.items():
+        part = {k.partition(".")[2]: v for k, v in state.items() if k.partition(".")[0] == group}
+        load_state(module, part, str(path), f"the {group} of a {config.model.depth_net}")
+    return ImportedNet(config.model.depth_net, options, net), dropped, config
 
 
-DEFAULT_DEPTH_RANGE = (
-    MIN_DEPTH,
-    MAX_DEPTH,
-)  # Monodepth2's and the authors' disp_to_depth(0.1, 100)
+# Monodepth2's, ManyDepth's and the authors' disp_to_depth(0.1, 100)
+DEFAULT_DEPTH_RANGE = (MIN_DEPTH, MAX_DEPTH)
