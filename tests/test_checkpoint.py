@@ -254,8 +254,11 @@ def test_a_file_with_broken_metadata(tmp_path, metadata):
         ({"stage": "third"}, r"field 'stage' is 'third', expected one of"),
         ({"name": "monodepth3"}, r"field 'name': no depth net 'monodepth3' is registered"),
         ({"kind": "pose"}, r"field 'name': no pose net 'monodepth2_tiny' is registered"),
+        ({"max_depth": 10**400}, r"field 'max_depth' is 1000.*, expected a positive number"),
+        ({"matching_frames": 2}, r"'matching_frames' is 2: only a multi-frame net takes one"),
+        ({"name": "manydepth_tiny"}, r"'matching_frames' is None: a multi-frame net needs one"),
     ],
-    ids=lambda v: "-".join(f"{k}={v[k]}" for k in v) if isinstance(v, dict) else "",
+    ids=lambda v: "-".join(f"{k}={str(v[k])[:12]}" for k in v) if isinstance(v, dict) else "",
 )
 def test_a_bad_card_names_the_file_and_the_field(
     tiny_depth_file, tmp_path, relabel, fields, message
@@ -293,3 +296,9 @@ def test_a_file_written_before_cards_loads(tiny_depth_file, tmp_path):
     images = torch.rand(1, 3, 64, 96)
     with torch.no_grad():
         torch.testing.assert_close(loaded(images)[0], net(images)[0], rtol=0, atol=0)
+
+
+def test_a_folded_card_for_a_net_without_an_inference_form(tiny_depth_file, tmp_path, relabel):
+    path = relabel(tiny_depth_file[0], tmp_path / "folded.safetensors", folded=True)
+    with pytest.raises(CheckpointError, match=r"'folded' is true, but monodepth2_tiny has no"):
+        load_network(path)

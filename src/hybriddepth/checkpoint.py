@@ -104,6 +104,11 @@ class NetworkCard:
         create = create_depth_net if self.kind == "depth" else create_pose_net
         net = create(self.name, **without_weights(self.options))
         if self.folded:
+            if not hasattr(net, "for_inference"):
+                raise CheckpointError(
+                    f"{source}: network card field 'folded' is true, but {self.name} has no "
+                    "inference form; export the network again"
+                )
             net = net.for_inference()
         load_state(net, state, source, f"a {self.name} {self.options}")
         return net.eval()
@@ -114,7 +119,10 @@ def _is_int(value: Any) -> bool:
 
 
 def _is_number(value: Any) -> bool:
-    return (_is_int(value) or isinstance(value, float)) and math.isfinite(value)
+    try:
+        return (_is_int(value) or isinstance(value, float)) and math.isfinite(value)
+    except OverflowError:  # an integer too large for a float
+        return False
 
 
 _REQUIRED = ("kind", "name", "options", "height", "width")
@@ -157,6 +165,12 @@ def card_problem(data: dict[str, Any]) -> str | None:
         return (
             f"network card field 'name': no {data['kind']} net {data['name']!r} is registered "
             f"(registered: {', '.join(names)})"
+        )
+    multi_frame = data["kind"] == "depth" and is_multi_frame(data["name"])
+    if multi_frame != (data.get("matching_frames") is not None):
+        return (
+            f"network card field 'matching_frames' is {data.get('matching_frames')!r}: "
+            f"{'a multi-frame net needs' if multi_frame else 'only a multi-frame net takes'} one"
         )
     low, high = data.get("min_depth", MIN_DEPTH), data.get("max_depth", MAX_DEPTH)
     if not low < high:
@@ -251,6 +265,8 @@ def read_card(path: str | Path, trained: bool = False) -> NetworkCard:
         return NetworkCard.from_dict(known, str(path))
     if fmt == STAGE1_FORMAT:
         contents = _decode(path, raw.get("contents", "{}"))
+        if not isinstance(contents, dict):
+            raise CheckpointError(f"{path}: stage-1 contents are not an object; export it again")
         return NetworkCard.from_dict(
             {
                 "kind": "depth",
@@ -356,7 +372,9 @@ def load_stage1(net: nn.Module, path: str | Path, key: str = "model.init_from") 
             f"{path}: not a stage-1 checkpoint (metadata format {raw.get('format')!r}, expected "
             f"{STAGE1_FORMAT!r}); {key} takes the {STAGE1_FILE} of a coarse run"
         )
-    contents = json.loads(raw.get("contents", "{}"))
+    contents = _decode(path, raw.get("contents", "{}"))
+    if not isinstance(contents, dict):
+        raise CheckpointError(f"{path}: stage-1 contents are not an object; export it again")
     state = load_file(str(path))
     if not hasattr(net, "stage1_modules"):
         raise ConfigError(
@@ -365,9 +383,9 @@ def load_stage1(net: nn.Module, path: str | Path, key: str = "model.init_from") 
         )
     modules = net.stage1_modules()
     by_group: dict[str, dict[str, torch.Tensor]] = {}
-    for key, value in state.items():
-        group, _, name = key.partition(".")
-        by_group.setdefault(group, {})[name] = value
+    for name, value in state.items():
+        group, _, rest = name.partition(".")
+        by_group.setdefault(group, {})[rest] = value
     problems = []
     for group in sorted(set(modules) | set(by_group)):
         expected = shapes(modules[group].state_dict()) if group in modules else {}

@@ -591,3 +591,27 @@ def test_cli_export_refuses_the_multi_frame_run(
     assert rc == 2
     assert "hybrid-depth export: error: " in capsys.readouterr().err
     assert not (tmp_path / "bundle").exists()
+
+
+def test_the_loader_takes_a_run_with_a_stray_config_json_and_refuses_a_multi_frame_bundle(
+    world: SimpleNamespace, tmp_path: Path
+) -> None:
+    from hybriddepth.checkpoint import read_card
+    from hybriddepth.inference import load_model
+
+    run = tmp_path / "run"
+    shutil.copytree(world.run, run)
+    (run / "config.json").write_text("{}")  # another tool's file: the run's depth file wins
+    model = load_model(run)
+    assert model.multi_frame and model.source == run / DEPTH_FILE
+    with pytest.raises(ConfigError, match=r"post-processing .* not defined for a multi-frame net"):
+        model.disparity(torch.rand(1, 3, 64, 192), post_process=True)
+
+    bundle = tmp_path / "bundle"
+    bundle.mkdir()
+    card = read_card(world.run / DEPTH_FILE).to_dict()
+    (bundle / "config.json").write_text(json.dumps({"format": "hybriddepth/2", "card": card}))
+    with pytest.raises(
+        DataError, match=r"a bundle of the multi-frame manydepth_tiny; bundles hold"
+    ):
+        load_model(bundle)

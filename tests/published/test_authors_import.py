@@ -227,7 +227,7 @@ def test_the_archive_reader_rebuilds_tensors_and_runs_nothing(tmp_path) -> None:
 @pytest.mark.parametrize(
     ("content", "message"),
     [
-        (b"not a zip", r"cannot be read as a checkpoint archive \(BadZipFile"),
+        (b"not a zip", r"cannot be read as a torch archive \(BadZipFile"),
         (None, r"no state_dict of tensors in the checkpoint"),
     ],
     ids=["not-an-archive", "no-state-dict"],
@@ -240,3 +240,16 @@ def test_the_archive_reader_refuses_what_is_not_a_checkpoint(tmp_path, content, 
         path.write_bytes(content)
     with pytest.raises(CheckpointError, match=message):
         archive_state_dict(path)
+
+
+@pytest.mark.parametrize(
+    ("size", "stride", "offset"),
+    [((1 << 40,), (0,), 0), ((3,), (2,), 0), ((2,), (1,), 3), ((2,), (-1,), 1), ((2, 2), (2,), 0)],
+    ids=["stride-0-blow-up", "past-the-end", "offset-past-the-end", "negative-stride", "rank"],
+)
+def test_a_tensor_outside_its_storage_is_refused(size, stride, offset) -> None:
+    from hybriddepth.models.weights import _rebuild_tensor
+
+    with pytest.raises(pickle.UnpicklingError, match="outside its storage"):
+        _rebuild_tensor(torch.zeros(4), offset, size, stride)
+    assert torch.equal(_rebuild_tensor(torch.arange(4.0), 1, (3,), (1,)), torch.tensor([1.0, 2, 3]))

@@ -149,6 +149,12 @@ class _NotATensor:
             r"test_monodepth2_import\._NotATensor, which needs code to load\); nothing in it was run",
         ),
         (lambda f: (f / "encoder.pth").unlink(), r"encoder\.pth: not found"),
+        (
+            lambda f: _edit(
+                f, "encoder.pth", lambda c: c.update({"decoder.0.conv.conv.bias": torch.zeros(256)})
+            ),
+            r"encoder\.pth and depth\.pth both hold 'decoder\.0\.conv\.conv\.bias'; check --format",
+        ),
     ],
     ids=[
         "renamed-key",
@@ -159,6 +165,7 @@ class _NotATensor:
         "truncated",
         "pickled-object",
         "no-encoder",
+        "key-in-both-files",
     ],
 )
 def test_a_folder_not_in_the_published_layout_stops_naming_what(tmp_path, change, message) -> None:

@@ -17,10 +17,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 from torch import nn
 
-from hybriddepth.checkpoint import FORMAT, NetworkCard, atomic_write, card_metadata, stamped
+from hybriddepth.checkpoint import FORMAT, NetworkCard, atomic_write, save_network, stamped
 from hybriddepth.errors import CheckpointError, ConfigError
 
 BUNDLE_CONFIG, BUNDLE_WEIGHTS, BUNDLE_ONNX = "config.json", "model.safetensors", "model.onnx"
@@ -59,15 +59,12 @@ def export_bundle(
     card = stamped(card)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().contiguous().cpu() for k, v in net.state_dict().items()}
     config: dict[str, Any] = {
         "format": FORMAT,
         "card": card.to_dict(),
         "files": {"weights": BUNDLE_WEIGHTS},
     }
-    atomic_write(
-        out / BUNDLE_WEIGHTS, lambda tmp: save_file(state, tmp, metadata=card_metadata(card))
-    )
+    save_network(out / BUNDLE_WEIGHTS, net, card)  # the card inside too: the file alone loads
     if onnx:
         atomic_write(out / BUNDLE_ONNX, lambda tmp: export_onnx(net, card.height, card.width, tmp))
         config["files"]["onnx"] = BUNDLE_ONNX
@@ -111,8 +108,11 @@ def read_bundle(directory: Path) -> tuple[nn.Module, NetworkCard]:
             f"{FORMAT!r}); export one with hybrid-depth export"
         )
     card = NetworkCard.from_dict(config.get("card"), str(config_path))
-    if card.kind != "depth":
-        raise CheckpointError(f"{config_path}: a bundle of a {card.kind} net, not a depth net")
+    if card.kind != "depth" or card.multi_frame:
+        what = f"a {card.kind} net" if card.kind != "depth" else f"the multi-frame {card.name}"
+        raise CheckpointError(
+            f"{config_path}: a bundle of {what}; bundles hold single-frame depth nets"
+        )
     if not weights.is_file():
         raise CheckpointError(f"{weights}: missing from the bundle; export it again")
     return card.build(load_file(str(weights)), str(weights)), card

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file
 from torch import Tensor, nn
 
 from hybriddepth.checkpoint import (
@@ -73,6 +72,10 @@ class LoadedModel:
         frame does not exist and is skipped) and the matching ``mode`` (``infer_with_lookups``).
         ``post_process`` averages with the prediction of the mirrored image (single-frame nets).
         """
+        if post_process and self.multi_frame:
+            raise ConfigError(
+                "post-processing (the flipped prediction) is not defined for a multi-frame net"
+            )
         if not self.multi_frame:
             disp = self.net(images)[0]
         else:
@@ -109,7 +112,7 @@ def load_model(source: str | os.PathLike, teacher: bool = False) -> LoadedModel:
         path = _beside(path, TEACHER_FILE, "its run's single-frame teacher")
         net, card = load_network(path, "depth")
         return LoadedModel(net, card, path)
-    net = card.build(load_file(str(path)), str(path))
+    net, card = load_network(path, "depth")
     if not card.multi_frame:
         return LoadedModel(net, card, path)
     pose_net, _ = load_network(_beside(path, POSE_FILE, "its run's pose net"), "pose")
@@ -119,10 +122,10 @@ def load_model(source: str | os.PathLike, teacher: bool = False) -> LoadedModel:
 def _depth_file(path: Path) -> Path:
     """The depth file a source names (a bundle: its directory), or why it names none."""
     if path.is_dir():
+        if (path / DEPTH_FILE).is_file():  # a run directory, whatever else it holds
+            return path / DEPTH_FILE
         if (path / BUNDLE_CONFIG).is_file():
             return path
-        if (path / DEPTH_FILE).is_file():
-            return path / DEPTH_FILE
         if (path / STAGE1_FILE).is_file():
             return path / STAGE1_FILE  # refused with what to do, once its card is read
         raise CheckpointError(

@@ -11,6 +11,7 @@ storages and turns every other object into an inert placeholder, so no pickled c
 
 from __future__ import annotations
 
+import math
 import os
 import pickle
 import re
@@ -45,22 +46,22 @@ def state_mismatch(
     ]
     problems = []
     if missing:
-        problems.append(f"{len(missing)} missing keys: {_listing(missing)}")
+        problems.append(f"{len(missing)} missing keys: {listing(missing)}")
     if unexpected:
-        problems.append(f"{len(unexpected)} unexpected keys: {_listing(unexpected)}")
+        problems.append(f"{len(unexpected)} unexpected keys: {listing(unexpected)}")
     if misshaped:
         shown = [
             f"{k!r} {tuple(found[k])} in the file, {tuple(expected[k])} in the model"
             for k in misshaped[:MAX_LISTED]
         ]
-        problems.append(f"{len(misshaped)} mis-shaped keys: {_listing(misshaped, shown)}")
+        problems.append(f"{len(misshaped)} mis-shaped keys: {listing(misshaped, shown)}")
     return "; ".join(problems) or None
 
 
 MAX_LISTED = 5  # keys named per kind of problem
 
 
-def _listing(keys: list[str], shown: list[str] | None = None) -> str:
+def listing(keys: list[str], shown: list[str] | None = None) -> str:
     shown = shown or [repr(k) for k in keys[:MAX_LISTED]]
     more = f" (and {len(keys) - len(shown)} more)" if len(keys) > len(shown) else ""
     return ", ".join(shown) + more
@@ -124,9 +125,6 @@ def load_weights_file(model: nn.Module, path: Path, hint: str, convert=None) -> 
             f"it holds another architecture; {hint}"
         )
     model.load_state_dict(state, strict=True)
-
-
-# What a tower subtracts from and divides its [0, 1] input by: CLIP's own statistics (its
 
 
 _HINT = "download it again (a .pth written by torch.save, or a Lightning .ckpt)"
@@ -193,7 +191,22 @@ _DTYPES = {
 
 
 def _rebuild_tensor(storage, offset, size, stride, *_):
-    return torch.as_strided(storage, tuple(size), tuple(stride), offset)
+    """The tensor a pickle describes, only if it lies inside its storage and holds no more
+    elements than the storage (no stride-0 blow-up of a few bytes into terabytes)."""
+    size, stride = tuple(size), tuple(stride)
+    ok = (
+        isinstance(storage, torch.Tensor)
+        and storage.ndim == 1
+        and all(isinstance(v, int) and v >= 0 for v in (offset, *size, *stride))
+        and len(size) == len(stride)
+    )
+    if ok:
+        count = math.prod(size)
+        last = offset + sum((n - 1) * st for n, st in zip(size, stride, strict=True))
+        ok = count <= storage.numel() and (count == 0 or last < storage.numel())
+    if not ok:
+        raise pickle.UnpicklingError(f"a tensor of size {size} outside its storage")
+    return torch.as_strided(storage, size, stride, offset)
 
 
 class _TensorUnpickler(pickle.Unpickler):
@@ -223,7 +236,9 @@ class _TensorUnpickler(pickle.Unpickler):
         if kind != "storage":
             raise pickle.UnpicklingError(f"unknown persistent id {kind!r}")
         if key not in self.storages:
-            dtype = storage_type if isinstance(storage_type, torch.dtype) else storage_type.dtype
+            if not isinstance(storage_type, torch.dtype):
+                raise pickle.UnpicklingError(f"storage {key!r} of an unsupported type")
+            dtype = storage_type
             raw = self.archive.read(f"{self.prefix}/data/{key}")
             flat = (
                 torch.frombuffer(bytearray(raw), dtype=dtype)
@@ -243,13 +258,13 @@ def _read_archive(path: Path) -> Any:
         with zipfile.ZipFile(path) as archive:
             pickles = [n for n in archive.namelist() if n.endswith("/data.pkl")]
             if len(pickles) != 1:
-                raise CheckpointError(f"{path}: not a torch zip archive (no single data.pkl)")
+                raise pickle.UnpicklingError("not a torch zip archive (no single data.pkl)")
             prefix = pickles[0][: -len("/data.pkl")]
             with archive.open(pickles[0]) as file:
                 return _TensorUnpickler(file, archive, prefix).load()
-    except (zipfile.BadZipFile, pickle.UnpicklingError, EOFError, KeyError, ValueError) as err:
+    except Exception as err:  # a damaged or crafted archive fails in many ways, all refused
         raise CheckpointError(
-            f"{path}: cannot be read as a checkpoint archive ({type(err).__name__}: {err}); {_HINT}"
+            f"{path}: cannot be read as a torch archive ({type(err).__name__}: {err})"
         ) from err
 
 
@@ -266,12 +281,15 @@ def torchscript_state_dict(path: Path) -> dict[str, torch.Tensor]:
     """The parameters and buffers of a TorchScript archive (OpenAI's ``RN50.pt``), named as its
     module's ``state_dict`` would name them, read from the archive: nothing of its code runs."""
 
+    seen: set[int] = set()
+
     def walk(obj: Any, prefix: str) -> dict[str, torch.Tensor]:
         found = {}
-        if isinstance(obj, _Inert) and isinstance(obj.state, dict):
+        if isinstance(obj, _Inert) and isinstance(obj.state, dict) and id(obj) not in seen:
+            seen.add(id(obj))  # a crafted archive may nest an object in itself
             for name, value in obj.state.items():
                 if isinstance(value, torch.Tensor):
-                    found[prefix + name] = value
+                    found[f"{prefix}{name}"] = value
                 elif isinstance(value, _Inert):
                     found.update(walk(value, f"{prefix}{name}."))
         return found

@@ -34,7 +34,7 @@ from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
 from hybriddepth.errors import CheckpointError
 from hybriddepth.models import create_depth_net, create_pose_net
 from hybriddepth.models.registry import without_weights
-from hybriddepth.models.weights import archive_state_dict, read_torch_file, shapes
+from hybriddepth.models.weights import archive_state_dict, listing, read_torch_file, shapes
 from hybriddepth.published.mapping import KeyMap, State
 
 ENCODER, DEPTH = "encoder.pth", "depth.pth"
@@ -238,11 +238,14 @@ def _read_pair(
     ``plain`` apart (any other non-tensor entry stops the import)."""
     data = read_torch_file(folder / encoder)
     values = {k: data.pop(k, None) for k in plain}
-    source = {
-        **_tensors(folder / encoder, data),
-        **_tensors(folder / depth, read_torch_file(folder / depth)),
-    }
-    return values, source
+    first = _tensors(folder / encoder, data)
+    second = _tensors(folder / depth, read_torch_file(folder / depth))
+    both = sorted(set(first) & set(second))
+    if both:
+        raise CheckpointError(
+            f"{folder}: {encoder} and {depth} both hold {listing(both)}; check --format"
+        )
+    return values, {**first, **second}
 
 
 def _present(folder: Path, names: tuple[str, ...]) -> list[Path]:

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import torch
 
 from hybriddepth.errors import CheckpointError
-from hybriddepth.models.weights import shapes, state_mismatch
+from hybriddepth.models.weights import listing, shapes, state_mismatch
 
 State = dict[str, torch.Tensor]
 
@@ -44,19 +44,17 @@ class KeyMap:
             if why is not None:
                 dropped[key] = why
                 continue
-            pattern = next((p for p, _ in self.renames if re.fullmatch(p, key)), None)
-            if pattern is None:
+            match = next(((m, t) for p, t in self.renames if (m := re.fullmatch(p, key))), None)
+            if match is None:
                 unplaced.append(key)
                 continue
-            target = re.sub(f"^(?:{pattern})$", dict(self.renames)[pattern], key)
+            target = match[0].expand(match[1])
             if target in out:
                 raise CheckpointError(f"{what}: two source keys land on {target!r}")
             out[target] = value
         problems = []
         if unplaced:
-            shown = ", ".join(repr(k) for k in unplaced[:5])
-            more = f" (and {len(unplaced) - 5} more)" if len(unplaced) > 5 else ""
-            problems.append(f"{len(unplaced)} keys with no place in our net: {shown}{more}")
+            problems.append(f"{len(unplaced)} keys with no place in our net: {listing(unplaced)}")
         mismatch = state_mismatch(expected, shapes(out))
         if mismatch:
             problems.append(mismatch)
