@@ -347,7 +347,7 @@ _CARD = {"kind": "depth", "name": "monodepth2_tiny", "options": {}, "height": 64
         ),
         (
             {"format": "hybriddepth/2", "card": _CARD | {"kind": "pose", "name": "posenet_tiny"}},
-            r"a bundle of a pose net, not a depth net",
+            r"a bundle of a pose net; bundles hold single-frame depth nets",
         ),
     ],
     ids=["list", "string", "no-card", "card-not-object", "null-height", "no-width", "pose"],
