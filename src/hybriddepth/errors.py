@@ -4,6 +4,8 @@ Every message names the thing at fault (a file, a line, a key, a value) and says
 command-line entry point prints these without a traceback.
 """
 
+import math
+
 
 class HybridDepthError(Exception):
     """Base class of the errors this package raises for user-fixable problems."""
@@ -29,3 +31,10 @@ def check_choice(key: str, value: object, choices) -> None:
     """Stops with ``key=value: choose one of choices`` unless ``value`` is one of ``choices``."""
     if value not in choices:
         raise ConfigError(f"{key}={value!r}: choose one of {choices}")
+
+
+def check_number(key: str, value: object, ok, want: str) -> None:
+    """Stops with ``key=value: give want`` unless ``value`` is a finite number with ``ok(value)``."""
+    finite = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not (finite and math.isfinite(value) and ok(value)):
+        raise ConfigError(f"{key}={value}: give {want}")

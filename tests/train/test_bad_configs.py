@@ -225,7 +225,7 @@ config_case(
 config_case(
     "coarse-negative-weight",
     ConfigError,
-    r"loss\.language_weight=-1\.0, loss\.intramodal_weight=1\.0: weights must be >= 0",
+    r"loss\.language_weight=-1\.0: give 0 or more",
 )(lambda tmp, env: coarse_task("loss.language_weight=-1"))
 
 config_case(
@@ -420,9 +420,34 @@ for _key, _value, _want in (
         lambda tmp, env, k=_key, v=_value: task("tiny", f"optim.{k}={v}")
     )
 
+# Numbers that are not finite pass every comparison's opposite: each numeric setting, fine and
+# coarse stage, is refused at infinity and NaN as well as below its range.
+for _key, _value, _want in (
+    ("optim.lr", ".inf", r"optim\.lr=inf: give a positive rate"),
+    ("optim.lr", ".nan", r"optim\.lr=nan: give a positive rate"),
+    ("optim.lr", "0", r"optim\.lr=0\.0: give a positive rate"),
+    ("optim.weight_decay", ".inf", r"optim\.weight_decay=inf: give 0 or more"),
+    ("optim.lr_gamma", ".nan", r"optim\.lr_gamma=nan: give a factor in \(0, 1\]"),
+    ("loss.smoothness_weight", "-0.001", r"loss\.smoothness_weight=-0\.001: give 0 or more"),
+    ("loss.smoothness_weight", ".inf", r"loss\.smoothness_weight=inf: give 0 or more"),
+):
+    case(f"config/{_key}={_value}", ConfigError, _want)(
+        lambda tmp, env, k=_key, v=_value: task("tiny", f"{k}={v}")
+    )
+for _key, _value, _want in (
+    ("loss.language_weight", ".inf", r"loss\.language_weight=inf: give 0 or more"),
+    ("loss.intramodal_weight", ".nan", r"loss\.intramodal_weight=nan: give 0 or more"),
+    ("loss.logit_scale", ".inf", r"loss\.logit_scale=inf: give a positive scale"),
+    ("loss.margin", "-0.5", r"loss\.margin=-0\.5: give 0 or more"),
+    ("optim.lr", ".inf", r"optim\.lr=inf: give a positive rate"),
+):
+    case(f"config/coarse-{_key}={_value}", ConfigError, _want)(
+        lambda tmp, env, k=_key, v=_value: coarse_task(f"{k}={v}")
+    )
+
 
 # the module's part of the matrix: its categories and how many cases they hold
 (
     test_the_matrix_covers_every_kind_of_input_here,
     test_a_bad_input_gets_a_specific_helpful_message,
-) = matrix_tests({"config"}, 69)
+) = matrix_tests({"config"}, 81)

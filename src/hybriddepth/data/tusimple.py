@@ -94,7 +94,7 @@ def read_tusimple_labels(path: str | Path) -> list[TuSimpleLabel]:
     if not path.is_file():
         raise DataError(f"{path}: label file not found; check the path or the dataset root")
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as err:
         raise DataError(
             f"{path}: cannot read label file ({err}); expected UTF-8 JSON lines"

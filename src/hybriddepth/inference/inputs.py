@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from hybriddepth.data.io import read_rgb
+from hybriddepth.data.io import read_rgb, to_rgb
 from hybriddepth.errors import DataError
 
 ImageLike = Image.Image | np.ndarray | torch.Tensor | str | os.PathLike
@@ -28,7 +28,7 @@ def to_tensor(image: ImageLike) -> torch.Tensor:
     if isinstance(image, (str, os.PathLike)):
         image = read_rgb(image)
     if isinstance(image, Image.Image):
-        image = np.asarray(image.convert("RGB"))
+        image = np.asarray(to_rgb(image))
     if isinstance(image, np.ndarray):
         if image.ndim == 2:
             image = np.repeat(image[..., None], 3, axis=-1)
@@ -133,10 +133,15 @@ def read_intrinsics(path: str | os.PathLike) -> dict[str, float | bool]:
     """
     path = Path(path)
     try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
+        data = json.loads(path.read_text(encoding="utf-8-sig"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise DataError(f"{path}: cannot read intrinsics JSON ({err})") from err
     flagged = data.get("normalized") if isinstance(data, dict) else None
+    if flagged is not None and not isinstance(flagged, bool):
+        raise DataError(
+            f'{path}: "normalized" is {flagged!r}; give true or false (JSON booleans), or leave '
+            "it out to decide by cx and cy"
+        )
     matrix = data.get("K") if isinstance(data, dict) else data
     try:
         if matrix is not None:
@@ -155,5 +160,5 @@ def read_intrinsics(path: str | os.PathLike) -> dict[str, float | bool]:
         raise DataError(f"{path}: intrinsics must be finite numbers, got {fx}, {fy}, {cx}, {cy}")
     if min(fx, fy) <= 0:
         raise DataError(f"{path}: focal lengths must be positive, got fx={fx}, fy={fy}")
-    normalized = bool(flagged) if flagged is not None else (cx <= 1 and cy <= 1)
+    normalized = flagged if flagged is not None else bool(cx <= 1 and cy <= 1)
     return {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "normalized": normalized}

@@ -22,7 +22,7 @@ from torch.utils.data import DataLoader
 from hybriddepth.checkpoint import STAGE1_FILE, atomic_write, save_stage1
 from hybriddepth.config import CoarseConfig, LaneDataConfig, config_from_dict, config_to_dict
 from hybriddepth.data.lanes import LanePatchDataset, collate_lane_patches
-from hybriddepth.errors import ConfigError, check_choice
+from hybriddepth.errors import ConfigError, check_choice, check_number
 from hybriddepth.eval.ordinal import OrdinalStats, ordinal_stats
 from hybriddepth.losses import (
     distance_weighted_cosine_loss,
@@ -96,10 +96,11 @@ class CoarseDepthTask(L.LightningModule):
             ("language_average", loss.language_average, LANGUAGE_AVERAGES),
         ):
             check_choice(f"loss.{key}", value, choices)
-        if not loss.logit_scale > 0:
-            raise ConfigError(f"loss.logit_scale={loss.logit_scale}: give a positive scale")
+        check_number("loss.logit_scale", loss.logit_scale, lambda v: v > 0, "a positive scale")
+        for key in ("language_weight", "intramodal_weight", "margin"):
+            check_number(f"loss.{key}", getattr(loss, key), lambda v: v >= 0, "0 or more")
         weights = (loss.language_weight, loss.intramodal_weight)
-        if min(weights) < 0 or max(weights) <= 0:
+        if max(weights) <= 0:
             raise ConfigError(
                 f"loss.language_weight={weights[0]}, loss.intramodal_weight={weights[1]}: weights "
                 "must be >= 0 and at least one > 0"

@@ -12,7 +12,7 @@ import torch
 from hybriddepth.checkpoint import load_stage1
 from hybriddepth.config import ModelConfig, OptimConfig, RunConfig, config_from_dict
 from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
-from hybriddepth.errors import ConfigError, check_choice
+from hybriddepth.errors import ConfigError, check_choice, check_number
 from hybriddepth.eval import evaluate_depth_maps, get_protocol
 from hybriddepth.geometry import PinholeCamera, transformation_from_parameters
 from hybriddepth.losses import monodepth2_loss
@@ -57,6 +57,12 @@ class SelfSupervisedDepthTask(L.LightningModule):
                 f"data.height x data.width = {data.height}x{data.width}: {model.depth_net} needs multiples of {multiple}"
             )
         check_optim(self.config.optim)
+        check_number(
+            "loss.smoothness_weight",
+            self.config.loss.smoothness_weight,
+            lambda v: v >= 0,
+            "0 or more",
+        )
         if not 0 < model.min_depth < model.max_depth:
             raise ConfigError(
                 f"model.min_depth={model.min_depth}, model.max_depth={model.max_depth}: give "
@@ -192,27 +198,16 @@ def build_depth_net(model: ModelConfig) -> torch.nn.Module:
 def check_optim(optim: OptimConfig) -> None:
     check_choice("optim.optimizer", optim.optimizer, sorted(OPTIMIZERS))
     check_choice("optim.scheduler", optim.scheduler, SCHEDULERS)
-    for key, value, ok, want in (
-        ("lr", optim.lr, optim.lr > 0, "a positive rate"),
-        ("weight_decay", optim.weight_decay, optim.weight_decay >= 0, "0 or more"),
-        ("epochs", optim.epochs, optim.epochs >= 1, "1 or more"),
-        ("lr_step_epochs", optim.lr_step_epochs, optim.lr_step_epochs >= 1, "1 or more"),
-        ("lr_gamma", optim.lr_gamma, 0 < optim.lr_gamma <= 1, "a factor in (0, 1]"),
-        (
-            "onecycle_div_factor",
-            optim.onecycle_div_factor,
-            optim.onecycle_div_factor >= 1,
-            "a factor of 1 or more",
-        ),
-        (
-            "onecycle_final_div_factor",
-            optim.onecycle_final_div_factor,
-            optim.onecycle_final_div_factor >= 1,
-            "a factor of 1 or more",
-        ),
+    for key, ok, want in (
+        ("lr", lambda v: v > 0, "a positive rate"),
+        ("weight_decay", lambda v: v >= 0, "0 or more"),
+        ("epochs", lambda v: v >= 1, "1 or more"),
+        ("lr_step_epochs", lambda v: v >= 1, "1 or more"),
+        ("lr_gamma", lambda v: 0 < v <= 1, "a factor in (0, 1]"),
+        ("onecycle_div_factor", lambda v: v >= 1, "a factor of 1 or more"),
+        ("onecycle_final_div_factor", lambda v: v >= 1, "a factor of 1 or more"),
     ):
-        if not ok:
-            raise ConfigError(f"optim.{key}={value}: give {want}")
+        check_number(f"optim.{key}", getattr(optim, key), ok, want)
 
 
 def one_cycle_steps(task: L.LightningModule) -> int | None:
