@@ -167,3 +167,42 @@ def test_the_normalized_flag_of_intrinsics_is_a_json_boolean(tmp_path: Path, fla
     camera.write_text(json.dumps({"fx": 700, "fy": 700, "cx": 320, "cy": 96, "normalized": flag}))
     with pytest.raises(DataError, match=r'camera\.json: "normalized" is .*; give true or false'):
         read_intrinsics(camera)
+
+
+# --- packaged splits by name ---------------------------------------------------------------------
+
+
+@pytest.mark.e2e
+def test_packaged_splits_are_read_by_name_everywhere(tmp_path: Path, capsys) -> None:
+    """``eigen/test`` is the packaged list wherever a split file is read: the readers, export-gt
+    and evaluate (both stop later, at the missing KITTI data, not at the split)."""
+    from hybriddepth.cli import main
+    from hybriddepth.data.kitti import standard_split_path
+
+    entries = read_split_file("eigen/test")
+    assert len(entries) == 697 and entries == read_split_file(standard_split_path("eigen", "test"))
+    assert (
+        main(
+            [
+                "export-gt",
+                "--data-path",
+                str(tmp_path),
+                "--split-file",
+                "eigen/test",
+                "--out",
+                str(tmp_path / "gt.npz"),
+            ]
+        )
+        == 2
+    )
+    err = capsys.readouterr().err
+    assert "split file not found" not in err and "2011_09_26" in err  # the frames' data is missing
+    with pytest.raises(
+        DataError, match=r"standard split 'eigen' has no 'tset' list; available: .*test"
+    ):
+        read_split_file("eigen/tset")
+    with pytest.raises(
+        DataError,
+        match=r"nowhere/x: split file not found, and not a packaged split such as 'eigen/test'",
+    ):
+        read_split_file("nowhere/x")

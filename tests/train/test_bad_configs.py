@@ -371,7 +371,7 @@ config_case(
 config_case(
     "missing-train-split",
     2,
-    r"^hybrid-depth train: error: split '{tmp}/none\.txt': no such file, and not a shipped split",
+    r"^hybrid-depth train: error: {tmp}/none\.txt: split file not found, and not a packaged split",
 )(lambda tmp, env: train_cli(tmp, env, f"data.train_split={tmp}/none.txt"))
 
 config_case(

@@ -1,7 +1,7 @@
 """Self-supervised training on Lightning: the task (networks + losses), the data module, the run."""
 
-from hybriddepth.train.data import KittiDataModule, resolve_split
+from hybriddepth.train.data import KittiDataModule
 from hybriddepth.train.run import train
 from hybriddepth.train.task import SelfSupervisedDepthTask
 
-__all__ = ["KittiDataModule", "SelfSupervisedDepthTask", "resolve_split", "train"]
+__all__ = ["KittiDataModule", "SelfSupervisedDepthTask", "train"]

@@ -2,28 +2,13 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import lightning as L
 import torch
 from torch.utils.data import DataLoader
 
 from hybriddepth.config import DataConfig
-from hybriddepth.data.kitti import KittiRawDataset, read_split_file, standard_split_path
+from hybriddepth.data.kitti import KittiRawDataset, read_split_file
 from hybriddepth.errors import ConfigError
-
-
-def resolve_split(spec: str) -> Path:
-    """A split file from a path, or from a shipped split written ``name/which`` (``eigen_zhou/train``)."""
-    path = Path(spec)
-    if path.is_file():
-        return path
-    name, slash, which = spec.partition("/")
-    if slash and not path.suffix:
-        return standard_split_path(name, which)
-    raise ConfigError(
-        f"split {spec!r}: no such file, and not a shipped split like 'eigen_zhou/train'"
-    )
 
 
 def dataset_frame_ids(data: DataConfig) -> tuple[int | str, ...]:
@@ -59,13 +44,13 @@ class KittiDataModule(L.LightningDataModule):
             optional_frames=self.optional_frames,
         )
         self.train_set = KittiRawDataset(
-            d.data_path, read_split_file(resolve_split(d.train_split)), is_train=True, **common
+            d.data_path, read_split_file(d.train_split), is_train=True, **common
         )
         self.val_set = None
         if d.val_split:
             self.val_set = KittiRawDataset(
                 d.data_path,
-                read_split_file(resolve_split(d.val_split)),
+                read_split_file(d.val_split),
                 load_depth=d.val_depth,
                 depth_shape=tuple(d.depth_shape),
                 **common,

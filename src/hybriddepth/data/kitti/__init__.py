@@ -36,6 +36,7 @@ from hybriddepth.data.kitti.splits import (
     raw_velodyne_path,
     read_poses_file,
     read_split_file,
+    resolve_split,
     standard_split_path,
 )
 
@@ -58,5 +59,6 @@ __all__ = [
     "read_calib_file",
     "read_poses_file",
     "read_split_file",
+    "resolve_split",
     "standard_split_path",
 ]

@@ -47,13 +47,30 @@ class SplitEntry:
         return f"{self.source}:{self.line}" if self.source else "split entry"
 
 
+def resolve_split(spec: PathLike) -> Path:
+    """A split file from its path, or a packaged split by its name ``name/which``
+    (``eigen/test``, ``eigen_zhou/train``: ``standard_split_path``), so the same names work from
+    a wheel install as in the repository."""
+    path = Path(spec)
+    if path.is_file():
+        return path
+    name, slash, which = str(spec).partition("/")
+    if slash and not path.suffix and "/" not in which and name in _standard_split_files():
+        return standard_split_path(name, which)
+    raise DataError(
+        f"{spec}: split file not found, and not a packaged split such as 'eigen/test' or "
+        f"'eigen_zhou/train' (packaged: {', '.join(sorted(_standard_split_files()))})"
+    )
+
+
 def read_split_file(path: PathLike) -> list[SplitEntry]:
-    """Reads a split file of ``folder frame side`` lines (whitespace separated; blanks skipped).
+    """Reads a split file of ``folder frame side`` lines (whitespace separated; blanks skipped);
+    ``path`` may also name a packaged split (``resolve_split``).
 
     Raises:
         DataError: the file is missing, or a line is malformed (named as file:line, with its text).
     """
-    path = Path(path)
+    path = resolve_split(path)
     entries = []
     for number, line in enumerate(read_text(path, "split file").splitlines(), start=1):
         fields = line.split()
