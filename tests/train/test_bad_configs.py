@@ -410,39 +410,85 @@ case("config/trainer-precision", ConfigError, r"trainer\.\* settings .*'bogus'")
 )
 
 
-for _key, _value, _want in (
-    ("lr", "-1", r"optim\.lr=-1\.0: give a positive rate"),
-    ("weight_decay", "-1", r"optim\.weight_decay=-1\.0: give 0 or more"),
-    ("lr_step_epochs", "0", r"optim\.lr_step_epochs=0: give 1 or more"),
-    ("lr_gamma", "2", r"optim\.lr_gamma=2\.0: give a factor in \(0, 1\]"),
+# Every numeric setting below its range, and (numbers that are not finite pass every comparison's
+# opposite) at infinity and NaN, in both stages: (id, stage, override, message).
+for _id, _stage, _override, _want in (
+    ("optim-lr-out-of-range", "fine", "optim.lr=-1", r"optim\.lr=-1\.0: give a positive rate"),
+    (
+        "optim-weight_decay-out-of-range",
+        "fine",
+        "optim.weight_decay=-1",
+        r"optim\.weight_decay=-1\.0: give 0 or more",
+    ),
+    (
+        "optim-lr_step_epochs-out-of-range",
+        "fine",
+        "optim.lr_step_epochs=0",
+        r"optim\.lr_step_epochs=0: give 1 or more",
+    ),
+    (
+        "optim-lr_gamma-out-of-range",
+        "fine",
+        "optim.lr_gamma=2",
+        r"optim\.lr_gamma=2\.0: give a factor in \(0, 1\]",
+    ),
+    ("optim.lr=.inf", "fine", "optim.lr=.inf", r"optim\.lr=inf: give a positive rate"),
+    ("optim.lr=.nan", "fine", "optim.lr=.nan", r"optim\.lr=nan: give a positive rate"),
+    ("optim.lr=0", "fine", "optim.lr=0", r"optim\.lr=0\.0: give a positive rate"),
+    (
+        "optim.weight_decay=.inf",
+        "fine",
+        "optim.weight_decay=.inf",
+        r"optim\.weight_decay=inf: give 0 or more",
+    ),
+    (
+        "optim.lr_gamma=.nan",
+        "fine",
+        "optim.lr_gamma=.nan",
+        r"optim\.lr_gamma=nan: give a factor in \(0, 1\]",
+    ),
+    (
+        "loss.smoothness_weight=-0.001",
+        "fine",
+        "loss.smoothness_weight=-0.001",
+        r"loss\.smoothness_weight=-0\.001: give 0 or more",
+    ),
+    (
+        "loss.smoothness_weight=.inf",
+        "fine",
+        "loss.smoothness_weight=.inf",
+        r"loss\.smoothness_weight=inf: give 0 or more",
+    ),
+    (
+        "coarse-loss.language_weight=.inf",
+        "coarse",
+        "loss.language_weight=.inf",
+        r"loss\.language_weight=inf: give 0 or more",
+    ),
+    (
+        "coarse-loss.intramodal_weight=.nan",
+        "coarse",
+        "loss.intramodal_weight=.nan",
+        r"loss\.intramodal_weight=nan: give 0 or more",
+    ),
+    (
+        "coarse-loss.logit_scale=.inf",
+        "coarse",
+        "loss.logit_scale=.inf",
+        r"loss\.logit_scale=inf: give a positive scale",
+    ),
+    (
+        "coarse-loss.margin=-0.5",
+        "coarse",
+        "loss.margin=-0.5",
+        r"loss\.margin=-0\.5: give 0 or more",
+    ),
+    ("coarse-optim.lr=.inf", "coarse", "optim.lr=.inf", r"optim\.lr=inf: give a positive rate"),
 ):
-    case(f"config/optim-{_key}-out-of-range", ConfigError, _want)(
-        lambda tmp, env, k=_key, v=_value: task("tiny", f"optim.{k}={v}")
-    )
-
-# Numbers that are not finite pass every comparison's opposite: each numeric setting, fine and
-# coarse stage, is refused at infinity and NaN as well as below its range.
-for _key, _value, _want in (
-    ("optim.lr", ".inf", r"optim\.lr=inf: give a positive rate"),
-    ("optim.lr", ".nan", r"optim\.lr=nan: give a positive rate"),
-    ("optim.lr", "0", r"optim\.lr=0\.0: give a positive rate"),
-    ("optim.weight_decay", ".inf", r"optim\.weight_decay=inf: give 0 or more"),
-    ("optim.lr_gamma", ".nan", r"optim\.lr_gamma=nan: give a factor in \(0, 1\]"),
-    ("loss.smoothness_weight", "-0.001", r"loss\.smoothness_weight=-0\.001: give 0 or more"),
-    ("loss.smoothness_weight", ".inf", r"loss\.smoothness_weight=inf: give 0 or more"),
-):
-    case(f"config/{_key}={_value}", ConfigError, _want)(
-        lambda tmp, env, k=_key, v=_value: task("tiny", f"{k}={v}")
-    )
-for _key, _value, _want in (
-    ("loss.language_weight", ".inf", r"loss\.language_weight=inf: give 0 or more"),
-    ("loss.intramodal_weight", ".nan", r"loss\.intramodal_weight=nan: give 0 or more"),
-    ("loss.logit_scale", ".inf", r"loss\.logit_scale=inf: give a positive scale"),
-    ("loss.margin", "-0.5", r"loss\.margin=-0\.5: give 0 or more"),
-    ("optim.lr", ".inf", r"optim\.lr=inf: give a positive rate"),
-):
-    case(f"config/coarse-{_key}={_value}", ConfigError, _want)(
-        lambda tmp, env, k=_key, v=_value: coarse_task(f"{k}={v}")
+    case(f"config/{_id}", ConfigError, _want)(
+        lambda tmp, env, stage=_stage, o=_override: (
+            task("tiny", o) if stage == "fine" else coarse_task(o)
+        )
     )
 
 
