@@ -26,7 +26,7 @@ from torch import nn
 from hybriddepth.config import code_revision
 from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
 from hybriddepth.errors import CheckpointError, ConfigError
-from hybriddepth.models import create_depth_net, create_pose_net, is_multi_frame, without_weights
+from hybriddepth.models import create_net, is_multi_frame, without_weights
 from hybriddepth.models.registry import list_depth_nets, list_pose_nets
 from hybriddepth.models.weights import shapes, state_mismatch
 
@@ -101,8 +101,7 @@ class NetworkCard:
     def build(self, state: dict[str, torch.Tensor], source: str) -> nn.Module:
         """The net this card describes with ``state`` loaded, in eval mode. Options that would
         fetch published weights are switched off: the weights are the file's."""
-        create = create_depth_net if self.kind == "depth" else create_pose_net
-        net = create(self.name, **without_weights(self.options))
+        net = create_net(self.kind, self.name, **without_weights(self.options))
         if self.folded:
             if not hasattr(net, "for_inference"):
                 raise CheckpointError(
@@ -114,13 +113,14 @@ class NetworkCard:
         return net.eval()
 
 
-def _is_int(value: Any) -> bool:
+def is_int(value: Any) -> bool:
+    """An int that is not a bool (JSON and YAML give both)."""
     return isinstance(value, int) and not isinstance(value, bool)
 
 
 def _is_number(value: Any) -> bool:
     try:
-        return (_is_int(value) or isinstance(value, float)) and math.isfinite(value)
+        return (is_int(value) or isinstance(value, float)) and math.isfinite(value)
     except OverflowError:  # an integer too large for a float
         return False
 
@@ -132,18 +132,18 @@ _FIELD_TESTS = {
     "kind": (lambda v: v in KINDS, f"one of {KINDS}"),
     "name": (lambda v: isinstance(v, str), "a registered net's name"),
     "options": (lambda v: isinstance(v, dict), "an object of builder options"),
-    "height": (lambda v: _is_int(v) and v > 0, "a positive integer"),
-    "width": (lambda v: _is_int(v) and v > 0, "a positive integer"),
+    "height": (lambda v: is_int(v) and v > 0, "a positive integer"),
+    "width": (lambda v: is_int(v) and v > 0, "a positive integer"),
     "min_depth": (lambda v: _is_number(v) and v > 0, "a positive number"),
     "max_depth": (lambda v: _is_number(v) and v > 0, "a positive number"),
     "scale": (lambda v: v in SCALES, f"one of {SCALES}"),
-    "matching_frames": (lambda v: v is None or (_is_int(v) and v > 0), "a positive integer"),
+    "matching_frames": (lambda v: v is None or (is_int(v) and v > 0), "a positive integer"),
     "folded": (lambda v: isinstance(v, bool), "true or false"),
     "stage": (lambda v: v in STAGES, f"one of {STAGES}"),
     "revision": (lambda v: isinstance(v, str), "a string"),
-    "seed": (lambda v: v is None or _is_int(v), "an integer"),
-    "epoch": (lambda v: v is None or _is_int(v), "an integer"),
-    "step": (lambda v: v is None or _is_int(v), "an integer"),
+    "seed": (lambda v: v is None or is_int(v), "an integer"),
+    "epoch": (lambda v: v is None or is_int(v), "an integer"),
+    "step": (lambda v: v is None or is_int(v), "an integer"),
 }
 
 

@@ -9,6 +9,7 @@ know which net they run.
 from hybriddepth.models import hybrid, manydepth, monodepth2, pose  # noqa: F401  (registers the nets)
 from hybriddepth.models.registry import (
     create_depth_net,
+    create_net,
     create_pose_net,
     is_multi_frame,
     list_depth_nets,
@@ -18,6 +19,7 @@ from hybriddepth.models.registry import (
 
 __all__ = [
     "create_depth_net",
+    "create_net",
     "create_pose_net",
     "is_multi_frame",
     "list_depth_nets",

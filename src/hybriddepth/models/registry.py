@@ -78,6 +78,11 @@ def without_weights(kwargs: dict[str, Any]) -> dict[str, Any]:
     return {k: (WEIGHT_OPTIONS[k] if k in WEIGHT_OPTIONS else v) for k, v in kwargs.items()}
 
 
+def create_net(kind: str, name: str, **kwargs: Any) -> nn.Module:
+    """A registered ``kind`` ("depth" or "pose") net, as ``create_depth_net`` / ``create_pose_net``."""
+    return _create(kind, name, kwargs)
+
+
 def create_depth_net(name: str, **kwargs: Any) -> nn.Module:
     """A registered depth net: [0, 1] images (B, 3, H, W) -> {scale s: disparity (B, 1, H/2^s, W/2^s)}."""
     return _create("depth", name, kwargs)

@@ -29,10 +29,10 @@ from typing import Any, NamedTuple
 import torch
 from torch import nn
 
-from hybriddepth.checkpoint import load_state
+from hybriddepth.checkpoint import is_int, load_state
 from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
 from hybriddepth.errors import CheckpointError
-from hybriddepth.models import create_depth_net, create_pose_net
+from hybriddepth.models import create_net
 from hybriddepth.models.registry import without_weights
 from hybriddepth.models.weights import archive_state_dict, listing, read_torch_file, shapes
 from hybriddepth.published.mapping import KeyMap, State
@@ -186,17 +186,12 @@ class Imported:
     matching_frames: int | None = None  # a multi-frame net's
 
 
-def build_net(kind: str, name: str, options: dict[str, Any]) -> nn.Module:
-    create = create_depth_net if kind == "depth" else create_pose_net
-    return create(name, **without_weights(options))
-
-
 def _load(
     keymap: KeyMap, source: State, kind: str, name: str, options: dict, what: str, dropped: dict
 ) -> ImportedNet:
     """Our ``name`` net with ``source`` mapped onto it by ``keymap`` and loaded; what the map
     dropped is added to ``dropped``."""
-    net = build_net(kind, name, options)
+    net = create_net(kind, name, **without_weights(options))
     state, drops = keymap.apply(source, shapes(net.state_dict()), what)
     load_state(net, state, what, name)
     dropped.update({f"{what}: {k}": why for k, why in drops.items()})
@@ -219,7 +214,7 @@ def _size(path: Path, values: dict[str, Any]) -> tuple[int, int]:
         path,
         values,
         ("height", "width"),
-        lambda v: isinstance(v, int) and not isinstance(v, bool) and v > 0,
+        lambda v: is_int(v) and v > 0,
         "the training size",
     )
     return height, width
@@ -347,7 +342,7 @@ def read_authors_stage1(path: Path) -> tuple[ImportedNet, dict[str, str], Any]:
 
     config = load_config("coarse_authors", kind=CoarseConfig)
     options = without_weights(config.model.depth_args)
-    net = build_net("depth", config.model.depth_net, options)
+    net = create_net("depth", config.model.depth_net, **options)
     modules = net.stage1_modules()
     expected = {
         f"{group}.{k}": v
