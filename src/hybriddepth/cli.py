@@ -329,7 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     imports = sub.add_parser(
         "import-weights",
-        help="a published model (Monodepth2's, the Hybrid-depth authors') as a run directory",
+        help="a published model (Monodepth2's, ManyDepth's, the Hybrid-depth authors') as a run directory",
     )
     imports.add_argument(
         "--format",
