@@ -327,10 +327,28 @@ def test_overrides_of_nested_keys():
     assert config.data.val_split == ""
     assert config.data.img_ext == "jpg"
     assert config.model.depth_args == {"pretrained": False}
-    # The keys not overridden keep the preset's values; the later override wins.
+    # The keys not overridden keep the preset's values.
     assert config.data.width == 192
-    assert load_config("tiny", ["optim.lr=1", "optim.lr=2e-3"]).optim.lr == 2e-3
-    assert load_config("tiny", ["data.img_ext=png", "data.img_ext=null"]).data.img_ext is None
+
+
+@pytest.mark.parametrize(
+    ("overrides", "key"),
+    [
+        (["optim.lr=1", "optim.lr=2e-3"], "optim.lr"),  # the same key twice
+        (["data.img_ext=png", " data.img_ext =null"], "data.img_ext"),  # spaces around it
+        (["model.depth_args={a: 1}", "model.depth_args.a=2"], "model.depth_args"),  # parent first
+        (["model.depth_args.a=2", "model.depth_args={a: 1}"], "model.depth_args"),  # child first
+        (["optim={lr: 1}", "data.height=96", "optim.lr=2"], "optim"),  # apart, a section
+    ],
+)
+def test_a_key_given_twice_on_the_command_line_is_refused(overrides, key):
+    with pytest.raises(ConfigError, match=rf"both set '{re.escape(key)}'; give each key once"):
+        load_config("tiny", overrides)
+
+
+def test_keys_that_share_a_prefix_are_not_repeats():
+    config = load_config("tiny", ["optim.lr=1e-3", "optim.lr_step_epochs=5", "data.height=64"])
+    assert config.optim.lr == 1e-3 and config.data.height == 64
 
 
 def test_parse_override():
@@ -451,6 +469,48 @@ def test_invalid_yaml_names_the_file(tmp_path):
     path = _write(tmp_path / "broken.yaml", "data:\n  height: [96\n")
     with pytest.raises(ConfigError, match=re.escape(f"{path}: not valid YAML")):
         load_config(str(path))
+
+
+@pytest.mark.parametrize(
+    ("text", "line"),
+    [
+        ("seed: 1\nseed: 2\n", 1),  # top level
+        ("optim:\n  lr: 1.0e-4\n  lr: 2.0e-4\n", 2),  # nested
+        ("model:\n  depth_args: {a: 1, a: 2}\n", 2),  # flow style
+    ],
+)
+def test_a_key_twice_in_a_yaml_file_is_refused(tmp_path, text, line):
+    path = _write(tmp_path / "twice.yaml", text)
+    with pytest.raises(ConfigError, match=rf"found the key .* twice \(first at line {line}\)"):
+        load_config(str(path))
+
+
+@pytest.mark.parametrize(
+    ("data", "ok"),
+    [
+        ("seed: 3\n".encode("utf-8-sig"), True),  # a byte-order mark
+        (b"seed: 3\r\nname: x\r\n", True),  # Windows line ends
+        ("name: caf\u00e9\nseed: 3\n".encode("utf-8"), True),
+        ("name: caf\u00e9\nseed: 3\n".encode("latin-1"), False),
+        ("seed: 3\n".encode("utf-16"), False),
+        (b"seed: 3\n\xff\xfe\n", False),
+    ],
+)
+def test_config_file_encodings(tmp_path, data, ok):
+    path = tmp_path / "enc.yaml"
+    path.write_bytes(data)
+    if ok:
+        assert load_config(str(path)).seed == 3
+    else:
+        with pytest.raises(ConfigError, match=re.escape(f"{path}: not UTF-8 text")):
+            load_config(str(path))
+
+
+def test_an_override_that_is_not_yaml_names_itself():
+    with pytest.raises(
+        ConfigError, match=r"override 'model.depth_args=\{a: 1': the value is not valid YAML"
+    ):
+        load_config("tiny", ["model.depth_args={a: 1"])
 
 
 def test_a_yaml_that_is_not_a_mapping(tmp_path):

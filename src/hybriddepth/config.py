@@ -229,12 +229,39 @@ def _preset_path(name_or_path: str) -> Path:
     return packaged
 
 
+class _StrictLoader(yaml.SafeLoader):
+    """YAML's safe loader, refusing a key given twice in one mapping (PyYAML keeps the last)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen: dict[Any, yaml.Mark] = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    "while reading a mapping",
+                    node.start_mark,
+                    f"found the key {key!r} twice (first at line {seen[key].line + 1}); "
+                    "give each key once",
+                    key_node.start_mark,
+                )
+            seen[key] = key_node.start_mark
+        return super().construct_mapping(node, deep)
+
+
 def _read_yaml(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     """A preset file as a dict, with its ``base`` chain merged under it."""
     if path.resolve() in seen:
         raise ConfigError(f"{path}: 'base' presets form a cycle: {' -> '.join(map(str, seen))}")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        text = path.read_bytes().decode("utf-8-sig")
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read the config file ({err})") from err
+    except UnicodeDecodeError as err:
+        raise ConfigError(
+            f"{path}: not UTF-8 text (byte {err.start}: {err.reason}); save the file as UTF-8"
+        ) from err
+    try:
+        data = yaml.load(text, Loader=_StrictLoader) or {}
     except yaml.YAMLError as err:
         raise ConfigError(f"{path}: not valid YAML ({err})") from err
     if not isinstance(data, dict):
@@ -277,10 +304,28 @@ def parse_override(text: str) -> dict[str, Any]:
     key, eq, value = text.partition("=")
     if not eq or not key.strip():
         raise ConfigError(f"override {text!r} must look like key.sub=value, e.g. optim.lr=2e-4")
-    nested: Any = yaml.safe_load(value) if value.strip() else ""  # "key=" means the empty string
+    try:  # "key=" means the empty string
+        nested: Any = yaml.load(value, Loader=_StrictLoader) if value.strip() else ""
+    except yaml.YAMLError as err:
+        raise ConfigError(f"override {text!r}: the value is not valid YAML ({err})") from err
     for part in reversed(key.strip().split(".")):
         nested = {part: nested}
     return nested
+
+
+def _check_repeats(overrides: list[str]) -> None:
+    """Refuses a key given twice, or given beside one of its parents (``model.depth_args={..}``
+    and ``model.depth_args.pretrained=..``): which should win is the user's to say."""
+    given: dict[str, str] = {}
+    for text in overrides:
+        key = text.partition("=")[0].strip()
+        for earlier, earlier_text in given.items():
+            if key == earlier or key.startswith(earlier + ".") or earlier.startswith(key + "."):
+                raise ConfigError(
+                    f"overrides {earlier_text!r} and {text!r} both set {min(key, earlier, key=len)!r}"
+                    "; give each key once"
+                )
+        given[key] = text
 
 
 def _check_type(value: Any, hint: Any, key: str) -> Any:
@@ -353,6 +398,7 @@ def load_config(preset: str | None = None, overrides: list[str] = (), kind: type
     """Defaults, then the preset (name or .yaml path), then ``key=value`` overrides, as a
     ``kind`` (RunConfig for the fine stage, CoarseConfig for the coarse one)."""
     data = _read_yaml(_preset_path(preset)) if preset else {}
+    _check_repeats(overrides)
     for text in overrides:
         data = _merge(data, parse_override(text))
     return config_from_dict(data, kind, preset)

@@ -102,13 +102,16 @@ def _write_preview(out: Path, world: Path, entries: list[kitti.SplitEntry]) -> P
 
 
 def demo_config(out: Path, world: Path, preset: str, overrides: list[str]) -> RunConfig:
-    """The training preset with the world's paths and the run directory under ``out``."""
-    paths = [
-        f"data.data_path={world / 'kitti'}",
-        f"data.train_split={world / 'splits/synthetic/train_files.txt'}",
-        f"data.val_split={world / 'splits/synthetic/val_files.txt'}",
-    ]
-    config = load_config(preset, [*paths, *overrides])
+    """The training preset with the world's paths (those the user does not set) and the run
+    directory under ``out``."""
+    paths = {
+        "data.data_path": world / "kitti",
+        "data.train_split": world / "splits/synthetic/train_files.txt",
+        "data.val_split": world / "splits/synthetic/val_files.txt",
+    }
+    given = {o.partition("=")[0].strip() for o in overrides}
+    defaults = [f"{key}={path}" for key, path in paths.items() if key not in given]
+    config = load_config(preset, [*defaults, *overrides])
     config.run_dir = str(out / "runs" / config.name)
     return config
 

@@ -175,3 +175,13 @@ def test_hybrid_training_step_trains_all_but_the_text_encoder(world, world_paths
     assert all(p.grad is not None for p in task.pose_net.parameters())
     optimizer.step()
     assert all(torch.equal(v, before[k]) for k, v in text.state_dict().items())
+
+
+def test_the_demo_s_world_paths_yield_to_the_user_s(tmp_path):
+    from hybriddepth.demo import demo_config
+
+    world = tmp_path / "world"
+    config = demo_config(tmp_path, world, "tiny", ["data.data_path=/elsewhere", "seed=4"])
+    assert config.data.data_path == "/elsewhere" and config.seed == 4
+    assert config.data.train_split == str(world / "splits/synthetic/train_files.txt")
+    assert config.run_dir == str(tmp_path / "runs" / config.name)
