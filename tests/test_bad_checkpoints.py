@@ -28,6 +28,7 @@ from support.bad_inputs import (
     case,
     cli,
     matrix_tests,
+    poisoned,
     predictor,
     start_teacher,
     task,
@@ -284,11 +285,53 @@ case(
 )
 
 
+# Weights that are not numbers: NaN, +inf and -inf, in a weight and in a buffer, in every kind of
+# file that holds weights.
+for value, pick in (
+    (float("nan"), "weight"),
+    (float("inf"), "running_var"),
+    (-float("inf"), "bias"),
+):
+    case(
+        f"checkpoint/predict-{value}-in-{pick}",
+        DataError,
+        r"{tmp}/poisoned/depth_net\.safetensors: 1 of \d+ tensors hold NaN or infinite values "
+        rf"\([\w.]*{pick}\); the run that wrote them diverged",
+    )(lambda tmp, env, value=value, pick=pick: predictor(poisoned(tmp, env.mono_file, value, pick)))
+
+case(
+    "checkpoint/init-from-nan-stage1",
+    DataError,
+    r"{tmp}/poisoned/stage1\.safetensors: 1 of \d+ tensors hold NaN or infinite values",
+)(lambda tmp, env: init_from(poisoned(tmp, env.stage1, float("nan"))))
+
+case(
+    "checkpoint/teacher-from-nan-weights",
+    DataError,
+    r"{tmp}/poisoned/depth_net\.safetensors: 1 of \d+ tensors hold NaN or infinite values",
+)(lambda tmp, env: start_teacher(tmp, poisoned(tmp, env.mono_file, float("nan"))))
+
+
+@case(
+    "checkpoint/bundle-nan-weights",
+    DataError,
+    r"{tmp}/bundle/model\.safetensors: 1 of \d+ tensors hold NaN or infinite values",
+)
+def _(tmp, env):
+    bundle = tmp / "bundle"
+    bundle.mkdir()
+    write(bundle / "config.json", json.dumps({"format": FORMAT, "card": TINY_CARD}))
+    state = create_depth_net("monodepth2_tiny").state_dict()
+    state["decoder.heads.3.bias"][0] = float("nan")
+    save_file(state, str(bundle / "model.safetensors"))
+    predictor(bundle)
+
+
 # the module's part of the matrix: its categories and how many cases they hold
 (
     test_the_matrix_covers_every_kind_of_input_here,
     test_a_bad_input_gets_a_specific_helpful_message,
-) = matrix_tests({"checkpoint"}, 31)
+) = matrix_tests({"checkpoint"}, 37)
 
 
 # --- nothing unpickles ------------------------------------------------------------------------

@@ -28,7 +28,7 @@ from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
 from hybriddepth.errors import CheckpointError, ConfigError
 from hybriddepth.models import create_net, is_multi_frame, without_weights
 from hybriddepth.models.registry import list_depth_nets, list_pose_nets
-from hybriddepth.models.weights import shapes, state_mismatch
+from hybriddepth.models.weights import check_finite, shapes, state_mismatch
 
 FORMAT = "hybriddepth/2"
 FORMAT_V1 = "hybriddepth/1"  # before cards: kind, name, kwargs and the rest as separate keys
@@ -287,11 +287,19 @@ def read_card(path: str | Path, trained: bool = False) -> NetworkCard:
 def load_state(
     net: nn.Module, state: dict[str, torch.Tensor], source: str, description: str
 ) -> None:
-    """Loads ``state`` into ``net``; keys or shapes that do not fit stop with ``source`` named."""
+    """Loads ``state`` into ``net``; keys or shapes that do not fit, or weights that are not
+    finite, stop with ``source`` named."""
     problem = state_mismatch(shapes(net.state_dict()), shapes(state))
     if problem:
         raise CheckpointError(f"{source}: its weights do not fit {description}: {problem}")
+    check_finite(state, source, _DIVERGED)
     net.load_state_dict(state)
+
+
+_DIVERGED = (
+    "the run that wrote them diverged or the file is damaged: train again (a lower optim.lr) "
+    "or use an earlier checkpoint"
+)
 
 
 def load_network(path: str | Path, kind: str = "depth") -> tuple[nn.Module, NetworkCard]:
@@ -399,6 +407,7 @@ def load_stage1(net: nn.Module, path: str | Path, key: str = "model.init_from") 
             f"{type(net).__name__}: " + "; ".join(problems) + ". Give the fine stage the "
             "model.depth_net and depth_args the coarse stage used."
         )
+    check_finite(state, str(path), _DIVERGED)
     for group, module in modules.items():
         module.load_state_dict(by_group[group])
     return contents

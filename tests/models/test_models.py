@@ -13,7 +13,7 @@ import timm
 import torch
 from safetensors.torch import save_file
 
-from hybriddepth.errors import ConfigError
+from hybriddepth.errors import ConfigError, DataError
 from hybriddepth.models import (
     create_depth_net,
     create_pose_net,
@@ -199,6 +199,18 @@ def test_weights_file_with_foreign_keys_is_refused(resnet18_weights, tmp_path):
     save_file({f"encoder.body.{k}": v for k, v in state.items()}, str(prefixed))
     with pytest.raises(ConfigError, match=r"prefixed\.safetensors"):
         create_depth_net("monodepth2_r18", pretrained=str(prefixed))
+
+
+def test_a_weights_file_with_nan_is_refused(resnet18_weights, tmp_path):
+    _, state = resnet18_weights
+    state = {k: v.clone() for k, v in state.items()}
+    state["layer2.0.bn1.running_var"][3] = float("nan")
+    path = tmp_path / "nan.safetensors"
+    save_file(state, str(path))
+    with pytest.raises(
+        DataError, match=rf"{re.escape(str(path))}: 1 of \d+ tensors hold NaN .*layer2\.0\.bn1"
+    ):
+        create_depth_net("monodepth2_r18", pretrained=str(path))
 
 
 @pytest.mark.slow

@@ -208,6 +208,23 @@ def truncated(tmp: Path, source: Path, fraction: float = 0.5) -> Path:
     return write(tmp / "truncated.safetensors", data[: int(len(data) * fraction)])
 
 
+def poisoned(tmp: Path, source: Path, value: float, pick: str = "weight") -> Path:
+    """``source`` (a safetensors file, metadata kept) with ``value`` written into element 0 of
+    its first tensor whose name ends with ``pick``."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    with safe_open(str(source), framework="pt") as f:
+        metadata = f.metadata()
+    state = load_file(str(source))
+    name = next(k for k in state if k.endswith(pick) and state[k].is_floating_point())
+    state[name].view(-1)[0] = value
+    path = tmp / "poisoned" / source.name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_file(state, str(path), metadata=metadata)
+    return path
+
+
 def predictor(path: Path) -> DepthPredictor:
     return DepthPredictor.from_checkpoint(path, device="cpu")
 

@@ -112,6 +112,22 @@ def read_state_dict(path: Path, hint: str) -> dict[str, torch.Tensor]:
     return dict(state)
 
 
+def check_finite(state: Mapping[str, torch.Tensor], source: str, advice: str) -> None:
+    """Stops when a floating-point tensor of ``state`` holds NaN or infinity (such weights predict
+    NaN everywhere), naming ``source``, the first tensors at fault and ``advice``."""
+    bad = [
+        name
+        for name, value in state.items()
+        if value.is_floating_point() and not bool(torch.isfinite(value).all())
+    ]
+    if bad:
+        shown = ", ".join(bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
+        raise CheckpointError(
+            f"{source}: {len(bad)} of {len(state)} tensors hold NaN or infinite values "
+            f"({shown}); {advice}"
+        )
+
+
 def load_weights_file(model: nn.Module, path: Path, hint: str, convert=None) -> None:
     """Strict load of a weights file (``convert``: a published layout's state to the model's),
     refused with the first key that does not fit."""
@@ -124,6 +140,7 @@ def load_weights_file(model: nn.Module, path: Path, hint: str, convert=None) -> 
             f"weights file {path} does not fit {type(model).__name__} ({problem}): "
             f"it holds another architecture; {hint}"
         )
+    check_finite(state, str(path), hint)
     model.load_state_dict(state, strict=True)
 
 
