@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from hybriddepth.errors import ConfigError, check_choice
-from hybriddepth.models.weights import read_state_dict, shapes, state_mismatch
+from hybriddepth.models.weights import check_finite, read_state_dict, shapes, state_mismatch
 
 # Monodepth2 normalises every input this way (not with the ImageNet mean/std).
 MONODEPTH2_MEAN, MONODEPTH2_STD = 0.45, 0.225
@@ -67,7 +67,9 @@ def _check_weights_file(path: Path, model: nn.Module) -> None:
     """Refuses a weights file that would not fill ``model`` (timm loads non-strictly and only
     warns, which would leave the encoder silently random). The classifier (``fc.*``) may be there;
     the first convolution may have 3 channels where the model has more (timm adapts it)."""
-    found = shapes(read_state_dict(path, "download it again (a .safetensors or a state-dict .pth)"))
+    hint = "download it again (a .safetensors or a state-dict .pth)"
+    state = read_state_dict(path, hint)
+    found = shapes(state)
     expected = shapes(model.state_dict())
     problem = state_mismatch(
         expected, found, allow_unexpected=True, any_shape=[next(iter(expected))]
@@ -77,6 +79,7 @@ def _check_weights_file(path: Path, model: nn.Module) -> None:
             f"pretrained weights file {path} does not fit a {type(model).__name__} encoder: {problem}; "
             "give the ImageNet state dict of the same timm architecture"
         )
+    check_finite(state, str(path), hint)
 
 
 INPUT_NORMALISATIONS = ("monodepth2", "none")
