@@ -9,6 +9,7 @@ import shutil
 
 import numpy as np
 
+from hybriddepth.data.io import write_uint16_png
 from hybriddepth.data.kitti import (
     KittiOdomDataset,
     export_ground_truth,
@@ -90,7 +91,7 @@ def _(tmp, env):
     "image/annotated-depth-not-16-bit",
     DataError,
     r"{tmp}/kitti/.*/proj_depth/groundtruth/image_02/0000000002\.png: "
-    r"expected a single-channel 16-bit PNG, got shape \(16, 32, 3\)",
+    r"expected a single-channel 16-bit PNG, got shape \(24, 32, 3\)",
 )
 def _(tmp, env):
     root = raw_tree(tmp, env, frames=[2], velodyne=False)
@@ -155,6 +156,56 @@ def _(tmp, env):
 def _(tmp, env):
     root = raw_tree(tmp, env, frames=[3], velodyne=False)
     export_ground_truth(root, split(tmp, f"{DRIVE} 3 l"), tmp / "gt.npz", progress=False)
+
+
+@case(
+    "lidar/empty-scan",
+    DataError,
+    r"{tmp}/scan\.bin: empty velodyne scan \(0 bytes\); the download or extraction was cut off",
+)
+def _(tmp, env):
+    load_velodyne_points(write(tmp / "scan.bin", b""))
+
+
+@case(
+    "lidar/export-gt-empty-scan",
+    DataError,
+    r"Split lines lacking lidar ground-truth inputs",
+    r"{tmp}/split\.txt:2: .* has empty \(0-byte\) {tmp}/kitti/.*/0000000004\.bin",
+)
+def _(tmp, env):
+    root = raw_tree(tmp, env, frames=[3, 4])
+    write(frame_file(root, 4, "velodyne_points/data", ".bin"), b"")
+    export_ground_truth(
+        root, split(tmp, f"{DRIVE} 3 l", f"{DRIVE} 4 l"), tmp / "gt.npz", progress=False
+    )
+
+
+@case(
+    "lidar/export-gt-scan-behind-the-camera",
+    DataError,
+    r"{tmp}/split\.txt:1: '.* 3 l': no depth in {tmp}/kitti/.*/0000000003\.bin lands in the image",
+)
+def _(tmp, env):
+    root = raw_tree(tmp, env, frames=[3])
+    points = np.tile(np.array([[-5.0, 0.0, 0.0, 1.0]], "<f4"), (10, 1))  # all behind
+    write(frame_file(root, 3, "velodyne_points/data", ".bin"), points.tobytes())
+    export_ground_truth(root, split(tmp, f"{DRIVE} 3 l"), tmp / "gt.npz", progress=False)
+
+
+@case(
+    "image/annotated-depth-all-zero",
+    DataError,
+    r"{tmp}/split\.txt:1: .*: no depth in {tmp}/kitti/.*/groundtruth/image_02/0000000002\.png",
+)
+def _(tmp, env):
+    root = raw_tree(tmp, env, frames=[2], velodyne=False)
+    path = root / DRIVE / "proj_depth" / "groundtruth" / "image_02" / "0000000002.png"
+    path.parent.mkdir(parents=True)
+    write_uint16_png(path, np.zeros((16, 32), np.uint16))
+    export_ground_truth(
+        root, split(tmp, f"{DRIVE} 2 l"), tmp / "gt.npz", source="annotated", progress=False
+    )
 
 
 @case(
@@ -312,4 +363,4 @@ def _(tmp, env):
 (
     test_the_matrix_covers_every_kind_of_input_here,
     test_a_bad_input_gets_a_specific_helpful_message,
-) = matrix_tests({"lidar", "calib", "split", "image"}, 30)
+) = matrix_tests({"lidar", "calib", "split", "image"}, 34)

@@ -94,8 +94,29 @@ def _(tmp, env):
     LanePatchDataset(tmp, labels(tmp, label_line()), 64, 192)
 
 
+# Points outside the 32x24 image the label names: past the right edge, below the bottom, above the
+# top, and a label of a larger image (TuSimple's 1280x720 on a resized copy).
+for name, change, where in (
+    ("x-past-the-right-edge", {"lanes": [[5.0, 32.0]]}, "x=32, y=20"),
+    ("row-below-the-image", {"h_samples": [10, 24]}, "x=6, y=24"),
+    ("negative-row", {"h_samples": [-1, 10]}, "x=5, y=-1"),
+    ("labels-of-a-larger-image", {"h_samples": [160, 710], "lanes": [[600.0, 1100.0]]}, "x=600"),
+):
+
+    @case(
+        f"tusimple/point-outside/{name}",
+        DataError,
+        r"{tmp}/labels\.json:1: lane 0 has \d of 2 points outside its 32x24 image "
+        rf"{{tmp}}/clips/a/20\.jpg \(the first at {where}",
+        r"labels are in pixels of the image they name",
+    )
+    def _(tmp, env, change=change):
+        write(tmp / "clips" / "a" / "20.jpg", png_bytes())
+        TuSimpleDataset(tmp, labels(tmp, label_line(**change)), 64, 192)
+
+
 # the module's part of the matrix: its categories and how many cases they hold
 (
     test_the_matrix_covers_every_kind_of_input_here,
     test_a_bad_input_gets_a_specific_helpful_message,
-) = matrix_tests({"tusimple"}, 12)
+) = matrix_tests({"tusimple"}, 16)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from hybriddepth.data.io import read_rgb
+from hybriddepth.data.io import image_size, read_rgb
 from hybriddepth.data.kitti import read_calib_file, read_split_file
 from hybriddepth.data.tusimple import read_tusimple_labels
 from hybriddepth.errors import DataError
@@ -126,6 +126,8 @@ def test_every_exif_orientation_is_read_upright(tmp_path: Path, orientation: int
     with Image.open(path) as opened:  # a PIL image handed to the predictor, as a user opens it
         found = (to_tensor(opened) * 255).round().byte().permute(1, 2, 0).numpy()
     np.testing.assert_array_equal(found, SHOWN[orientation])
+    # the size read from the header alone is the upright picture's, (width, height)
+    assert image_size(path) == SHOWN[orientation].shape[1::-1]
 
 
 # --- text files ----------------------------------------------------------------------------------

@@ -181,8 +181,11 @@ def make_batch(seed: int = 0) -> dict[str, torch.Tensor]:
 
 
 def make_task(*overrides: str) -> CoarseDepthTask:
+    """The tiny coarse task under the authors' switches, those ``overrides`` sets replaced."""
     torch.manual_seed(0)
-    config = load_config("coarse_tiny", [*AUTHORS_OPTIONS, *overrides], CoarseConfig)
+    given = {o.partition("=")[0] for o in overrides}
+    kept = [o for o in AUTHORS_OPTIONS if o.partition("=")[0] not in given]
+    config = load_config("coarse_tiny", [*kept, *overrides], CoarseConfig)
     return CoarseDepthTask(config_to_dict(config)).eval()
 
 

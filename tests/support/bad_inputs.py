@@ -161,7 +161,7 @@ def edit_calib(root: Path, name: str, drop: str = "", append: str = "") -> Path:
 
 def png_bytes() -> bytes:
     buffer = io.BytesIO()
-    Image.fromarray(np.full((16, 32, 3), 90, np.uint8)).save(buffer, format="PNG")
+    Image.fromarray(np.full((24, 32, 3), 90, np.uint8)).save(buffer, format="PNG")
     return buffer.getvalue()
 
 

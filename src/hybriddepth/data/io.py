@@ -33,6 +33,29 @@ def read_rgb(path: str | Path) -> Image.Image:
         ) from err
 
 
+def image_size(path: str | Path) -> tuple[int, int]:
+    """``(width, height)`` of an image file as ``read_rgb`` returns it (EXIF orientation applied),
+    from its header alone.
+
+    Raises:
+        DataError: the file is missing or not an image.
+    """
+    path = Path(path)
+    try:
+        with Image.open(path) as image:
+            width, height = image.size
+            # orientations 5 to 8 turn the image by a quarter
+            turned = image.getexif().get(0x0112, 1) in (5, 6, 7, 8)
+    except FileNotFoundError as err:
+        raise DataError(f"{path}: image file not found") from err
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as err:
+        raise DataError(
+            f"{path}: cannot decode image ({err}); the file is corrupt or truncated: "
+            "re-extract or re-download it"
+        ) from err
+    return (height, width) if turned else (width, height)
+
+
 _INTEGER_MODES = {"I;16": 65535, "I;16L": 65535, "I;16B": 65535, "I;16N": 65535}
 
 

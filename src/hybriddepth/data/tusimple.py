@@ -28,7 +28,7 @@ import torch
 from PIL import Image
 from torch.utils.data import Dataset
 
-from hybriddepth.data.io import read_rgb
+from hybriddepth.data.io import image_size, read_rgb
 from hybriddepth.errors import ConfigError, DataError, check_choice
 
 REQUIRED_KEYS = ("raw_file", "h_samples", "lanes")
@@ -178,6 +178,7 @@ class TuSimpleDataset(Dataset):
             label for file in label_files for label in read_tusimple_labels(self.root / file)
         ]
         _check_images_exist(self.root, self.labels)
+        _check_points_inside(self.root, self.labels)
         # per label, the indices of the lanes kept (those with min_points visible points)
         self.lane_indices = [_visible_lanes(label, min_points) for label in self.labels]
 
@@ -354,3 +355,20 @@ def _check_images_exist(root: Path, labels: Sequence[TuSimpleLabel]) -> None:
         f"{len(missing)} of {len(labels)} image files named by the TuSimple labels are missing "
         f"under {root}; check the dataset root or re-extract the clips:\n{listed}{more}"
     )
+
+
+def _check_points_inside(root: Path, labels: Sequence[TuSimpleLabel]) -> None:
+    """Refuses labels whose visible points fall outside their image (labels of another
+    resolution, or x and y swapped): they would train on the wrong patches. Reads headers only."""
+    for label in labels:
+        width, height = image_size(root / label.raw_file)
+        for i in range(len(label.lanes)):
+            points = label.lane_points(i)
+            outside = (points[:, 0] >= width) | (points[:, 1] < 0) | (points[:, 1] >= height)
+            if outside.any():
+                x, y = points[outside][0]
+                raise DataError(
+                    f"{label.where}: lane {i} has {int(outside.sum())} of {len(points)} points "
+                    f"outside its {width}x{height} image {root / label.raw_file} (the first at "
+                    f"x={x:g}, y={y:g}); labels are in pixels of the image they name"
+                )

@@ -72,12 +72,17 @@ def load_velodyne_points(path: PathLike) -> np.ndarray:
         (N, 4) float32: x forward, y left, z up (metres, LiDAR frame) and reflectance.
 
     Raises:
-        DataError: the file is missing or its size is not a whole number of points.
+        DataError: the file is missing or empty, or its size is not a whole number of points.
     """
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: velodyne scan not found")
     size = path.stat().st_size
+    if size == 0:
+        raise DataError(
+            f"{path}: empty velodyne scan (0 bytes); the download or extraction was cut off: "
+            "restore it from the KITTI archive"
+        )
     if size % 16:
         raise DataError(
             f"{path}: {size} bytes is not a multiple of 16 (four float32 per point); "

@@ -103,9 +103,12 @@ def _check_ground_truth_inputs(root: Path, entries: list[SplitEntry], source: st
     problems = []
     for entry in entries:
         missing = [str(path) for path in _ground_truth_inputs(root, entry, source)]
+        empty = [path for path in missing if os.path.isfile(path) and not os.path.getsize(path)]
         missing = [path for path in missing if not os.path.isfile(path)]
         if missing:
             problems.append(f"{entry.location}: '{entry}' needs {', '.join(missing)}")
+        if empty:
+            problems.append(f"{entry.location}: '{entry}' has empty (0-byte) {', '.join(empty)}")
     if problems:
         raise_problems(
             problems,
@@ -118,15 +121,19 @@ def _read_ground_truth_map(
     root: Path, entry: SplitEntry, source: str, duplicates: str
 ) -> np.ndarray:
     if source == "annotated":
-        return read_uint16_png(raw_annotated_path(root, entry)).astype(np.float32) / 256
-    depth = generate_depth_map(
-        root / raw_date(entry),
-        raw_velodyne_path(root, entry),
-        CAMERA[entry.side],
-        vel_depth=True,
-        duplicates=duplicates,
-    )
-    return depth.astype(np.float32)
+        path = raw_annotated_path(root, entry)
+        depth = read_uint16_png(path).astype(np.float32) / 256
+    else:
+        path = raw_velodyne_path(root, entry)
+        depth = generate_depth_map(
+            root / raw_date(entry), path, CAMERA[entry.side], vel_depth=True, duplicates=duplicates
+        ).astype(np.float32)
+    if not (depth > 0).any():  # evaluation would divide by zero pixels, much later
+        raise DataError(
+            f"{entry.location}: '{entry}': no depth in {path} lands in the image; the file or "
+            "its calibration does not belong to this frame: restore it, or drop the line"
+        )
+    return depth
 
 
 def _write_npz_atomically(path: Path, arrays: Iterable[tuple[str, np.ndarray]]) -> None:
