@@ -12,8 +12,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,6 +24,7 @@ from torch import nn
 from hybriddepth.config import code_revision
 from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
 from hybriddepth.errors import CheckpointError, ConfigError
+from hybriddepth.files import atomic_write
 from hybriddepth.models import create_net, is_multi_frame, without_weights
 from hybriddepth.models.registry import list_depth_nets, list_pose_nets
 from hybriddepth.models.weights import check_finite, shapes, state_mismatch
@@ -176,20 +175,6 @@ def card_problem(data: dict[str, Any]) -> str | None:
     if not low < high:
         return f"network card depth range min_depth {low} .. max_depth {high} is not increasing"
     return None
-
-
-def atomic_write(path: Path, write) -> None:
-    """Calls ``write(temporary_path)`` then renames it onto ``path``: readers never see half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(handle)
-    try:
-        write(temporary)
-        os.chmod(temporary, 0o644)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
 
 
 def parse_device(device: str | None) -> torch.device:

@@ -61,6 +61,7 @@ def _cmd_coarse(args: argparse.Namespace) -> None:
 def _cmd_evaluate(args: argparse.Namespace) -> None:
     from hybriddepth.eval import evaluate_checkpoint, format_metrics_table
 
+    _check_json(args.json)
     row = evaluate_checkpoint(
         args.checkpoint,
         args.data_path,
@@ -74,7 +75,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
     )
     extra = {
         "model": row["model"],
-        "split": row["split"],
+        "split": args.split_file,
         "resolution": row["resolution"],
         "post-processed": row["post_process"],
         "protocol": row["protocol"],
@@ -92,6 +93,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
 def _cmd_evaluate_pose(args: argparse.Namespace) -> None:
     from hybriddepth.eval import evaluate_pose_checkpoint
 
+    _check_json(args.json)
     row = evaluate_pose_checkpoint(
         args.checkpoint,
         args.data_path,
@@ -106,13 +108,23 @@ def _cmd_evaluate_pose(args: argparse.Namespace) -> None:
     _write_json(args.json, row)
 
 
+def _check_json(path: str | None) -> None:
+    """``--json``'s file checked before the evaluation that fills it."""
+    if path:
+        from hybriddepth.files import out_file
+
+        out_file(path, "--json", ".json")
+
+
 def _write_json(path: str | None, row: dict) -> None:
     if path:
         import json
         from pathlib import Path
 
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(json.dumps(row, indent=2) + "\n")
+        from hybriddepth.files import atomic_write
+
+        text = json.dumps(row, indent=2) + "\n"
+        atomic_write(Path(path), lambda tmp: Path(tmp).write_text(text))
         print(f"wrote {path}")
 
 

@@ -313,6 +313,21 @@ def parse_override(text: str) -> dict[str, Any]:
     return nested
 
 
+def under(defaults: list[str], overrides: list[str]) -> list[str]:
+    """``defaults`` (``key=value`` overrides a program supplies: a world's paths, say) without
+    those ``overrides`` set again, then ``overrides``: the user's word wins, and says so by
+    being the only one given for its key."""
+    given = [o.partition("=")[0].strip() for o in overrides]
+    return [
+        d for d in defaults if not any(_overlap(d.partition("=")[0].strip(), key) for key in given)
+    ] + list(overrides)
+
+
+def _overlap(a: str, b: str) -> bool:
+    """Keys ``a`` and ``b`` set the same value: equal, or one a section holding the other."""
+    return a == b or a.startswith(b + ".") or b.startswith(a + ".")
+
+
 def _check_repeats(overrides: list[str]) -> None:
     """Refuses a key given twice, or given beside one of its parents (``model.depth_args={..}``
     and ``model.depth_args.pretrained=..``): which should win is the user's to say."""
@@ -320,7 +335,7 @@ def _check_repeats(overrides: list[str]) -> None:
     for text in overrides:
         key = text.partition("=")[0].strip()
         for earlier, earlier_text in given.items():
-            if key == earlier or key.startswith(earlier + ".") or earlier.startswith(key + "."):
+            if _overlap(key, earlier):
                 raise ConfigError(
                     f"overrides {earlier_text!r} and {text!r} both set {min(key, earlier, key=len)!r}"
                     "; give each key once"

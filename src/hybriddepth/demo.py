@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from hybriddepth.checkpoint import DEPTH_FILE
-from hybriddepth.config import CoarseConfig, RunConfig, coarse_run_name, load_config
+from hybriddepth.config import CoarseConfig, RunConfig, coarse_run_name, load_config, under
 from hybriddepth.data import kitti, tusimple
 from hybriddepth.data.io import read_rgb, read_uint16_png
 from hybriddepth.data.synthetic import generate_world, resolve_config
@@ -38,6 +38,7 @@ from hybriddepth.eval import (
     load_evaluated_network,
     predict_disparities,
 )
+from hybriddepth.files import out_folder
 from hybriddepth.models import create_pose_net, is_multi_frame
 from hybriddepth.train.coarse import train_coarse
 from hybriddepth.train.run import export_networks, train
@@ -104,14 +105,12 @@ def _write_preview(out: Path, world: Path, entries: list[kitti.SplitEntry]) -> P
 def demo_config(out: Path, world: Path, preset: str, overrides: list[str]) -> RunConfig:
     """The training preset with the world's paths (those the user does not set) and the run
     directory under ``out``."""
-    paths = {
-        "data.data_path": world / "kitti",
-        "data.train_split": world / "splits/synthetic/train_files.txt",
-        "data.val_split": world / "splits/synthetic/val_files.txt",
-    }
-    given = {o.partition("=")[0].strip() for o in overrides}
-    defaults = [f"{key}={path}" for key, path in paths.items() if key not in given]
-    config = load_config(preset, [*defaults, *overrides])
+    paths = [
+        f"data.data_path={world / 'kitti'}",
+        f"data.train_split={world / 'splits/synthetic/train_files.txt'}",
+        f"data.val_split={world / 'splits/synthetic/val_files.txt'}",
+    ]
+    config = load_config(preset, under(paths, overrides))
     config.run_dir = str(out / "runs" / config.name)
     return config
 
@@ -144,7 +143,7 @@ def run_demo(
 ) -> dict:
     """Runs the demo into ``out`` and returns its summary (``out/metrics.json`` holds the metrics)."""
     start = time.perf_counter()
-    out = Path(out)
+    out = out_folder(out)
     world = out / "world"
     print(
         f"[1/5] generating the procedural world ({world_preset}, {drives} drives x {frames} frames, seed {seed})"

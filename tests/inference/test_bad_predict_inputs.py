@@ -134,7 +134,7 @@ case(
     )
 )
 
-case("predict/out-is-a-file", DataError, r"--out {tmp}/out\.txt: a file, not a folder")(
+case("predict/out-is-a-file", ConfigError, r"--out {tmp}/out\.txt: a file, not a folder")(
     lambda tmp, env: predict_files(
         env.mono, [str(env.image)], write(tmp / "out.txt", "x"), device="cpu", progress=False
     )

@@ -4,6 +4,7 @@ output), ONNX parity with torch, ``hybrid-depth export`` and the full-size infer
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -93,6 +94,17 @@ def test_export_bundle_without_onnx(hybrid, tmp_path: Path) -> None:
     card = config["card"]
     assert (card["name"], card["options"], card["folded"]) == ("hybrid_tiny", {}, True)
     assert (card["height"], card["width"], card["scale"]) == (HEIGHT, WIDTH, "relative")
+
+
+def test_an_export_over_an_earlier_bundle_replaces_it_whole(mono, tmp_path: Path) -> None:
+    """The earlier bundle's ONNX graph must not stay beside new weights it does not match."""
+    _, path, earlier = mono
+    again = tmp_path / "bundle"
+    shutil.copytree(earlier, again)
+    export_bundle(path, again)  # without --onnx this time
+    assert sorted(p.name for p in again.iterdir()) == ["config.json", "model.safetensors"]
+    assert [p.name for p in tmp_path.iterdir()] == ["bundle"]  # no temporary folder left
+    assert "onnx" not in json.loads((again / "config.json").read_text())["files"]
 
 
 def test_the_hybrid_bundle_holds_no_text_encoder(hybrid) -> None:

@@ -176,10 +176,10 @@ def test_every_mode_gives_finite_metrics_and_says_what_it_is(
         assert 0 < row["metrics"]["abs_rel"] < 1 and 0 <= row["metrics"]["a1"] <= 1, mode
     for mode in ("previous", "zero_cost_volume", "static_camera"):
         assert rows[mode]["model"] == "manydepth_tiny"
-        assert rows[mode]["checkpoint"] == str(world.run / DEPTH_FILE)
+        assert rows[mode]["checkpoint"] == str((world.run / DEPTH_FILE).resolve())
         assert rows[mode]["frames_without_previous"] == 1  # the test drive's first frame
     assert rows["teacher"]["model"] == "monodepth2_tiny"
-    assert rows["teacher"]["checkpoint"] == str(world.run / TEACHER_FILE)
+    assert rows["teacher"]["checkpoint"] == str((world.run / TEACHER_FILE).resolve())
     assert "frames_without_previous" not in rows["teacher"]
 
 

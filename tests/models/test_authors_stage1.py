@@ -22,7 +22,7 @@ from safetensors.torch import load_file
 
 import hybriddepth.train.coarse as coarse_module
 from hybriddepth.checkpoint import STAGE1_FILE
-from hybriddepth.config import CoarseConfig, OptimConfig, config_to_dict, load_config
+from hybriddepth.config import CoarseConfig, OptimConfig, config_to_dict, load_config, under
 from hybriddepth.data.synthetic import generate_world, resolve_config
 from hybriddepth.errors import ConfigError
 from hybriddepth.losses import language_rank_loss
@@ -183,9 +183,7 @@ def make_batch(seed: int = 0) -> dict[str, torch.Tensor]:
 def make_task(*overrides: str) -> CoarseDepthTask:
     """The tiny coarse task under the authors' switches, those ``overrides`` sets replaced."""
     torch.manual_seed(0)
-    given = {o.partition("=")[0] for o in overrides}
-    kept = [o for o in AUTHORS_OPTIONS if o.partition("=")[0] not in given]
-    config = load_config("coarse_tiny", [*kept, *overrides], CoarseConfig)
+    config = load_config("coarse_tiny", under(AUTHORS_OPTIONS, list(overrides)), CoarseConfig)
     return CoarseDepthTask(config_to_dict(config)).eval()
 
 

@@ -8,7 +8,7 @@ import torch
 from safetensors.torch import load_file
 
 from hybriddepth.checkpoint import save_stage1
-from hybriddepth.config import config_to_dict, load_config
+from hybriddepth.config import config_to_dict, load_config, under
 from hybriddepth.models import create_depth_net
 from hybriddepth.train import train
 from hybriddepth.train.multiframe import MultiFrameDepthTask
@@ -46,7 +46,6 @@ def test_the_authors_stage_2_trains_a_single_relu_scale_and_predicts(world_paths
     from hybriddepth.inference import DepthPredictor
 
     overrides = [
-        *world_paths,
         f"run_dir={tmp_path / 'run'}",
         f"seed={LIVE_HEAD_SEED}",
         "trainer.max_steps=3",
@@ -56,6 +55,7 @@ def test_the_authors_stage_2_trains_a_single_relu_scale_and_predicts(world_paths
         f"model.depth_args={STAGE2}",
         "model.pose_args={input_normalisation: none}",
     ]
+    overrides = under(world_paths, overrides)
     config = load_config("hybrid_tiny", overrides)
     torch.manual_seed(LIVE_HEAD_SEED)
     initial = create_depth_net("hybrid_tiny", **config.model.depth_args).state_dict()
@@ -80,7 +80,6 @@ def test_the_authors_manydepth_starts_student_and_hybrid_teacher_from_stage_1(
     source = create_depth_net("hybrid_tiny", **STUDENT)
     stage1 = save_stage1(tmp_path / "stage1.safetensors", source.stage1_modules(), {})
     overrides = [
-        *world_paths,
         f"run_dir={tmp_path / 'run'}",
         f"seed={LIVE_HEAD_SEED}",
         "trainer.max_steps=2",
@@ -95,6 +94,7 @@ def test_the_authors_manydepth_starts_student_and_hybrid_teacher_from_stage_1(
         f"model.teacher_init_from={stage1}",
         "trainer.gradient_clip_val=10.0",
     ]
+    overrides = under(world_paths, overrides)
     config = load_config("manydepth_hybrid_tiny", overrides)
     task = MultiFrameDepthTask(config_to_dict(config))
     state = load_file(str(stage1))

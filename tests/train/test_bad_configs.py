@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hybriddepth.config import load_config
+from hybriddepth.config import load_config, under
 from hybriddepth.errors import ConfigError
 from hybriddepth.train.data import make_loader
 from hybriddepth.train.multiframe import MultiFrameDepthTask
@@ -342,17 +342,14 @@ def _coarse_setup(*overrides: str) -> None:
 
 def train_cli(tmp: Path, env: Env, *overrides: str) -> tuple[int, str]:
     world = env.world
-    return cli(
-        "train",
-        "--config",
-        "tiny",
+    defaults = [
         f"run_dir={tmp}/run",
         f"data.data_path={world}/kitti",
         f"data.train_split={world}/splits/synthetic/train_files.txt",
         "data.val_split=",
         "trainer.max_steps=1",
-        *overrides,
-    )
+    ]
+    return cli("train", "--config", "tiny", *under(defaults, list(overrides)))
 
 
 config_case(

@@ -9,7 +9,7 @@ import torch
 from lightning.pytorch.callbacks import Callback
 from safetensors.torch import load_file
 
-from hybriddepth.config import load_config
+from hybriddepth.config import load_config, under
 from hybriddepth.errors import TrainingError
 from hybriddepth.train.run import train
 
@@ -71,7 +71,9 @@ def test_a_non_finite_step_is_skipped_with_a_warning_naming_its_frames(
     _poisoned_loss(monkeypatch, {1})
     config = load_config(
         preset,
-        [*world_paths, f"run_dir={tmp_path / 'run'}", "trainer.max_steps=3", "data.val_split="],
+        under(
+            world_paths, [f"run_dir={tmp_path / 'run'}", "trainer.max_steps=3", "data.val_split="]
+        ),
     )
     with caplog.at_level("WARNING", logger="hybriddepth.train.faults"):
         run = train(config)
@@ -89,7 +91,7 @@ def test_non_finite_steps_in_a_row_stop_the_run_with_a_checkpoint(
     run = tmp_path / "run"
     config = load_config(
         "tiny",
-        [*world_paths, f"run_dir={run}", "trainer.max_nonfinite_steps=2", "data.val_split="],
+        under(world_paths, [f"run_dir={run}", "trainer.max_nonfinite_steps=2", "data.val_split="]),
     )
     with pytest.raises(TrainingError, match="2 steps in a row had non-finite gradients"):
         train(config)
@@ -116,9 +118,7 @@ def _cli(run: Path, world_paths: list[str], *extra: str) -> list[str]:
         "train",
         "--config",
         "tiny",
-        *world_paths,
-        *overrides,
-        *extra,
+        *under(world_paths, [*overrides, *extra]),
     ]
 
 

@@ -4,6 +4,7 @@ stereo, evaluation, the demo in a reduced form."""
 import json
 
 import pytest
+import torch
 import yaml
 
 from hybriddepth.cli import main
@@ -11,6 +12,7 @@ from hybriddepth.config import load_config
 from hybriddepth.data.kitti import export_ground_truth
 from hybriddepth.errors import ConfigError, DataError
 from hybriddepth.eval import evaluate_checkpoint
+from hybriddepth.train import train
 from hybriddepth.train.task import SelfSupervisedDepthTask
 
 pytestmark = pytest.mark.e2e  # runs of the commands, end to end
@@ -31,11 +33,30 @@ def test_train_cli_writes_run_directory_and_resumes(world_paths, tmp_path):
     ):
         assert (run / name).is_file(), name
     assert list((run / "tensorboard").glob("events.out.tfevents.*"))
+    record = json.loads((run / "run.json").read_text())
+    assert record["run_dir"] == str(run.resolve()) and len(record["starts"]) == 1
+    start = record["starts"][0]
+    assert start["resumed_from"] is None and start["cwd"] and start["command"]
+    assert {"torch", "lightning", "timm", "open_clip_torch", "code_revision"} <= set(
+        start["versions"]
+    )
+    assert start["versions"]["torch"] == torch.__version__.split("+")[0]
+    assert start["device"]["gpus"] == [] and start["device"]["cpus"] >= 1
+
     assert main(args) == 2  # the run exists: refuse to overwrite it
+    # a resume with a config of another architecture changes nothing in the run directory
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    other = load_config("tiny", [*world_paths, f"run_dir={run}", "model.depth_net=hybrid_tiny"])
+    with pytest.raises(ConfigError, match=r"--resume: .*last\.ckpt holds another architecture"):
+        train(other, resume=True)
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+
     assert main([*args, "--resume", "optim.epochs=2"]) == 0
     assert (run / "checkpoints/epoch01.ckpt").is_file()
     rows = (run / "csv/version_1/metrics.csv").read_text().splitlines()
     assert rows and any(line.startswith("1,") for line in rows[1:])  # epoch 1 ran after the resume
+    starts = json.loads((run / "run.json").read_text())["starts"]
+    assert len(starts) == 2 and starts[1]["resumed_from"] == str(run / "checkpoints/last.ckpt")
 
 
 def test_stereo_and_mixed_training_steps(world_paths, tmp_path):
@@ -72,7 +93,9 @@ def _config(world_paths: list[str], *overrides: str) -> dict:
     return config_to_dict(load_config("tiny", [*world_paths, *overrides]))
 
 
-def test_evaluate_cli_and_gt_that_does_not_match_the_split(world, world_paths, tmp_path):
+def test_evaluate_cli_and_gt_that_does_not_match_the_split(
+    world, world_paths, tmp_path, monkeypatch
+):
     run = tmp_path / "run"
     assert (
         main(["train", "--config", "tiny", *world_paths, f"run_dir={run}", "trainer.max_steps=1"])
@@ -81,18 +104,21 @@ def test_evaluate_cli_and_gt_that_does_not_match_the_split(world, world_paths, t
     split = world / "splits/synthetic/test_files.txt"
     gt = export_ground_truth(world / "kitti", split, tmp_path / "gt.npz", progress=False)
     out = tmp_path / "row.json"
+    monkeypatch.chdir(tmp_path)  # relative paths on the command line, absolute ones in the row
     args = [
         "evaluate",
         "--checkpoint",
-        str(run),
+        "run",
         "--data-path",
         str(world / "kitti"),
         "--split-file",
         str(split),
     ]
-    assert main([*args, "--gt", str(gt), "--post-process", "--json", str(out)]) == 0
+    assert main([*args, "--gt", "gt.npz", "--post-process", "--json", "row.json"]) == 0
     row = json.loads(out.read_text())
     assert row["post_process"] is True and row["resolution"] == "192x64" and row["num_images"] == 6
+    assert row["checkpoint"] == str((run / "depth_net.safetensors").resolve())
+    assert row["ground_truth"] == str(gt.resolve()) and row["split"] == str(split.resolve())
     assert set(row["metrics"]) == {"abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"}
     other = export_ground_truth(
         world / "kitti",

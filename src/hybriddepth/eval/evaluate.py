@@ -19,6 +19,7 @@ from hybriddepth.data.kitti import (
     load_ground_truth_lines,
     read_poses_file,
     read_split_file,
+    resolve_split,
 )
 from hybriddepth.errors import ConfigError, DataError, check_choice
 from hybriddepth.eval.pose import evaluate_pose_snippets
@@ -131,8 +132,9 @@ def evaluate_checkpoint(
     result = evaluate_depth_maps(disps, load_ground_truth(gt_path), chosen)
     row = {
         "model": card.name,
-        "checkpoint": str(model.source),
-        "split": str(split_file),
+        "checkpoint": str(Path(model.source).resolve()),  # a row read later, from anywhere
+        "split": str(resolve_split(split_file).resolve()),
+        "ground_truth": str(Path(gt_path).resolve()),
         "resolution": f"{card.width}x{card.height}",
         "post_process": post_process,
         "seed": card.seed,
@@ -225,8 +227,8 @@ def evaluate_pose_checkpoint(
     )
     return {
         "model": card.name,
-        "checkpoint": str(path),
-        "split": str(split_file),
+        "checkpoint": str(path.resolve()),
+        "split": str(resolve_split(split_file).resolve()),
         "snippet_length": snippet_length,
         "ate": ate,
     }

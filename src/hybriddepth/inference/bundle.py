@@ -20,10 +20,12 @@ import torch
 from safetensors.torch import load_file
 from torch import nn
 
-from hybriddepth.checkpoint import FORMAT, NetworkCard, atomic_write, save_network, stamped
+from hybriddepth.checkpoint import FORMAT, NetworkCard, save_network, stamped
 from hybriddepth.errors import CheckpointError, ConfigError
+from hybriddepth.files import out_folder, write_folder
 
 BUNDLE_CONFIG, BUNDLE_WEIGHTS, BUNDLE_ONNX = "config.json", "model.safetensors", "model.onnx"
+BUNDLE_FILES = (BUNDLE_CONFIG, BUNDLE_WEIGHTS, BUNDLE_ONNX)
 ONNX_OPSET = 18
 
 
@@ -42,9 +44,12 @@ def export_bundle(
     checkpoint: str | os.PathLike, out: str | os.PathLike, onnx: bool = False
 ) -> dict[str, Any]:
     """Writes the bundle of ``checkpoint`` (a depth-net file, run directory or bundle) into
-    ``out``; returns its config."""
+    ``out``, a new or empty folder or an earlier bundle, which is replaced whole; returns its
+    config."""
     from hybriddepth.inference.loading import load_model
 
+    out = Path(out)
+    _check_bundle_out(out)
     model = load_model(checkpoint)
     net, card = model.net, model.card
     if card.multi_frame:
@@ -57,21 +62,37 @@ def export_bundle(
     if hasattr(net, "for_inference"):
         net, card = net.for_inference().eval(), dataclasses.replace(card, folded=True)
     card = stamped(card)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     config: dict[str, Any] = {
         "format": FORMAT,
         "card": card.to_dict(),
         "files": {"weights": BUNDLE_WEIGHTS},
     }
-    save_network(out / BUNDLE_WEIGHTS, net, card)  # the card inside too: the file alone loads
     if onnx:
-        atomic_write(out / BUNDLE_ONNX, lambda tmp: export_onnx(net, card.height, card.width, tmp))
         config["files"]["onnx"] = BUNDLE_ONNX
         config["onnx"] = {"input": "images", "output": "disparity", "opset": ONNX_OPSET}
-    text = json.dumps(config, indent=2) + "\n"
-    atomic_write(out / BUNDLE_CONFIG, lambda tmp: Path(tmp).write_text(text))
+
+    def write(folder: Path) -> None:
+        save_network(folder / BUNDLE_WEIGHTS, net, card)  # the card inside: the file alone loads
+        if onnx:
+            export_onnx(net, card.height, card.width, folder / BUNDLE_ONNX)
+        (folder / BUNDLE_CONFIG).write_text(json.dumps(config, indent=2) + "\n")
+
+    write_folder(out, write)
     return config
+
+
+def _check_bundle_out(out: Path) -> None:
+    """``out`` may be new, empty or an earlier bundle (only a bundle's files in it): anything else
+    would be deleted when the new bundle takes its place."""
+    out_folder(out, create=False)  # a refused export leaves no folder behind
+    others = (
+        sorted(p.name for p in out.iterdir() if p.name not in BUNDLE_FILES) if out.exists() else []
+    )
+    if others:
+        raise ConfigError(
+            f"--out {out}: holds files that are not a bundle's ({', '.join(others[:5])}); an export "
+            "replaces its folder whole: give a new folder or an earlier bundle's"
+        )
 
 
 def export_onnx(net: nn.Module, height: int, width: int, path: str | os.PathLike) -> None:

@@ -10,7 +10,8 @@ from pathlib import Path
 
 from PIL import Image
 
-from hybriddepth.errors import ConfigError, DataError
+from hybriddepth.errors import ConfigError
+from hybriddepth.files import out_folder
 from hybriddepth.inference.inputs import iter_inputs, read_intrinsics
 from hybriddepth.inference.outputs import SAVE_FORMATS, save_result
 from hybriddepth.inference.predictor import DepthPredictor
@@ -40,11 +41,8 @@ def predict_files(
     camera = read_intrinsics(intrinsics) if intrinsics else None
     if "ply" in formats and camera is None:
         raise ConfigError("--save ply needs camera intrinsics: --intrinsics FILE.json")
+    out = out_folder(out)
     predictor = DepthPredictor.from_checkpoint(checkpoint, device)
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise DataError(f"--out {out}: a file, not a folder; give a folder for the predictions")
-    out.mkdir(parents=True, exist_ok=True)
     written, failed, used = [], [], set()
 
     def flush(pending: list[tuple[str, Image.Image, list | None]]) -> None:

@@ -24,7 +24,8 @@ from hybriddepth.checkpoint import (
     save_network,
     save_stage1,
 )
-from hybriddepth.errors import CheckpointError, ConfigError, check_choice
+from hybriddepth.errors import CheckpointError, check_choice
+from hybriddepth.files import out_folder
 from hybriddepth.published.formats import (
     DEFAULT_DEPTH_RANGE,
     Imported,
@@ -51,19 +52,6 @@ def sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def _check_out(out: Path) -> None:
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out}: a file, not a folder; give a new folder for the run")
-    if out.is_dir() and any(out.iterdir()):
-        raise ConfigError(f"--out {out}: not empty; give a new folder, so no run is overwritten")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise ConfigError(f"--out {out}: cannot be created ({err})") from err
-    if not os.access(out, os.W_OK):
-        raise ConfigError(f"--out {out}: not writable")
-
-
 def import_weights(format: str, source: str | os.PathLike, out: str | os.PathLike) -> list[Path]:
     """Imports ``source`` (a folder, or the stage-1 file) of ``format`` into the new folder ``out``;
     returns the files written."""
@@ -73,7 +61,7 @@ def import_weights(format: str, source: str | os.PathLike, out: str | os.PathLik
         raise CheckpointError(f"{source}: not a folder; --format {format} reads a weights folder")
     if format not in _FOLDER_FORMATS and not source.is_file():
         raise CheckpointError(f"{source}: not a file; --format {format} reads the stage1.ckpt")
-    _check_out(out)
+    out_folder(out, empty=True)
     if format in _FOLDER_FORMATS:
         imported = _FOLDER_FORMATS[format](source)
         written = _write_nets(out, imported)

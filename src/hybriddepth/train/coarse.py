@@ -19,11 +19,12 @@ import torch
 from lightning.pytorch.callbacks import Callback
 from torch.utils.data import DataLoader
 
-from hybriddepth.checkpoint import STAGE1_FILE, atomic_write, save_stage1
+from hybriddepth.checkpoint import STAGE1_FILE, save_stage1
 from hybriddepth.config import CoarseConfig, LaneDataConfig, config_from_dict, config_to_dict
 from hybriddepth.data.lanes import LanePatchDataset, collate_lane_patches
 from hybriddepth.errors import ConfigError, check_choice, check_number
 from hybriddepth.eval.ordinal import OrdinalStats, ordinal_stats
+from hybriddepth.files import atomic_write
 from hybriddepth.losses import (
     distance_weighted_cosine_loss,
     intramodal_rank_loss,
@@ -37,7 +38,7 @@ from hybriddepth.models.coarse import (
     rank_prompts,
 )
 from hybriddepth.train.data import make_loader
-from hybriddepth.train.run import fit, make_trainer, start_run
+from hybriddepth.train.run import fit, make_trainer, record_run, start_run
 from hybriddepth.train.task import build_optimizers, check_optim, log_losses, one_cycle_steps
 from hybriddepth.viz import plot_similarity_matrix
 
@@ -270,6 +271,7 @@ def train_coarse(config: CoarseConfig, resume: bool = False) -> Path:
     last = start_run(config, resume)
     run_dir = config.directory
     task = CoarseDepthTask(config_to_dict(config))
+    record_run(config, task, last)
     datamodule = LanePatchDataModule(config.data, task.model.num_patches)
     trainer = make_trainer(config, [ExportStage1(run_dir)])
     before = {}

@@ -38,8 +38,8 @@ from lightning.fabric.plugins import TorchCheckpointIO
 from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 
-from hybriddepth.checkpoint import atomic_write
 from hybriddepth.errors import TrainingError
+from hybriddepth.files import atomic_write
 
 log = logging.getLogger(__name__)
 

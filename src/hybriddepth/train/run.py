@@ -2,19 +2,27 @@
 
 from __future__ import annotations
 
+import datetime
+import json
 import logging
+import os
+import sys
 import zipfile
 from pathlib import Path
+from typing import Any
 
 import lightning as L
 from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+from lightning.pytorch.utilities import rank_zero_only
 from lightning.pytorch.utilities.exceptions import MisconfigurationException, SIGTERMException
 
 from hybriddepth.checkpoint import DEPTH_FILE, POSE_FILE, TEACHER_FILE, NetworkCard, save_network
-from hybriddepth.config import CoarseConfig, RunConfig, config_to_dict, save_config
+from hybriddepth.config import CoarseConfig, RunConfig, code_revision, config_to_dict, save_config
 from hybriddepth.errors import ConfigError, DataError, TrainingError
+from hybriddepth.files import atomic_write, out_folder
 from hybriddepth.models import is_multi_frame
+from hybriddepth.models.weights import read_torch_file, shapes, state_mismatch
 from hybriddepth.train.data import KittiDataModule
 from hybriddepth.train.faults import (
     AtomicCheckpointIO,
@@ -90,9 +98,9 @@ class ExportNetworks(Callback):
 
 
 def start_run(config: RunConfig | CoarseConfig, resume: bool) -> Path | None:
-    """Checks the run directory, seeds, writes ``config.yaml``; returns the checkpoint to resume
-    from (None for a fresh run)."""
-    run_dir = config.directory
+    """Checks the run directory and seeds; returns the checkpoint to resume from (None for a
+    fresh run). Nothing in the directory changes until ``record_run``."""
+    run_dir = out_folder(config.directory, "run_dir")
     last = run_dir / "checkpoints" / "last.ckpt"
     if resume and not last.is_file():
         raise ConfigError(f"--resume: {last} not found; start the run without --resume")
@@ -106,8 +114,64 @@ def start_run(config: RunConfig | CoarseConfig, resume: bool) -> Path | None:
             f"{run_dir} already holds a run; pass --resume to continue it, or set name=... for a new run"
         )
     L.seed_everything(config.seed, workers=True, verbose=False)
-    save_config(config, run_dir / "config.yaml")
     return last if resume else None
+
+
+def record_run(config: RunConfig | CoarseConfig, task: L.LightningModule, last: Path | None):
+    """Once the task is built: a resumed checkpoint must hold this task's weights (else the run
+    directory stays as it was); then the merged ``config.yaml`` and, appended to ``run.json``,
+    how this start was made (command line, versions, device, absolute run path)."""
+    run_dir = config.directory
+    if last is not None:
+        _check_resume_fits(last, task, run_dir)
+    if rank_zero_only.rank != 0:  # a DDP rank launched as a process of its own: rank 0 writes
+        return
+    save_config(config, run_dir / "config.yaml")
+    record = run_dir / "run.json"
+    starts = json.loads(record.read_text()).get("starts", []) if record.is_file() else []
+    starts.append(
+        {
+            "started": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+            "resumed_from": str(last) if last else None,
+            "command": sys.argv,
+            "cwd": os.getcwd(),
+            **environment(),
+        }
+    )
+    text = json.dumps({"run_dir": str(run_dir.resolve()), "starts": starts}, indent=2) + "\n"
+    atomic_write(record, lambda tmp: Path(tmp).write_text(text))
+
+
+def environment() -> dict[str, Any]:
+    """The versions and the device a run depends on, for its record."""
+    import platform
+    from importlib.metadata import PackageNotFoundError, version
+
+    import torch
+
+    versions = {"python": platform.python_version(), "code_revision": code_revision()}
+    for package in ("hybrid-depth", "torch", "lightning", "timm", "open_clip_torch", "numpy"):
+        try:
+            versions[package] = version(package)
+        except PackageNotFoundError:
+            versions[package] = None
+    gpus = [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())]
+    return {
+        "versions": versions,
+        "device": {"cuda": torch.version.cuda, "gpus": gpus, "cpus": os.cpu_count()},
+        "host": platform.node(),
+    }
+
+
+def _check_resume_fits(last: Path, task: L.LightningModule, run_dir: Path) -> None:
+    state = read_torch_file(last).get("state_dict", {})
+    problem = state_mismatch(shapes(task.state_dict()), shapes(state))
+    if problem:
+        raise ConfigError(
+            f"--resume: {last} holds another architecture than this config builds ({problem}); "
+            f"resume with the run's own config (--config {run_dir / 'config.yaml'}), or start a "
+            "new run with name=..."
+        )
 
 
 def make_trainer(config: RunConfig | CoarseConfig, callbacks: list[Callback]) -> L.Trainer:
@@ -182,6 +246,7 @@ def train(config: RunConfig, resume: bool = False) -> Path:
     last = start_run(config, resume)
     multi_frame = is_multi_frame(config.model.depth_net)
     task = (MultiFrameDepthTask if multi_frame else SelfSupervisedDepthTask)(config_to_dict(config))
+    record_run(config, task, last)
     trainer = make_trainer(config, [ExportNetworks(config.directory)])
     datamodule = KittiDataModule(config.data, task.loaded_ids, task.optional_frames)
     fit(trainer, task, datamodule, last)

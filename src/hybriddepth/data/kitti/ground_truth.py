@@ -24,6 +24,7 @@ from hybriddepth.data.kitti.splits import (
     read_split_file,
 )
 from hybriddepth.errors import ConfigError, DataError
+from hybriddepth.files import out_file
 
 PathLike = str | os.PathLike[str]
 PathLike = str | os.PathLike[str]
@@ -71,7 +72,7 @@ def export_ground_truth(
         raise ConfigError(f"source must be one of {_GROUND_TRUTH_SOURCES}, got {source!r}")
     if duplicates not in DUPLICATE_MODES:
         raise ConfigError(f"duplicates must be one of {DUPLICATE_MODES}, got {duplicates!r}")
-    root, out_path = Path(data_path), Path(out_path)
+    root, out_path = Path(data_path), out_file(out_path, suffix=".npz")
     entries = read_split_file(split_file)
     _check_ground_truth_inputs(root, entries, source)
     bar = tqdm(entries, desc="export-gt", unit="image", disable=not progress)

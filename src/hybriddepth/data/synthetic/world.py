@@ -35,6 +35,7 @@ from hybriddepth.data.synthetic import calib, render
 from hybriddepth.data.synthetic import scene as S
 from hybriddepth.data.tusimple import write_tusimple_labels
 from hybriddepth.errors import ConfigError, check_choice
+from hybriddepth.files import out_folder
 
 DATE = "2030_01_01"
 LIDAR_ELEVATIONS = np.linspace(-24.9, 2.0, 64)  # degrees, HDL-64E-like
@@ -267,7 +268,7 @@ def generate_world(
     Deterministic: the same config gives byte-identical files. Each drive has its own random
     stream (seeded by ``(seed, drive index)``), so adding drives leaves the existing ones unchanged.
     """
-    out = Path(out)
+    out = out_folder(out)
     date_dir = out / "kitti" / DATE
     date_dir.mkdir(parents=True, exist_ok=True)
     rig = calib.make_rig(
