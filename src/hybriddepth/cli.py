@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 import warnings
+from argparse import SUPPRESS
 from collections.abc import Sequence
 
 from hybriddepth.errors import ConfigError, HybridDepthError
@@ -188,16 +189,67 @@ def _cmd_demo(args: argparse.Namespace) -> None:
     )
 
 
+class _Version(argparse.Action):
+    """``--version``: the package version and the code revision it runs (git, when a checkout)."""
+
+    def __init__(self, option_strings, dest=SUPPRESS, default=SUPPRESS, help=None):
+        super().__init__(option_strings, dest, nargs=0, default=default, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from hybriddepth import __version__
+        from hybriddepth.config import code_revision
+
+        revision = code_revision()
+        shown = "" if revision == __version__ else f" (code revision {revision})"
+        print(f"hybrid-depth {__version__}{shown}")
+        parser.exit()
+
+
+class _Commands:
+    """The subcommands, each with its help line as its description and its defaults shown."""
+
+    def __init__(self, subparsers):
+        self.subparsers = subparsers
+
+    def add_parser(self, name: str, help: str) -> argparse.ArgumentParser:
+        return self.subparsers.add_parser(
+            name,
+            help=help,
+            description=help[0].upper() + help[1:] + ".",
+            formatter_class=_Help,
+        )
+
+
+class _Help(argparse.HelpFormatter):
+    """Help with each option's default appended, where it has one worth showing (not for
+    required options, flags, or help that states its default itself)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        shown = not (action.required or any(action.default is v for v in (None, False, SUPPRESS)))
+        if shown and "default" not in text and action.option_strings:
+            text += " (default: %(default)s)"
+        return text
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="hybrid-depth", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    parser = argparse.ArgumentParser(
+        prog="hybrid-depth",
+        description="Hybrid-depth: self-supervised monocular depth from CLIP and DINOv2 features "
+        "under language guidance, in the Monodepth2 and ManyDepth hosts.",
+        epilog="hybrid-depth COMMAND --help shows a command's options.",
+    )
+    parser.add_argument(
+        "--version", action=_Version, help="print the version and code revision, and exit"
+    )
+    sub = _Commands(parser.add_subparsers(dest="command", required=True, metavar="COMMAND"))
 
     synth = sub.add_parser(
         "synth", help="generate the procedural driving world (KITTI raw/odometry + TuSimple)"
     )
-    synth.add_argument("--preset", default="tiny", help="tiny | small | kitti (default: tiny)")
-    synth.add_argument("--out", required=True, help="output folder")
-    synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--preset", default="tiny", help="world size: tiny | small | kitti")
+    synth.add_argument("--out", required=True, help="folder to write the world into")
+    synth.add_argument("--seed", type=int, default=0, help="the world's random seed")
     synth.add_argument("--drives", type=int, help="number of drives (default: the preset's)")
     synth.add_argument("--frames", type=int, help="frames per drive (default: the preset's)")
     synth.add_argument(
@@ -216,9 +268,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--data-path", required=True, help="KITTI raw root (holding the <date> folders)"
     )
     export.add_argument(
-        "--split-file", required=True, help="split file, 'folder frame side' per line"
+        "--split-file",
+        required=True,
+        help="a split file ('folder frame side' per line) or a packaged split (eigen/test)",
     )
-    export.add_argument("--out", required=True, help="output .npz")
+    export.add_argument("--out", required=True, help="the .npz file to write")
     export.add_argument(
         "--source",
         choices=["lidar", "annotated"],
@@ -229,7 +283,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--duplicates",
         choices=["reference", "exact"],
         default="reference",
-        help="reference: Monodepth2's duplicate-pixel handling, bit for bit (default); exact: true duplicates only",
+        help="reference: Monodepth2's duplicate-pixel handling, bit for bit; exact: true "
+        "duplicates only",
     )
     export.set_defaults(func=_cmd_export_gt)
 
@@ -252,9 +307,9 @@ def build_parser() -> argparse.ArgumentParser:
         )
         run.set_defaults(func=func)
 
-    for name, func, what in (
-        ("evaluate", _cmd_evaluate, "depth (Eigen protocol)"),
-        ("evaluate-pose", _cmd_evaluate_pose, "pose (ATE on odometry)"),
+    for name, func, what, data in (
+        ("evaluate", _cmd_evaluate, "depth (Eigen protocol)", "KITTI raw root"),
+        ("evaluate-pose", _cmd_evaluate_pose, "pose (ATE on odometry)", "KITTI odometry root"),
     ):
         ev = sub.add_parser(name, help=f"evaluate {what} of a trained network")
         ev.add_argument(
@@ -262,13 +317,13 @@ def build_parser() -> argparse.ArgumentParser:
             required=True,
             help="a run directory or its depth_net/pose_net .safetensors",
         )
+        ev.add_argument("--data-path", required=True, help=data)
         ev.add_argument(
-            "--data-path",
+            "--split-file",
             required=True,
-            help="KITTI raw root (evaluate) or odometry root (evaluate-pose)",
+            help="a split file or a packaged split name (eigen/test, odom/test_09 ...)",
         )
-        ev.add_argument("--split-file", required=True)
-        ev.add_argument("--batch-size", type=int, default=8)
+        ev.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
         ev.add_argument("--device", help="cpu, cuda, cuda:1 ... (default: cuda when available)")
         ev.add_argument("--json", help="also write the results row to this JSON file")
         ev.set_defaults(func=func)
@@ -291,7 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
             ev.add_argument(
                 "--mode",
                 default="previous",
-                help="multi-frame (ManyDepth) runs: match the previous frame (default), "
+                help="multi-frame (ManyDepth) runs: previous (match the previous frame), "
                 "zero_cost_volume (single-frame mode), static_camera (the current frame as "
                 "the previous one), or teacher (the run's single-frame teacher)",
             )
@@ -315,9 +370,10 @@ def build_parser() -> argparse.ArgumentParser:
     predict.add_argument(
         "--save",
         default="npy,color",
-        help="comma-separated: npy (float32 depth), png16 (uint16, depth*256), color, ply (needs --intrinsics); default npy,color",
+        help="comma-separated: npy (float32 depth), png16 (uint16, depth*256), color, ply "
+        "(needs --intrinsics)",
     )
-    predict.add_argument("--batch-size", type=int, default=8)
+    predict.add_argument("--batch-size", type=int, default=8, help="images per forward pass")
     predict.add_argument(
         "--intrinsics",
         help='camera JSON for point clouds: a 3x3 K, {"K": ...} or {"fx","fy","cx","cy"}, pixels or normalised',
@@ -361,19 +417,22 @@ def build_parser() -> argparse.ArgumentParser:
         "--checkpoint", required=True, help="a run directory, depth_net.safetensors or bundle"
     )
     serve.add_argument(
-        "--host", default="127.0.0.1", help="address to listen on (default: loopback only)"
+        "--host",
+        default="127.0.0.1",
+        help="address to listen on: 127.0.0.1 is this machine only, 0.0.0.0 every interface",
     )
-    serve.add_argument("--port", type=int, default=7860)
+    serve.add_argument("--port", type=int, default=7860, help="port to listen on")
     serve.add_argument("--device", help="cpu, cuda ... (default: cuda when available)")
     serve.set_defaults(func=_cmd_serve)
 
     demo = sub.add_parser(
-        "demo", help="generate the procedural world, train Monodepth2 on it, evaluate, plot"
+        "demo",
+        help="generate the procedural world, train Monodepth2 and Hybrid-depth on it, evaluate, plot",
     )
-    demo.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
-    demo.add_argument("--world-preset", default="small", help="world preset (default: small)")
-    demo.add_argument("--drives", type=int, default=6)
-    demo.add_argument("--frames", type=int, default=24)
+    demo.add_argument("--out", default="runs/demo", help="output folder")
+    demo.add_argument("--world-preset", default="small", help="world size: tiny | small | kitti")
+    demo.add_argument("--drives", type=int, default=6, help="drives in the world (one is held out)")
+    demo.add_argument("--frames", type=int, default=24, help="frames per drive")
     demo.add_argument(
         "--config",
         action="append",
@@ -385,7 +444,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also the ManyDepth rows: demo_manydepth and demo_manydepth_hybrid (longer)",
     )
-    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--seed", type=int, default=0, help="the world's and the training's seed")
     demo.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="training config overrides")
     demo.set_defaults(func=_cmd_demo)
     return parser
@@ -410,6 +469,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except HybridDepthError as err:
         print(f"hybrid-depth {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C: the shell's convention, 128 + SIGINT
+        print(f"hybrid-depth {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

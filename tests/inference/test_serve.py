@@ -4,6 +4,7 @@ end to end in a headless Chromium."""
 from __future__ import annotations
 
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -16,8 +17,9 @@ import pytest
 from PIL import Image
 
 from hybriddepth.checkpoint import NetworkCard, save_network
+from hybriddepth.errors import ConfigError
 from hybriddepth.inference.predictor import DepthPredictor
-from hybriddepth.inference.serve import build_app, estimate, serve
+from hybriddepth.inference.serve import NO_IMAGE, build_app, estimate, serve
 from hybriddepth.models import create_depth_net
 
 pytestmark = pytest.mark.e2e  # runs of the commands, end to end
@@ -104,11 +106,63 @@ def test_serve_launches_on_loopback_without_share_or_analytics(
         launched.update(kwargs, analytics_enabled=self.analytics_enabled, title=self.title)
 
     monkeypatch.setattr(gradio.Blocks, "launch", fake_launch)
-    serve(checkpoint, port=7861, device="cpu")
+    port = _free_port()
+    serve(checkpoint, port=port, device="cpu")
 
-    assert launched["server_name"] == "127.0.0.1" and launched["server_port"] == 7861
+    assert launched["server_name"] == "127.0.0.1" and launched["server_port"] == port
     assert launched["share"] is False and launched["analytics_enabled"] is False
     assert launched["title"] == "Hybrid-depth: monodepth2_tiny"
+    assert launched["quiet"] is True  # our banner, not gradio's (which offers share=True)
+
+
+def test_an_empty_click_is_answered_in_the_page(predictor: DepthPredictor) -> None:
+    app = build_app(predictor)
+    (estimate_fn,) = [f.fn for f in app.fns.values()]
+    assert estimate_fn(None) == (None, None, NO_IMAGE)
+
+
+@pytest.mark.parametrize(
+    ("host", "port", "message"),
+    [
+        ("127.0.0.1", 99999, r"--port 99999: give a port from 1 to 65535"),
+        ("127.0.0.1", 0, r"--port 0: give a port from 1 to 65535"),
+        ("127.0.0.1", -80, r"--port -80: give a port from 1 to 65535"),
+        ("10.255.255.1", 7860, r"--host 10\.255\.255\.1: cannot listen there"),  # not ours
+        ("127.0.0.1", "busy", r"--port \d+: in use on 127\.0\.0\.1 .*give another --port"),
+    ],
+)
+def test_a_bad_or_busy_address_is_refused_before_the_model_loads(
+    tmp_path: Path, host: str, port, message: str
+) -> None:
+    missing = tmp_path / "not-loaded"  # the address is checked first: no model error
+    with socket.socket() as holder:
+        if port == "busy":
+            holder.bind(("127.0.0.1", 0))
+            holder.listen()
+            port = holder.getsockname()[1]
+        with pytest.raises(ConfigError, match=message):
+            serve(missing, host=host, port=port, device="cpu")
+
+
+def test_the_command_prints_its_banner_and_exits_130_on_ctrl_c(checkpoint: Path) -> None:
+    port = _free_port()
+    command = [sys.executable, "-m", "hybriddepth.cli", "serve", "--checkpoint", str(checkpoint)]
+    server = subprocess.Popen(
+        [*command, "--port", str(port), "--device", "cpu"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        _wait_until_up(f"http://127.0.0.1:{port}/")
+        server.send_signal(signal.SIGINT)
+        out, err = server.communicate(timeout=TIMEOUT_S)
+    finally:
+        server.kill()
+    assert server.returncode == 130, err
+    assert f"serving monodepth2_tiny (192x64, relative depth) on http://127.0.0.1:{port}/" in out
+    assert "share=True" not in out + err and "Traceback" not in err
+    assert err.strip().endswith("hybrid-depth serve: interrupted")
 
 
 # gradio's event monitoring uses pandas options that pandas 3 deprecates

@@ -7,9 +7,12 @@ with gradio's telemetry off. Gradio is imported inside the functions here, so im
 
 from __future__ import annotations
 
+import errno
 import os
 import shutil
+import socket
 import tempfile
+import time
 import weakref
 from pathlib import Path
 from types import ModuleType
@@ -17,7 +20,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from hybriddepth.checkpoint import is_int
+from hybriddepth.errors import ConfigError
 from hybriddepth.viz import colorize_disparity
+
+NO_IMAGE = "Upload an image first, then press Estimate depth."
 
 if TYPE_CHECKING:
     import gradio
@@ -65,9 +72,9 @@ def build_app(predictor: DepthPredictor) -> gradio.Blocks:
     gr = _import_gradio()
     workdir = tempfile.mkdtemp(prefix="hybriddepth-serve-")
 
-    def run(image: np.ndarray | None) -> tuple[np.ndarray, str, str]:
-        if image is None:
-            raise gr.Error("Upload an image first.")
+    def run(image: np.ndarray | None) -> tuple[np.ndarray | None, str | None, str]:
+        if image is None:  # a message in the page, not an error on the server
+            return None, None, NO_IMAGE
         return estimate(predictor, image, workdir)
 
     with gr.Blocks(
@@ -102,12 +109,56 @@ def build_app(predictor: DepthPredictor) -> gradio.Blocks:
     return demo
 
 
+def check_address(host: str, port: int) -> None:
+    """Refuses a port outside 1-65535, a host that is not an address of this machine, or a port
+    another program holds, before the model loads (gradio would give a traceback and advice the
+    CLI cannot follow)."""
+    if not is_int(port) or not 1 <= port <= 65535:
+        raise ConfigError(f"--port {port}: give a port from 1 to 65535 (default 7860)")
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except socket.gaierror as err:
+        raise ConfigError(f"--host {host}: not an address ({err.strerror})") from err
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server will
+        try:
+            probe.bind(address)
+        except OSError as err:
+            if err.errno == errno.EADDRINUSE:
+                raise ConfigError(
+                    f"--port {port}: in use on {host} (another server, or an earlier serve still "
+                    "running); stop it or give another --port"
+                ) from err
+            raise ConfigError(f"--host {host}: cannot listen there ({err.strerror})") from err
+
+
 def serve(
     checkpoint: str | Path, host: str = "127.0.0.1", port: int = 7860, device: str | None = None
 ) -> None:
     """Loads ``checkpoint`` (a ``depth_net.safetensors``, a run directory or an export bundle) and
-    serves its demo on ``host:port`` until interrupted. No share link, no analytics."""
+    serves its demo on ``host:port`` until interrupted (``KeyboardInterrupt`` is raised on, once
+    the server is closed). No share link, no analytics."""
     from hybriddepth.inference.predictor import DepthPredictor
 
+    check_address(host, port)
     predictor = DepthPredictor.from_checkpoint(checkpoint, device=device)
-    build_app(predictor).launch(server_name=host, server_port=port, share=False, show_error=True)
+    app = build_app(predictor)
+    app.launch(
+        server_name=host,
+        server_port=port,
+        share=False,
+        show_error=True,
+        quiet=True,  # gradio's banner speaks of share=True, which this command does not offer
+        prevent_thread_lock=True,
+    )
+    print(
+        f"serving {predictor.name} ({predictor.width}x{predictor.height}, {predictor.scale} "
+        f"depth) on http://{host}:{port}/ ; Ctrl-C stops",
+        flush=True,
+    )
+    try:
+        while app.is_running:
+            time.sleep(0.2)
+    finally:
+        app.close()
