@@ -44,8 +44,7 @@ def _cmd_train(args: argparse.Namespace) -> None:
     from hybriddepth.config import load_config
     from hybriddepth.train import train
 
-    run_dir = train(load_config(args.config, args.overrides), resume=args.resume)
-    print(f"run directory: {run_dir}")
+    train(load_config(args.config, args.overrides), resume=args.resume)  # it prints its summary
 
 
 def _cmd_coarse(args: argparse.Namespace) -> None:

@@ -59,6 +59,36 @@ def test_train_cli_writes_run_directory_and_resumes(world_paths, tmp_path):
     assert len(starts) == 2 and starts[1]["resumed_from"] == str(run / "checkpoints/last.ckpt")
 
 
+def test_a_run_reports_what_it_did_without_lightning_s_banners(
+    world_paths, tmp_path, capfd, caplog
+):
+    run = tmp_path / "run"
+    args = [
+        "train",
+        "--config",
+        "tiny",
+        *world_paths,
+        f"run_dir={run}",
+        "trainer.progress_bar=true",
+    ]
+    assert main(args) == 0
+    out, err = capfd.readouterr()
+    summary = json.loads((run / "summary.json").read_text())
+    assert (summary["epochs"], summary["run_dir"]) == (1, str(run.resolve()))
+    assert summary["steps"] >= 1
+    assert summary["train_loss"] > 0 and {"loss", "abs_rel", "a1"} <= set(summary["validation"])
+    assert (
+        f"trained 1 epoch, {summary['steps']} steps in 0:00:" in out and str(run.resolve()) in out
+    )
+    assert f"last training loss  {summary['train_loss']:.4f}" in out
+    assert f"abs_rel {summary['validation']['abs_rel']:.4f}" in out
+    assert "Epoch 1/1" in out and "Epoch 0/0" not in out + err and "v_num" not in out + err
+    logged = out + err + "\n".join(r.getMessage() for r in caplog.records)
+    assert "Trainable params" in logged  # Lightning's own lines reach the capture
+    for banner in ("GPU available", "TPU available", "was configured so", "Trainer.fit` stopped"):
+        assert banner not in logged, banner
+
+
 def test_stereo_and_mixed_training_steps(world_paths, tmp_path):
     for name, extra in (
         ("ms", ["data.stereo=true"]),

@@ -6,13 +6,20 @@ import datetime
 import json
 import logging
 import os
+import re
 import sys
+import time
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import lightning as L
-from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelCheckpoint
+from lightning.pytorch.callbacks import (
+    Callback,
+    LearningRateMonitor,
+    ModelCheckpoint,
+    TQDMProgressBar,
+)
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.utilities import rank_zero_only
 from lightning.pytorch.utilities.exceptions import MisconfigurationException, SIGTERMException
@@ -33,12 +40,34 @@ from hybriddepth.train.faults import (
 from hybriddepth.train.multiframe import MultiFrameDepthTask
 from hybriddepth.train.task import SelfSupervisedDepthTask
 
+# Lightning's banners that say nothing to act on: its cloud product, the accelerators a CPU run
+# does not have, limits left at 100%, and the stop reason (the run's summary says it).
+_QUIET = re.compile(
+    r"litlogger|^(GPU|TPU|HPU) available: False|was configured so 100%|^`Trainer\.fit` stopped"
+)
 
-def _hide_advert(record: logging.LogRecord) -> bool:
-    return "litlogger" not in record.getMessage()  # Lightning's tip for its cloud product
+
+def _hide_banners(record: logging.LogRecord) -> bool:
+    return not _QUIET.search(record.getMessage())
 
 
-logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(_hide_advert)
+for _name in ("lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.rank_zero"):
+    logging.getLogger(_name).addFilter(_hide_banners)
+
+
+class EpochProgressBar(TQDMProgressBar):
+    """Lightning's bar, counting epochs from 1 of their total ("Epoch 1/1", not "Epoch 0"),
+    without the logger's version number beside the loss."""
+
+    def on_train_epoch_start(self, trainer: L.Trainer, *args) -> None:
+        super().on_train_epoch_start(trainer, *args)
+        total = trainer.max_epochs if trainer.max_epochs and trainer.max_epochs > 0 else "?"
+        self.train_progress_bar.set_description(f"Epoch {trainer.current_epoch + 1}/{total}")
+
+    def get_metrics(self, trainer: L.Trainer, module: L.LightningModule) -> dict[str, Any]:
+        metrics = super().get_metrics(trainer, module)
+        metrics.pop("v_num", None)
+        return metrics
 
 
 def export_networks(
@@ -231,6 +260,7 @@ def _trainer(config: RunConfig | CoarseConfig, callbacks: list[Callback], checkp
             RandomState(),
             NonFiniteGuard(checkpoints, t.max_nonfinite_steps),
             CheckpointOnInterrupt(checkpoints),
+            *([EpochProgressBar()] if t.progress_bar else []),
             *callbacks,
         ],
     )
@@ -256,12 +286,42 @@ def train(config: RunConfig, resume: bool = False) -> Path:
 def fit(trainer: L.Trainer, task: L.LightningModule, datamodule, last: Path | None) -> None:
     """``trainer.fit`` from ``last`` (None: from scratch), checkpoints loaded with weights only; a
     stop by SIGTERM (its checkpoint written) becomes a ``TrainingError`` saying how to go on."""
+    start = time.perf_counter()
     try:
         trainer.fit(
             task, datamodule=datamodule, ckpt_path=str(last) if last else None, weights_only=True
         )
+        if trainer.is_global_zero:
+            print(summarise(trainer, Path(trainer.default_root_dir), time.perf_counter() - start))
     except SIGTERMException as stop:
         raise TrainingError(
             f"stopped by SIGTERM at step {trainer.global_step}; "
             f"{trainer.default_root_dir}/checkpoints/last.ckpt holds it: continue with --resume"
         ) from stop
+
+
+def summarise(trainer: L.Trainer, run_dir: Path, seconds: float) -> str:
+    """What a finished run did, written to ``summary.json`` and returned as lines to print:
+    where it is, how long it took, its last training loss and validation metrics."""
+    logged = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
+    train_loss = logged.get("train/loss_step", logged.get("train/loss"))
+    validation = {k.removeprefix("val/"): v for k, v in logged.items() if k.startswith("val/")}
+    summary = {
+        "run_dir": str(run_dir.resolve()),
+        "epochs": trainer.current_epoch,
+        "steps": trainer.global_step,
+        "seconds": round(seconds, 1),
+        "train_loss": train_loss,
+        "validation": validation,
+    }
+    text = json.dumps(summary, indent=2) + "\n"
+    atomic_write(run_dir / "summary.json", lambda tmp: Path(tmp).write_text(text))
+    took = str(datetime.timedelta(seconds=round(seconds)))
+    epochs = f"{trainer.current_epoch} epoch{'s' * (trainer.current_epoch != 1)}"
+    lines = [f"trained {epochs}, {trainer.global_step} steps in {took}: {run_dir.resolve()}"]
+    if train_loss is not None:
+        lines.append(f"  last training loss  {train_loss:.4f}")
+    if validation:
+        shown = ", ".join(f"{k} {v:.4f}" for k, v in sorted(validation.items()))
+        lines.append(f"  validation          {shown}")
+    return "\n".join(lines)
