@@ -28,7 +28,9 @@ from hybriddepth.inference import (
     to_tensor,
     write_ply,
 )
+from hybriddepth.inference.inputs import resolve_inputs
 from hybriddepth.inference.outputs import PNG16_SCALE
+from hybriddepth.inference.predict import predict_files
 from hybriddepth.models import create_depth_net, create_pose_net, list_depth_nets
 
 REAL = Path(__file__).parents[1] / "fixtures" / "real"
@@ -678,6 +680,20 @@ def test_cli_predict_a_video_frame_by_frame(mono_file: Path, tmp_path: Path) -> 
     assert sorted(os.listdir(out)) == [f"drive_00000{k}_depth.npy" for k in range(3)]
     for k in range(3):
         assert np.load(out / f"drive_00000{k}_depth.npy").shape == (64, 96)
+
+
+def test_the_progress_bar_knows_its_total(mono_file: Path, tmp_path: Path, capsys) -> None:
+    """Stills count one each, a video its frames, an input that names nothing one (it is
+    reported as it comes); the bar reads k/total, not a bare count."""
+    (tmp_path / "in").mkdir()
+    _write_video(tmp_path / "in" / "drive.mp4", frames=4)
+    shutil.copy(KITTI_LIKE, tmp_path / "in" / "a.jpg")
+    shutil.copy(SOURCE, tmp_path / "b.png")
+    inputs = [str(tmp_path / "in"), str(tmp_path / "b.png"), str(tmp_path / "absent.jpg")]
+    assert resolve_inputs(inputs).count() == 1 + 4 + 1 + 1
+    assert len(list(resolve_inputs(inputs))) == 7
+    predict_files(mono_file, inputs, tmp_path / "out", ["npy"], device="cpu")
+    assert "7/7" in capsys.readouterr().err
 
 
 @pytest.mark.e2e

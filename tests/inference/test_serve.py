@@ -154,14 +154,17 @@ def test_the_command_prints_its_banner_and_exits_130_on_ctrl_c(checkpoint: Path)
         text=True,
     )
     try:
+        banner = server.stdout.readline()  # printed once the server is up
         _wait_until_up(f"http://127.0.0.1:{port}/")
         server.send_signal(signal.SIGINT)
         out, err = server.communicate(timeout=TIMEOUT_S)
     finally:
         server.kill()
     assert server.returncode == 130, err
-    assert f"serving monodepth2_tiny (192x64, relative depth) on http://127.0.0.1:{port}/" in out
-    assert "share=True" not in out + err and "Traceback" not in err
+    assert banner.startswith(
+        f"serving monodepth2_tiny (192x64, relative depth) on http://127.0.0.1:{port}/"
+    )
+    assert "share=True" not in banner + out + err and "Traceback" not in err
     assert err.strip().endswith("hybrid-depth serve: interrupted")
 
 

@@ -66,17 +66,45 @@ class InputImage(NamedTuple):
     sequence: str  # the video, or the folder of a still image: consecutive items of one sequence
 
 
-def iter_inputs(specs: Sequence[str]) -> Iterator[InputImage]:
-    """An ``InputImage`` for every image behind ``specs``: files, folders (their images and
-    videos, sorted), glob patterns and video files (one item per frame, ``<stem>_<frame>``).
-    An input that cannot be read comes with ``image=None`` and the problem, and the rest go on."""
+class Inputs(NamedTuple):
+    """What ``specs`` name, resolved before anything is read: the image and video files in order,
+    and the specs that name nothing (with the problem)."""
+
+    items: list[InputImage | Path]  # a file to read, or an input already known to fail
+
+    def count(self) -> int | None:
+        """The images these inputs give: one per still, the frame count of each video (None
+        when a video does not say it)."""
+        total = 0
+        for item in self.items:
+            if isinstance(item, Path) and item.suffix.lower() in VIDEO_SUFFIXES:
+                frames = _video_frames(item)
+                if not frames:
+                    return None
+                total += frames
+            else:
+                total += 1
+        return total
+
+    def __iter__(self) -> Iterator[InputImage]:
+        for item in self.items:
+            if isinstance(item, InputImage):
+                yield item
+            else:
+                yield from _read_file(item)
+
+
+def resolve_inputs(specs: Sequence[str]) -> Inputs:
+    """The files behind ``specs``: files, folders (their images and videos, sorted), glob
+    patterns and video files; a spec that names nothing readable is kept as a failed input."""
+    items: list[InputImage | Path] = []
     for spec in specs:
         # a pattern, unless a file of that very name exists ("frame[1].jpg")
         matches = (
             sorted(glob.glob(spec)) if glob.has_magic(spec) and not Path(spec).exists() else [spec]
         )
         if not matches:
-            yield InputImage(spec, None, "no file matches this pattern", spec)
+            items.append(InputImage(spec, None, "no file matches this pattern", spec))
         for match in matches:
             path = Path(match)
             if path.is_dir():
@@ -84,13 +112,34 @@ def iter_inputs(specs: Sequence[str]) -> Iterator[InputImage]:
                     p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES + VIDEO_SUFFIXES
                 )
                 if not files:
-                    yield InputImage(str(path), None, "folder without images or videos", str(path))
-                for file in files:
-                    yield from _read_file(file)
+                    items.append(
+                        InputImage(str(path), None, "folder without images or videos", str(path))
+                    )
+                items.extend(files)
             elif not path.exists():
-                yield InputImage(str(path), None, "not found", str(path.parent))
+                items.append(InputImage(str(path), None, "not found", str(path.parent)))
             else:
-                yield from _read_file(path)
+                items.append(path)
+    return Inputs(items)
+
+
+def iter_inputs(specs: Sequence[str]) -> Iterator[InputImage]:
+    """An ``InputImage`` for every image behind ``specs`` (``resolve_inputs``), video files one
+    item per frame (``<stem>_<frame>``). An input that cannot be read comes with ``image=None``
+    and the problem, and the rest go on."""
+    return iter(resolve_inputs(specs))
+
+
+def _video_frames(path: Path) -> int:
+    """The frame count a video's header states (0 when it states none, or cannot be opened)."""
+    import av
+
+    try:
+        with av.open(str(path)) as container:
+            streams = container.streams.video
+            return int(streams[0].frames) if streams else 0
+    except av.error.FFmpegError:
+        return 0
 
 
 def _read_file(path: Path) -> Iterator[InputImage]:

@@ -12,7 +12,7 @@ from PIL import Image
 
 from hybriddepth.errors import ConfigError
 from hybriddepth.files import out_folder
-from hybriddepth.inference.inputs import iter_inputs, read_intrinsics
+from hybriddepth.inference.inputs import read_intrinsics, resolve_inputs
 from hybriddepth.inference.outputs import SAVE_FORMATS, save_result
 from hybriddepth.inference.predictor import DepthPredictor
 
@@ -55,7 +55,9 @@ def predict_files(
 
     pending: list[tuple[str, Image.Image, list | None]] = []
     history: dict[str, list[Image.Image]] = {}  # per sequence, its latest frames, latest first
-    for item in tqdm(iter_inputs(inputs), desc="predicting", unit="image", disable=not progress):
+    found = resolve_inputs(inputs)
+    bar = tqdm(found, desc="predicting", unit="image", disable=not progress, total=found.count())
+    for item in bar:
         if item.image is None:
             tqdm.write(f"warning: skipped {item.name}: {item.problem}", file=sys.stderr)
             failed.append(item.name)
