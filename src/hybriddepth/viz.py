@@ -8,6 +8,16 @@ from pathlib import Path
 import numpy as np
 
 
+def robust_range(values: np.ndarray, low: float = 5.0, high: float = 95.0) -> tuple[float, float]:
+    """The ``low``th and ``high``th percentiles of the finite ``values``: the range a colour map
+    spans, so a few extreme pixels do not wash out the rest ((0, 1) when nothing is finite)."""
+    finite = values[np.isfinite(values)]
+    if not finite.size:
+        return 0.0, 1.0
+    lo, hi = (float(v) for v in np.percentile(finite, [low, high]))
+    return lo, max(hi, lo + 1e-12)
+
+
 def colorize_depth(
     depth: np.ndarray, max_depth: float | None = None, cmap: str = "magma"
 ) -> np.ndarray:
@@ -34,14 +44,16 @@ def colorize_depth(
 
 
 def colorize_disparity(disp: np.ndarray, cmap: str = "magma") -> np.ndarray:
-    """Colour-maps a disparity (H, W) -> uint8 (H, W, 3), normalised to its 95th percentile as
-    Monodepth2 shows it (near = bright)."""
+    """Colour-maps a disparity (H, W) -> uint8 (H, W, 3) over its 5th to 95th percentiles
+    (``robust_range``; near = bright); pixels that are not finite are black."""
     import matplotlib
 
-    top = float(np.percentile(disp, 95))
-    low = float(disp.min())
-    normed = np.clip((disp - low) / max(top - low, 1e-12), 0.0, 1.0)
-    return np.round(matplotlib.colormaps[cmap](normed)[..., :3] * 255).astype(np.uint8)
+    lo, hi = robust_range(disp)
+    with np.errstate(invalid="ignore"):
+        normed = np.clip((disp - lo) / (hi - lo), 0.0, 1.0)
+    rgb = matplotlib.colormaps[cmap](np.nan_to_num(normed))[..., :3]
+    rgb[~np.isfinite(disp)] = 0.0
+    return np.round(rgb * 255).astype(np.uint8)
 
 
 def save_world_preview(
@@ -100,7 +112,18 @@ def plot_predictions(
     depths: Sequence[np.ndarray],
     titles: Sequence[str],
 ) -> Path:
-    """Rows of input / each model's predicted disparity / true depth, one row per frame.
+    """Writes ``predictions_figure`` to ``path``."""
+    return _save(predictions_figure(images, predictions, depths, titles), path)
+
+
+def predictions_figure(
+    images: Sequence[np.ndarray],
+    predictions: dict[str, Sequence[np.ndarray]],
+    depths: Sequence[np.ndarray],
+    titles: Sequence[str],
+):
+    """Rows of input / each model's predicted disparity / true depth, one row per frame, each
+    map over its 5th to 95th percentiles with a colour bar (disparity; true depth in metres).
 
     Args:
         images: (H, W, 3) uint8 frames. predictions: model name -> per frame (h, w) sigmoid
@@ -121,20 +144,44 @@ def plot_predictions(
         constrained_layout=True,
     )
     for row, (image, depth, title) in enumerate(zip(images, depths, titles, strict=True)):
-        panels = [(image, f"input: {title}")]
-        panels += [
-            (colorize_disparity(disps[row]), f"{name}: disparity")
-            for name, disps in predictions.items()
-        ]
-        panels.append((colorize_depth(depth), "true depth (inverse)"))
-        for ax, (picture, label) in zip(axes[row], panels, strict=True):
-            ax.imshow(picture)
-            ax.set_title(label, fontsize=9)
+        axes[row, 0].imshow(image)
+        axes[row, 0].set_title(f"input: {title}", fontsize=9)
+        for ax, (name, disps) in zip(axes[row, 1:], predictions.items(), strict=False):
+            lo, hi = robust_range(disps[row])
+            shown = ax.imshow(disps[row], cmap="magma", vmin=lo, vmax=hi)
+            ax.set_title(f"{name}: disparity", fontsize=9)
+            fig.colorbar(shown, ax=ax, fraction=0.03, pad=0.01, label="disparity (relative)")
+        _inverse_depth_panel(fig, axes[row, -1], depth)
+        for ax in axes[row]:
             ax.set_axis_off()
+    return fig
+
+
+def _save(fig, path: str | Path) -> Path:
+    """Writes ``fig`` as a PNG and closes it."""
+    import matplotlib.pyplot as plt
+
     path = Path(path)
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def _inverse_depth_panel(fig, ax, depth: np.ndarray) -> None:
+    """True depth shown as inverse depth (near = bright, like the disparities), over the 5th to
+    95th percentiles of the valid pixels, with a colour bar in metres; no depth is black."""
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
+
+    valid = np.isfinite(depth) & (depth > 0)
+    inverse = np.full(depth.shape, np.nan)
+    inverse[valid] = 1.0 / depth[valid]
+    lo, hi = robust_range(inverse)
+    cmap = plt.get_cmap("magma").with_extremes(bad="black")
+    shown = ax.imshow(np.ma.masked_invalid(inverse), cmap=cmap, vmin=lo, vmax=hi)
+    bar = fig.colorbar(shown, ax=ax, fraction=0.03, pad=0.01, label="true depth (m)")
+    bar.ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{1 / v:.0f}" if v > 0 else ""))
+    ax.set_title("true depth (inverse)", fontsize=9)
 
 
 def plot_training_curves(path: str | Path, runs: dict[str, str | Path]) -> Path:
@@ -171,10 +218,7 @@ def plot_training_curves(path: str | Path, runs: dict[str, str | Path]) -> Path:
         ax.set_title(title)
         ax.grid(alpha=0.3)
     axes[0].legend()
-    path = Path(path)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def similarity_figure(similarity: np.ndarray, prompts: Sequence[str], title: str = ""):
@@ -207,10 +251,4 @@ def plot_similarity_matrix(
     path: str | Path, similarity: np.ndarray, prompts: Sequence[str], title: str = ""
 ) -> Path:
     """Writes ``similarity_figure`` to ``path``."""
-    import matplotlib.pyplot as plt
-
-    fig = similarity_figure(similarity, prompts, title)
-    path = Path(path)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(similarity_figure(similarity, prompts, title), path)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -29,7 +30,12 @@ from hybriddepth.inference import (
     write_ply,
 )
 from hybriddepth.inference.inputs import resolve_inputs
-from hybriddepth.inference.outputs import PNG16_SCALE
+from hybriddepth.inference.outputs import (
+    MIN_PNG16_LEVELS,
+    PNG16_SCALE,
+    encode_png16,
+    png16_levels,
+)
 from hybriddepth.inference.predict import predict_files
 from hybriddepth.models import create_depth_net, create_pose_net, list_depth_nets
 
@@ -680,6 +686,26 @@ def test_cli_predict_a_video_frame_by_frame(mono_file: Path, tmp_path: Path) -> 
     assert sorted(os.listdir(out)) == [f"drive_00000{k}_depth.npy" for k in range(3)]
     for k in range(3):
         assert np.load(out / f"drive_00000{k}_depth.npy").shape == (64, 96)
+
+
+def test_png16_keeps_depth_x_256_and_counts_its_levels() -> None:
+    depth = np.array([[0.1, 0.1001], [2.5, 300.0]])  # 300 m does not fit: 0
+    assert encode_png16(depth).tolist() == [[26, 26], [640, 0]]
+    assert png16_levels(depth) == 3
+    assert png16_levels(np.linspace(1, 80, 10_000).reshape(100, 100)) > MIN_PNG16_LEVELS
+
+
+def test_predict_warns_once_when_a_16_bit_png_keeps_few_depths(
+    mono_file: Path, tmp_path: Path, capsys
+) -> None:
+    # a random net's relative depth sits near 1/0.5 of its range's start: a few steps x 256
+    predict_files(mono_file, [str(KITTI_LIKE), str(SOURCE)], tmp_path, ["png16"], device="cpu")
+    err = capsys.readouterr().err
+    assert err.count("keeps only") == 1
+    assert re.search(
+        r"warning: \w+_depth\.png keeps only \d+ distinct depths \(relative depth x 256", err
+    )
+    assert "--save npy keeps the float32 depth" in err
 
 
 def test_the_progress_bar_knows_its_total(mono_file: Path, tmp_path: Path, capsys) -> None:

@@ -22,6 +22,18 @@ from hybriddepth.inference.predictor import DepthResult
 
 SAVE_FORMATS = ("npy", "png16", "color", "ply")
 PNG16_SCALE = 256.0  # KITTI's depth PNG encoding: depth = value / 256
+MIN_PNG16_LEVELS = 256  # fewer distinct values than an 8-bit image: visible steps in the depth
+
+
+def encode_png16(depth: np.ndarray) -> np.ndarray:
+    """Depth as KITTI stores it: uint16 of depth x 256, 0 where it does not fit (> 256 m)."""
+    encoded = np.round(depth * PNG16_SCALE)
+    return np.where(encoded <= np.iinfo(np.uint16).max, encoded, 0).astype(np.uint16)
+
+
+def png16_levels(depth: np.ndarray) -> int:
+    """How many distinct depths the 16-bit PNG of ``depth`` keeps."""
+    return len(np.unique(encode_png16(depth)))
 
 
 def depth_to_points(depth: np.ndarray, intrinsics: dict[str, float | bool]) -> np.ndarray:
@@ -89,10 +101,8 @@ def save_result(
         written.append(out / f"{name}_depth.npy")
         np.save(written[-1], result.depth.astype(np.float32))
     if "png16" in formats:
-        encoded = np.round(result.depth * PNG16_SCALE)
-        encoded = np.where(encoded <= np.iinfo(np.uint16).max, encoded, 0).astype(np.uint16)
         written.append(out / f"{name}_depth.png")
-        write_uint16_png(written[-1], encoded)
+        write_uint16_png(written[-1], encode_png16(result.depth))
     if "color" in formats:
         written.append(out / f"{name}_color.png")
         Image.fromarray(colorize_disparity(result.disparity)).save(written[-1])

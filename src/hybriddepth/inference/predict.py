@@ -13,7 +13,13 @@ from PIL import Image
 from hybriddepth.errors import ConfigError
 from hybriddepth.files import out_folder
 from hybriddepth.inference.inputs import read_intrinsics, resolve_inputs
-from hybriddepth.inference.outputs import SAVE_FORMATS, save_result
+from hybriddepth.inference.outputs import (
+    MIN_PNG16_LEVELS,
+    PNG16_SCALE,
+    SAVE_FORMATS,
+    png16_levels,
+    save_result,
+)
 from hybriddepth.inference.predictor import DepthPredictor
 
 
@@ -43,7 +49,7 @@ def predict_files(
         raise ConfigError("--save ply needs camera intrinsics: --intrinsics FILE.json")
     out = out_folder(out)
     predictor = DepthPredictor.from_checkpoint(checkpoint, device)
-    written, failed, used = [], [], set()
+    written, failed, used, warned = [], [], set(), []
 
     def flush(pending: list[tuple[str, Image.Image, list | None]]) -> None:
         images = [image for _, image, _ in pending]
@@ -51,6 +57,8 @@ def predict_files(
         results = predictor.infer(images, post_process, batch_size, previous, camera)
         for (name, image, _), result in zip(pending, results, strict=True):
             written.extend(save_result(out, name, image, result, formats, camera))
+            if "png16" in formats and not warned:
+                warned.extend(_coarse_png16(name, result))
         pending.clear()
 
     pending: list[tuple[str, Image.Image, list | None]] = []
@@ -76,3 +84,20 @@ def predict_files(
     if pending:
         flush(pending)
     return written, failed
+
+
+def _coarse_png16(name: str, result) -> list[str]:
+    """Warns (once a run) when a 16-bit PNG keeps fewer depth levels than an 8-bit image: a
+    relative depth's small values x 256 round to a few steps."""
+    from tqdm import tqdm
+
+    levels = png16_levels(result.depth)
+    if levels >= MIN_PNG16_LEVELS:
+        return []
+    unit = "relative depth" if result.scale == "relative" else "depth in metres"
+    message = (
+        f"warning: {name}_depth.png keeps only {levels} distinct depths ({unit} x "
+        f"{PNG16_SCALE:g}, rounded); --save npy keeps the float32 depth"
+    )
+    tqdm.write(message, file=sys.stderr)
+    return [message]
