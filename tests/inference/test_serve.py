@@ -155,8 +155,7 @@ def test_the_command_prints_its_banner_and_exits_130_on_ctrl_c(checkpoint: Path)
     )
     try:
         banner = server.stdout.readline()  # printed once the server is up
-        _wait_until_up(f"http://127.0.0.1:{port}/")
-        server.send_signal(signal.SIGINT)
+        server.send_signal(signal.SIGINT)  # at once: a Ctrl-C at any moment must close it
         out, err = server.communicate(timeout=TIMEOUT_S)
     finally:
         server.kill()

@@ -7,6 +7,7 @@ import pytest
 import torch
 import yaml
 
+from hybriddepth import __version__
 from hybriddepth.cli import main
 from hybriddepth.config import load_config
 from hybriddepth.data.kitti import export_ground_truth
@@ -41,6 +42,7 @@ def test_train_cli_writes_run_directory_and_resumes(world_paths, tmp_path):
         start["versions"]
     )
     assert start["versions"]["torch"] == torch.__version__.split("+")[0]
+    assert start["versions"]["hybriddepth"] == __version__
     assert start["device"]["gpus"] == [] and start["device"]["cpus"] >= 1
 
     assert main(args) == 2  # the run exists: refuse to overwrite it

@@ -144,20 +144,20 @@ def serve(
     check_address(host, port)
     predictor = DepthPredictor.from_checkpoint(checkpoint, device=device)
     app = build_app(predictor)
-    app.launch(
-        server_name=host,
-        server_port=port,
-        share=False,
-        show_error=True,
-        quiet=True,  # gradio's banner speaks of share=True, which this command does not offer
-        prevent_thread_lock=True,
-    )
-    print(
-        f"serving {predictor.name} ({predictor.width}x{predictor.height}, {predictor.scale} "
-        f"depth) on http://{host}:{port}/ ; Ctrl-C stops",
-        flush=True,
-    )
-    try:
+    try:  # from the launch on: a Ctrl-C at any point closes the server's threads
+        app.launch(
+            server_name=host,
+            server_port=port,
+            share=False,
+            show_error=True,
+            quiet=True,  # gradio's banner speaks of share=True, which this command does not offer
+            prevent_thread_lock=True,
+        )
+        print(
+            f"serving {predictor.name} ({predictor.width}x{predictor.height}, {predictor.scale} "
+            f"depth) on http://{host}:{port}/ ; Ctrl-C stops",
+            flush=True,
+        )
         while app.is_running:
             time.sleep(0.2)
     finally:

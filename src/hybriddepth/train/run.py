@@ -179,7 +179,7 @@ def environment() -> dict[str, Any]:
     import torch
 
     versions = {"python": platform.python_version(), "code_revision": code_revision()}
-    for package in ("hybrid-depth", "torch", "lightning", "timm", "open_clip_torch", "numpy"):
+    for package in ("hybriddepth", "torch", "lightning", "timm", "open_clip_torch", "numpy"):
         try:
             versions[package] = version(package)
         except PackageNotFoundError:
