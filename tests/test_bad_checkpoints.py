@@ -94,8 +94,8 @@ case(
 case(
     "checkpoint/teacher-from-lightning-ckpt",
     DataError,
-    r"{tmp}/last\.ckpt: a Lightning training checkpoint; pass the run directory or its "
-    r"depth_net\.safetensors",
+    r"{tmp}/last\.ckpt: a Lightning training checkpoint \(for resuming\); pass the run directory "
+    r"or its depth_net\.safetensors",
 )(lambda tmp, env: start_teacher(tmp, write(tmp / "last.ckpt", b"")))
 
 case(

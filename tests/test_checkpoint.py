@@ -161,8 +161,15 @@ def test_resolve_network_file(tmp_path, tiny_depth_file):
     empty.mkdir()
     with pytest.raises(DataError, match=rf"run directory without {re.escape(DEPTH_FILE)}"):
         resolve_network_file(empty)
-    with pytest.raises(CheckpointError, match=r"a Lightning training checkpoint; pass the run dir"):
-        resolve_network_file(tmp_path / "checkpoints" / "last.ckpt")
+    last = tmp_path / "checkpoints" / "last.ckpt"
+    last.parent.mkdir()
+    last.write_bytes(b"PK")
+    with pytest.raises(CheckpointError, match=r"a Lightning training checkpoint \(for resuming\)"):
+        resolve_network_file(last)
+    with pytest.raises(CheckpointError, match=r"pose_net\.safetensors \(exported from"):
+        resolve_network_file(last, "pose")
+    with pytest.raises(CheckpointError, match=r"absent\.safetensors: checkpoint not found"):
+        resolve_network_file(tmp_path / "absent.safetensors")
 
 
 def _folder_listing(folder):

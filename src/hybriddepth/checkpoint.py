@@ -320,10 +320,17 @@ def resolve_network_file(checkpoint: str | Path, kind: str = "depth") -> Path:
                 f"{checkpoint}: run directory without {candidate.name}; has training finished?"
             )
         return candidate
+    if not checkpoint.is_file():
+        raise CheckpointError(f"{checkpoint}: checkpoint not found")
     if checkpoint.suffix == ".ckpt":
         raise CheckpointError(
-            f"{checkpoint}: a Lightning training checkpoint; pass the run directory or its "
-            f"{DEPTH_FILE} (exported from the checkpoint at every epoch end)"
+            f"{checkpoint}: a Lightning training checkpoint (for resuming); pass the run "
+            f"directory or its {DEPTH_FILE if kind == 'depth' else POSE_FILE} (exported from the "
+            "checkpoint at every epoch end)"
+        )
+    if checkpoint.suffix == ".onnx":
+        raise CheckpointError(
+            f"{checkpoint}: an ONNX graph; run it with onnxruntime, or pass its bundle directory"
         )
     return checkpoint
 

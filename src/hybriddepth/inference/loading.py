@@ -24,6 +24,7 @@ from hybriddepth.checkpoint import (
     NetworkCard,
     load_network,
     read_card,
+    resolve_network_file,
 )
 from hybriddepth.errors import CheckpointError, ConfigError
 from hybriddepth.geometry import PinholeCamera, post_process_disparity
@@ -132,18 +133,7 @@ def _depth_file(path: Path) -> Path:
             f"{path}: neither an export bundle ({BUNDLE_CONFIG}) nor a training run "
             f"({DEPTH_FILE}); pass one of those, or a depth-net .safetensors file"
         )
-    if not path.is_file():
-        raise CheckpointError(f"{path}: checkpoint not found")
-    if path.suffix == ".ckpt":
-        raise CheckpointError(
-            f"{path}: a Lightning training checkpoint (for resuming); pass the run directory or "
-            f"its {DEPTH_FILE}"
-        )
-    if path.suffix == ".onnx":
-        raise CheckpointError(
-            f"{path}: an ONNX graph; run it with onnxruntime, or pass its bundle directory here"
-        )
-    return path
+    return resolve_network_file(path, "depth")
 
 
 def _beside(depth_file: Path, name: str, what: str) -> Path:
