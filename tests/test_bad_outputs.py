@@ -22,6 +22,12 @@ UNWRITABLE = Path("/proc/hybrid-depth")  # no folder can be made there, by anyon
 needs_proc = pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs Linux's /proc")
 
 
+def _proc() -> bool:
+    if not Path("/proc").is_dir():
+        pytest.skip("needs Linux's /proc")
+    return True
+
+
 def export_gt(env, out) -> tuple[int, str]:
     return cli(
         "export-gt",
@@ -124,9 +130,8 @@ for command, (run, kind, suffix) in COMMANDS.items():
     case(
         f"out/{command}/a-place-nobody-can-write",
         2,
-        rf"^hybrid-depth {command}: error: {flag} {UNWRITABLE}/{name}: {UNWRITABLE}(/{name})? "
-        r"cannot be created",
-    )(lambda tmp, env, run=run, name=name: run(env, UNWRITABLE / name))
+        rf"^hybrid-depth {command}: error: {flag} {UNWRITABLE}/{name}: cannot write under /proc",
+    )(lambda tmp, env, run=run, name=name: _proc() and run(env, UNWRITABLE / name))
 
 case(
     "out/import-weights/a-folder-not-empty",
@@ -147,21 +152,39 @@ case(
     )
 )
 
+case(
+    "out/export/a-folder-that-only-looks-like-a-bundle",
+    2,
+    r"^hybrid-depth export: error: --out {tmp}/model: its config\.json is not a hybrid-depth "
+    r"bundle's; an export replaces its folder whole",
+)(
+    lambda tmp, env: (
+        write(tmp / "model" / "config.json", '{"architectures": ["BertModel"]}')
+        and write(tmp / "model" / "model.safetensors", "x")
+        and COMMANDS["export"][0](env, tmp / "model")
+    )
+)
+
 # the module's part of the matrix: its categories and how many cases they hold
 (
     test_the_matrix_covers_every_kind_of_input_here,
     test_a_bad_input_gets_a_specific_helpful_message,
-) = matrix_tests({"out"}, 28)
+) = matrix_tests({"out"}, 29)
 
 
 # --- the checks and the writers themselves --------------------------------------------------------
 
 
-def test_an_output_folder_is_created_with_its_parents(tmp_path):
-    assert out_folder(tmp_path / "a" / "b").is_dir()
+def test_the_checks_create_nothing(tmp_path):
+    assert out_folder(tmp_path / "a" / "b") == tmp_path / "a" / "b"
     assert out_file(tmp_path / "c" / "d" / "gt.npz", suffix=".npz") == tmp_path / "c/d/gt.npz"
-    assert (tmp_path / "c" / "d").is_dir()
-    assert sorted(p.name for p in (tmp_path / "a" / "b").iterdir()) == []  # the probe is gone
+    assert list(tmp_path.iterdir()) == []  # neither the folders nor the probe files
+
+
+def test_a_refused_command_leaves_no_output_folder(bad_input_env, tmp_path):
+    status, _ = cli("predict", "--checkpoint", tmp_path / "absent", "--out", tmp_path / "depth",
+                    bad_input_env.image)  # fmt: skip
+    assert status == 2 and not (tmp_path / "depth").exists()
 
 
 @needs_proc
@@ -181,8 +204,9 @@ def test_a_read_only_folder(tmp_path):
 
 
 def test_a_folder_that_must_be_new(tmp_path):
-    assert out_folder(tmp_path / "new", empty=True).is_dir()
-    assert out_folder(tmp_path / "new", empty=True).is_dir()  # empty is as good as new
+    out_folder(tmp_path / "new", empty=True)
+    (tmp_path / "new").mkdir()
+    out_folder(tmp_path / "new", empty=True)  # empty is as good as new
     write(tmp_path / "new" / "x", "x")
     with pytest.raises(ConfigError, match=r"not empty"):
         out_folder(tmp_path / "new", empty=True)
@@ -199,6 +223,26 @@ def test_write_folder_replaces_the_folder_whole(tmp_path):
     write_folder(target, lambda f: _bundle(f, "config.json", "model.safetensors"))
     assert sorted(p.name for p in target.iterdir()) == ["config.json", "model.safetensors"]
     assert [p.name for p in tmp_path.iterdir()] == ["bundle"]  # no temporary folder left
+
+
+def test_write_folder_puts_the_old_folder_back_when_the_swap_fails(tmp_path, monkeypatch):
+    target = tmp_path / "bundle"
+    write_folder(target, lambda f: _bundle(f, "config.json", "model.onnx"))
+    real, calls = os.replace, []
+
+    def second_rename_fails(src, dst):
+        calls.append((src, dst))
+        if len(calls) == 2:  # the new folder into the old one's place
+            raise OSError(28, "No space left on device")
+        real(src, dst)
+
+    monkeypatch.setattr(os, "replace", second_rename_fails)
+    with pytest.raises(OSError, match="No space left"):
+        write_folder(target, lambda f: _bundle(f, "config.json"))
+    monkeypatch.setattr(os, "replace", real)
+    assert len(calls) == 3  # aside, the failed swap, back
+    assert sorted(p.name for p in target.iterdir()) == ["config.json", "model.onnx"]
+    assert [p.name for p in tmp_path.iterdir()] == ["bundle"]
 
 
 def test_write_folder_keeps_the_old_folder_when_writing_fails(tmp_path):

@@ -496,6 +496,17 @@ def test_a_key_twice_in_a_yaml_file_is_refused(tmp_path, text, line):
         (b"seed: 3\n\xff\xfe\n", False),
     ],
 )
+def test_merge_keys_may_be_overridden_and_unhashable_keys_are_refused(tmp_path):
+    merged = _write(
+        tmp_path / "m.yaml", "x: &o {lr: 1.0e-3, epochs: 3}\noptim: {<<: *o, lr: 2.0e-4}\n"
+    )
+    with pytest.raises(ConfigError, match=r"unknown config key\(s\) \['x'\]"):  # merged fine
+        load_config(str(merged))
+    bad = _write(tmp_path / "u.yaml", "{[1]: x}\n")
+    with pytest.raises(ConfigError, match=re.escape(f"{bad}: not valid YAML")):
+        load_config(str(bad))
+
+
 def test_config_file_encodings(tmp_path, data, ok):
     path = tmp_path / "enc.yaml"
     path.write_bytes(data)

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+from hybriddepth import __version__
+
 pytestmark = pytest.mark.e2e
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -69,6 +71,12 @@ def test_the_wheel_is_what_runs(installed, tmp_path) -> None:
     assert out[0].startswith(site) and out[1].startswith(site)  # not the repository's src/
     assert Path(out[1]).read_text().count("\n") == 697  # the Eigen test split, packaged
     assert int(out[2]) > 10  # the presets, packaged
+    script = shutil.which("hybrid-depth", path=installed["PATH"])
+    version = subprocess.run(
+        [script, "--version"], env=installed, cwd=tmp_path, capture_output=True, text=True,
+        check=True, timeout=120,
+    ).stdout  # fmt: skip
+    assert version == f"hybrid-depth {__version__}\n"  # no revision: not a git checkout
 
 
 def test_the_readme_quick_start_runs_from_another_folder(installed, tmp_path) -> None:

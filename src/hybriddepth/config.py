@@ -230,13 +230,21 @@ def _preset_path(name_or_path: str) -> Path:
 
 
 class _StrictLoader(yaml.SafeLoader):
-    """YAML's safe loader, refusing a key given twice in one mapping (PyYAML keeps the last)."""
+    """YAML's safe loader, refusing a key given twice in one mapping (PyYAML keeps the last).
+    Keys a merge (``<<: *defaults``) brings in may be overridden: only a mapping's own keys
+    count."""
 
     def construct_mapping(self, node, deep=False):
         seen: dict[Any, yaml.Mark] = {}
         for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue
             key = self.construct_object(key_node, deep=True)
-            if key in seen:
+            try:
+                repeated = key in seen
+            except TypeError:  # an unhashable key: the safe loader's own error names it
+                break
+            if repeated:
                 raise yaml.constructor.ConstructorError(
                     "while reading a mapping",
                     node.start_mark,
@@ -437,18 +445,21 @@ def config_from_dict(data: dict[str, Any], kind: type = RunConfig, source: str |
 
 
 def code_revision() -> str:
-    """The git revision of the package source (with '+dirty' for local changes), else its version."""
+    """The git revision of the package source (with '+dirty' for local changes), else its version
+    (an installed package, even inside some other project's work tree)."""
     from hybriddepth import __version__
 
     root = Path(__file__).resolve().parents[2]
     try:
-        rev = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "HEAD"],
+        top, rev = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--show-toplevel", "HEAD"],
             capture_output=True,
             text=True,
             check=True,
             timeout=10,
-        ).stdout.strip()
+        ).stdout.splitlines()
+        if Path(top).resolve() != root:
+            return __version__
         dirty = subprocess.run(
             ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
             capture_output=True,
@@ -456,13 +467,16 @@ def code_revision() -> str:
             check=True,
             timeout=10,
         ).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
+    except (OSError, subprocess.SubprocessError, ValueError):
         return __version__
     return rev + ("+dirty" if dirty else "")
 
 
 def save_config(config: RunConfig | CoarseConfig, path: Path) -> None:
     """Writes the merged config as YAML, headed by the code revision."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    text = yaml.safe_dump(config_to_dict(config), sort_keys=False)
-    path.write_text(f"# hybrid-depth {code_revision()}\n{text}")
+    from hybriddepth.files import atomic_write
+
+    text = f"# hybrid-depth {code_revision()}\n" + yaml.safe_dump(
+        config_to_dict(config), sort_keys=False
+    )
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text))

@@ -148,7 +148,7 @@ def predictions_figure(
         axes[row, 0].set_title(f"input: {title}", fontsize=9)
         for ax, (name, disps) in zip(axes[row, 1:], predictions.items(), strict=False):
             lo, hi = robust_range(disps[row])
-            shown = ax.imshow(disps[row], cmap="magma", vmin=lo, vmax=hi)
+            shown = ax.imshow(np.ma.masked_invalid(disps[row]), cmap=_magma(), vmin=lo, vmax=hi)
             ax.set_title(f"{name}: disparity", fontsize=9)
             fig.colorbar(shown, ax=ax, fraction=0.03, pad=0.01, label="disparity (relative)")
         _inverse_depth_panel(fig, axes[row, -1], depth)
@@ -167,18 +167,23 @@ def _save(fig, path: str | Path) -> Path:
     return path
 
 
+def _magma():
+    """The panels' colour map: magma, black where a map has no value."""
+    import matplotlib
+
+    return matplotlib.colormaps["magma"].with_extremes(bad="black")
+
+
 def _inverse_depth_panel(fig, ax, depth: np.ndarray) -> None:
     """True depth shown as inverse depth (near = bright, like the disparities), over the 5th to
     95th percentiles of the valid pixels, with a colour bar in metres; no depth is black."""
-    import matplotlib.pyplot as plt
     from matplotlib.ticker import FuncFormatter
 
     valid = np.isfinite(depth) & (depth > 0)
     inverse = np.full(depth.shape, np.nan)
     inverse[valid] = 1.0 / depth[valid]
     lo, hi = robust_range(inverse)
-    cmap = plt.get_cmap("magma").with_extremes(bad="black")
-    shown = ax.imshow(np.ma.masked_invalid(inverse), cmap=cmap, vmin=lo, vmax=hi)
+    shown = ax.imshow(np.ma.masked_invalid(inverse), cmap=_magma(), vmin=lo, vmax=hi)
     bar = fig.colorbar(shown, ax=ax, fraction=0.03, pad=0.01, label="true depth (m)")
     bar.ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{1 / v:.0f}" if v > 0 else ""))
     ax.set_title("true depth (inverse)", fontsize=9)

@@ -152,6 +152,9 @@ def test_the_command_prints_its_banner_and_exits_130_on_ctrl_c(checkpoint: Path)
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        # as a terminal starts it: a test process may ignore SIGINT (Lightning does after a
+        # Ctrl-C), and an ignored signal stays ignored across exec
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         banner = server.stdout.readline()  # printed once the server is up

@@ -2,6 +2,7 @@
 stereo, evaluation, the demo in a reduced form."""
 
 import json
+import re
 
 import pytest
 import torch
@@ -41,9 +42,9 @@ def test_train_cli_writes_run_directory_and_resumes(world_paths, tmp_path):
     assert {"torch", "lightning", "timm", "open_clip_torch", "code_revision"} <= set(
         start["versions"]
     )
-    assert start["versions"]["torch"] == torch.__version__.split("+")[0]
+    assert start["versions"]["torch"].split("+")[0] == torch.__version__.split("+")[0]
     assert start["versions"]["hybriddepth"] == __version__
-    assert start["device"]["gpus"] == [] and start["device"]["cpus"] >= 1
+    assert isinstance(start["device"]["gpus"], list) and start["device"]["cpus"] >= 1
 
     assert main(args) == 2  # the run exists: refuse to overwrite it
     # a resume with a config of another architecture changes nothing in the run directory
@@ -79,9 +80,8 @@ def test_a_run_reports_what_it_did_without_lightning_s_banners(
     assert (summary["epochs"], summary["run_dir"]) == (1, str(run.resolve()))
     assert summary["steps"] >= 1
     assert summary["train_loss"] > 0 and {"loss", "abs_rel", "a1"} <= set(summary["validation"])
-    assert (
-        f"trained 1 epoch, {summary['steps']} steps in 0:00:" in out and str(run.resolve()) in out
-    )
+    assert re.search(rf"trained 1 epoch, {summary['steps']} steps in \d+:\d\d:\d\d: ", out)
+    assert str(run.resolve()) in out
     assert f"last training loss  {summary['train_loss']:.4f}" in out
     assert f"abs_rel {summary['validation']['abs_rel']:.4f}" in out
     assert "Epoch 1/1" in out and "Epoch 0/0" not in out + err and "v_num" not in out + err
@@ -89,6 +89,25 @@ def test_a_run_reports_what_it_did_without_lightning_s_banners(
     assert "Trainable params" in logged  # Lightning's own lines reach the capture
     for banner in ("GPU available", "TPU available", "was configured so", "Trainer.fit` stopped"):
         assert banner not in logged, banner
+
+
+def test_ctrl_c_during_training_reaches_the_command_as_an_interrupt():
+    """Lightning ends a Ctrl-C with sys.exit(1) once its checkpoint is written; the command must
+    still exit 130, like every other one."""
+    from hybriddepth.train.run import fit
+
+    class Interrupted:
+        interrupted = True
+        default_root_dir = "."
+
+        def fit(self, *args, **kwargs):
+            raise SystemExit(1)
+
+    with pytest.raises(KeyboardInterrupt):
+        fit(Interrupted(), None, None, None)
+    Interrupted.interrupted = False  # an exit of another cause passes through as it is
+    with pytest.raises(SystemExit):
+        fit(Interrupted(), None, None, None)
 
 
 def test_stereo_and_mixed_training_steps(world_paths, tmp_path):

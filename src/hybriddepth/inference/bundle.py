@@ -82,9 +82,9 @@ def export_bundle(
 
 
 def _check_bundle_out(out: Path) -> None:
-    """``out`` may be new, empty or an earlier bundle (only a bundle's files in it): anything else
-    would be deleted when the new bundle takes its place."""
-    out_folder(out, create=False)  # a refused export leaves no folder behind
+    """``out`` may be new, empty or an earlier bundle (a hybrid-depth bundle config and only a
+    bundle's files): anything else would be deleted when the new bundle takes its place."""
+    out_folder(out)
     others = (
         sorted(p.name for p in out.iterdir() if p.name not in BUNDLE_FILES) if out.exists() else []
     )
@@ -93,6 +93,17 @@ def _check_bundle_out(out: Path) -> None:
             f"--out {out}: holds files that are not a bundle's ({', '.join(others[:5])}); an export "
             "replaces its folder whole: give a new folder or an earlier bundle's"
         )
+    config = out / BUNDLE_CONFIG
+    if config.exists():
+        try:
+            found = json.loads(config.read_text(encoding="utf-8")).get("format")
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+            found = None
+        if found != FORMAT:
+            raise ConfigError(
+                f"--out {out}: its {BUNDLE_CONFIG} is not a hybrid-depth bundle's; an export "
+                "replaces its folder whole: give a new folder or an earlier bundle's"
+            )
 
 
 def export_onnx(net: nn.Module, height: int, width: int, path: str | os.PathLike) -> None:

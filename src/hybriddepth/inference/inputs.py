@@ -7,6 +7,7 @@ import json
 import math
 import os
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
 
@@ -66,9 +67,10 @@ class InputImage(NamedTuple):
     sequence: str  # the video, or the folder of a still image: consecutive items of one sequence
 
 
-class Inputs(NamedTuple):
+@dataclass(frozen=True)
+class Inputs:
     """What ``specs`` name, resolved before anything is read: the image and video files in order,
-    and the specs that name nothing (with the problem)."""
+    and the specs that name nothing (with the problem). Iterating reads them."""
 
     items: list[InputImage | Path]  # a file to read, or an input already known to fail
 

@@ -49,6 +49,7 @@ def predict_files(
         raise ConfigError("--save ply needs camera intrinsics: --intrinsics FILE.json")
     out = out_folder(out)
     predictor = DepthPredictor.from_checkpoint(checkpoint, device)
+    out.mkdir(parents=True, exist_ok=True)
     written, failed, used, warned = [], [], set(), []
 
     def flush(pending: list[tuple[str, Image.Image, list | None]]) -> None:

@@ -130,6 +130,11 @@ def check_address(host: str, port: int) -> None:
                     f"--port {port}: in use on {host} (another server, or an earlier serve still "
                     "running); stop it or give another --port"
                 ) from err
+            if err.errno == errno.EACCES:
+                raise ConfigError(
+                    f"--port {port}: not allowed ({err.strerror}); ports below 1024 need "
+                    "administrator rights: give one above 1024, such as the default 7860"
+                ) from err
             raise ConfigError(f"--host {host}: cannot listen there ({err.strerror})") from err
 
 

@@ -271,9 +271,9 @@ def train_coarse(config: CoarseConfig, resume: bool = False) -> Path:
     last = start_run(config, resume)
     run_dir = config.directory
     task = CoarseDepthTask(config_to_dict(config))
-    record_run(config, task, last)
     datamodule = LanePatchDataModule(config.data, task.model.num_patches)
     trainer = make_trainer(config, [ExportStage1(run_dir)])
+    record_run(config, task, last)
     before = {}
     if last is not None and (run_dir / "metrics.json").is_file():  # resumed: measured at the start
         before = json.loads((run_dir / "metrics.json").read_text())["untrained"]

@@ -7,6 +7,8 @@ import json
 import logging
 import os
 import re
+import shutil
+import subprocess
 import sys
 import time
 import zipfile
@@ -157,7 +159,7 @@ def record_run(config: RunConfig | CoarseConfig, task: L.LightningModule, last: 
         return
     save_config(config, run_dir / "config.yaml")
     record = run_dir / "run.json"
-    starts = json.loads(record.read_text()).get("starts", []) if record.is_file() else []
+    starts = _earlier_starts(record)
     starts.append(
         {
             "started": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
@@ -169,6 +171,21 @@ def record_run(config: RunConfig | CoarseConfig, task: L.LightningModule, last: 
     )
     text = json.dumps({"run_dir": str(run_dir.resolve()), "starts": starts}, indent=2) + "\n"
     atomic_write(record, lambda tmp: Path(tmp).write_text(text))
+
+
+def _earlier_starts(record: Path) -> list:
+    """The starts ``run.json`` lists; an unreadable one is kept aside as ``run.json.unreadable``
+    (the record begins again) rather than stopping the run."""
+    if not record.is_file():
+        return []
+    try:
+        starts = json.loads(record.read_text(encoding="utf-8"))["starts"]
+        if isinstance(starts, list):
+            return starts
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError):
+        pass
+    os.replace(record, record.with_name(record.name + ".unreadable"))
+    return []
 
 
 def environment() -> dict[str, Any]:
@@ -184,16 +201,38 @@ def environment() -> dict[str, Any]:
             versions[package] = version(package)
         except PackageNotFoundError:
             versions[package] = None
-    gpus = [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())]
     return {
         "versions": versions,
-        "device": {"cuda": torch.version.cuda, "gpus": gpus, "cpus": os.cpu_count()},
+        "device": {"cuda": torch.version.cuda, "gpus": _gpu_names(), "cpus": os.cpu_count()},
         "host": platform.node(),
     }
 
 
+def _gpu_names() -> list[str]:
+    """The machine's GPUs as nvidia-smi names them; asking torch would start CUDA in this process,
+    which Lightning's fork-based DDP then refuses."""
+    if shutil.which("nvidia-smi") is None:
+        return []
+    try:
+        listed = subprocess.run(
+            ["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"],
+            capture_output=True,
+            text=True,
+            timeout=20,
+            check=True,
+        ).stdout
+    except (OSError, subprocess.SubprocessError):
+        return []
+    return [line.strip() for line in listed.splitlines() if line.strip()]
+
+
 def _check_resume_fits(last: Path, task: L.LightningModule, run_dir: Path) -> None:
-    state = read_torch_file(last).get("state_dict", {})
+    state = read_torch_file(last).get("state_dict")
+    if not isinstance(state, dict):
+        raise DataError(
+            f"--resume: {last} holds no state_dict: not a Lightning checkpoint of a hybrid-depth "
+            "run; copy the newest checkpoints/epochNN.ckpt over it"
+        )
     problem = state_mismatch(shapes(task.state_dict()), shapes(state))
     if problem:
         raise ConfigError(
@@ -276,9 +315,9 @@ def train(config: RunConfig, resume: bool = False) -> Path:
     last = start_run(config, resume)
     multi_frame = is_multi_frame(config.model.depth_net)
     task = (MultiFrameDepthTask if multi_frame else SelfSupervisedDepthTask)(config_to_dict(config))
-    record_run(config, task, last)
     trainer = make_trainer(config, [ExportNetworks(config.directory)])
     datamodule = KittiDataModule(config.data, task.loaded_ids, task.optional_frames)
+    record_run(config, task, last)
     fit(trainer, task, datamodule, last)
     return config.directory
 
@@ -293,6 +332,10 @@ def fit(trainer: L.Trainer, task: L.LightningModule, datamodule, last: Path | No
         )
         if trainer.is_global_zero:
             print(summarise(trainer, Path(trainer.default_root_dir), time.perf_counter() - start))
+    except SystemExit:
+        if trainer.interrupted:  # Lightning ends a Ctrl-C with exit(1) after its checkpoint
+            raise KeyboardInterrupt from None
+        raise
     except SIGTERMException as stop:
         raise TrainingError(
             f"stopped by SIGTERM at step {trainer.global_step}; "

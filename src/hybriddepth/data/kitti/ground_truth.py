@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import itertools
 import os
-import tempfile
 import zipfile
 from collections.abc import Iterable
 from pathlib import Path
@@ -24,7 +23,7 @@ from hybriddepth.data.kitti.splits import (
     read_split_file,
 )
 from hybriddepth.errors import ConfigError, DataError
-from hybriddepth.files import out_file
+from hybriddepth.files import atomic_write, out_file
 
 PathLike = str | os.PathLike[str]
 PathLike = str | os.PathLike[str]
@@ -138,22 +137,16 @@ def _read_ground_truth_map(
 
 
 def _write_npz_atomically(path: Path, arrays: Iterable[tuple[str, np.ndarray]]) -> None:
-    """Writes an .npz (deflated, as np.savez_compressed does) via a temporary file and rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.chmod(temporary, 0o644)  # mkstemp creates 0600; the export is an ordinary shared file
-    try:
-        with (
-            os.fdopen(handle, "wb") as file,
-            zipfile.ZipFile(file, "w", zipfile.ZIP_DEFLATED) as npz,
-        ):
+    """Writes an .npz (deflated, as np.savez_compressed does) member by member, through
+    ``atomic_write``: readers never see half an export."""
+
+    def write(temporary: str) -> None:
+        with zipfile.ZipFile(temporary, "w", zipfile.ZIP_DEFLATED) as npz:
             for key, array in arrays:
                 with npz.open(f"{key}.npy", "w", force_zip64=True) as member:
                     np.lib.format.write_array(member, array, allow_pickle=False)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+
+    atomic_write(path, write)
 
 
 def load_ground_truth(path: PathLike) -> list[np.ndarray]:
