@@ -485,17 +485,6 @@ def test_a_key_twice_in_a_yaml_file_is_refused(tmp_path, text, line):
         load_config(str(path))
 
 
-@pytest.mark.parametrize(
-    ("data", "ok"),
-    [
-        ("seed: 3\n".encode("utf-8-sig"), True),  # a byte-order mark
-        (b"seed: 3\r\nname: x\r\n", True),  # Windows line ends
-        ("name: caf\u00e9\nseed: 3\n".encode("utf-8"), True),
-        ("name: caf\u00e9\nseed: 3\n".encode("latin-1"), False),
-        ("seed: 3\n".encode("utf-16"), False),
-        (b"seed: 3\n\xff\xfe\n", False),
-    ],
-)
 def test_merge_keys_may_be_overridden_and_unhashable_keys_are_refused(tmp_path):
     merged = _write(
         tmp_path / "m.yaml", "x: &o {lr: 1.0e-3, epochs: 3}\noptim: {<<: *o, lr: 2.0e-4}\n"
@@ -507,6 +496,17 @@ def test_merge_keys_may_be_overridden_and_unhashable_keys_are_refused(tmp_path):
         load_config(str(bad))
 
 
+@pytest.mark.parametrize(
+    ("data", "ok"),
+    [
+        ("seed: 3\n".encode("utf-8-sig"), True),  # a byte-order mark
+        (b"seed: 3\r\nname: x\r\n", True),  # Windows line ends
+        ("name: caf\u00e9\nseed: 3\n".encode("utf-8"), True),
+        ("name: caf\u00e9\nseed: 3\n".encode("latin-1"), False),
+        ("seed: 3\n".encode("utf-16"), False),
+        (b"seed: 3\n\xff\xfe\n", False),
+    ],
+)
 def test_config_file_encodings(tmp_path, data, ok):
     path = tmp_path / "enc.yaml"
     path.write_bytes(data)

@@ -332,15 +332,15 @@ def fit(trainer: L.Trainer, task: L.LightningModule, datamodule, last: Path | No
         )
         if trainer.is_global_zero:
             print(summarise(trainer, Path(trainer.default_root_dir), time.perf_counter() - start))
-    except SystemExit:
-        if trainer.interrupted:  # Lightning ends a Ctrl-C with exit(1) after its checkpoint
-            raise KeyboardInterrupt from None
-        raise
-    except SIGTERMException as stop:
+    except SIGTERMException as stop:  # a SystemExit too: caught first
         raise TrainingError(
             f"stopped by SIGTERM at step {trainer.global_step}; "
             f"{trainer.default_root_dir}/checkpoints/last.ckpt holds it: continue with --resume"
         ) from stop
+    except SystemExit:
+        if trainer.interrupted:  # Lightning ends a Ctrl-C with exit(1) after its checkpoint
+            raise KeyboardInterrupt from None
+        raise
 
 
 def summarise(trainer: L.Trainer, run_dir: Path, seconds: float) -> str:
