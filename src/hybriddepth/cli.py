@@ -141,6 +141,8 @@ def _cmd_predict(args: argparse.Namespace) -> int:
         intrinsics=args.intrinsics,
         post_process=args.post_process,
         device=args.device,
+        precision=args.precision,
+        compile=args.compile,
     )
     print(f"wrote {len(written)} files to {args.out}")
     if failed:
@@ -381,6 +383,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--post-process", action="store_true", help="average with the mirrored image's prediction"
     )
     predict.add_argument("--device", help="cpu, cuda, cuda:1 ... (default: cuda when available)")
+    predict.add_argument(
+        "--precision",
+        choices=["fp32", "bf16", "fp16"],
+        default="fp32",
+        help="bf16 / fp16: autocast the net (fp16 on a GPU only; bf16 helps CPUs with AMX)",
+    )
+    predict.add_argument(
+        "--compile", action="store_true", help="run the net through torch.compile (warms up once)"
+    )
     predict.set_defaults(func=_cmd_predict)
 
     bundle = sub.add_parser(

@@ -145,11 +145,11 @@ def test_the_folded_bundle_reproduces_the_original_net(tmp_path: Path, align: st
     x = _images(2, seed=1)
     with torch.no_grad():
         expected, found = net(x), folded(x)
-    assert sorted(found) == sorted(expected) == [0, 1, 2, 3]
+    assert sorted(expected) == [0, 1, 2, 3]  # training decodes every scale
+    assert sorted(found) == [0]  # inference the one it reads
     assert expected[0].std() > 1e-4  # a constant map would make the comparison moot
-    for scale in expected:
-        assert found[scale].shape == expected[scale].shape
-        torch.testing.assert_close(found[scale], expected[scale], atol=1e-5, rtol=0)
+    assert found[0].shape == expected[0].shape
+    torch.testing.assert_close(found[0], expected[0], atol=1e-5, rtol=0)
 
 
 @pytest.mark.parametrize("which", ["mono", "hybrid"])
@@ -212,8 +212,8 @@ def test_the_full_size_inference_form_has_no_text_tower_and_the_same_output() ->
     x = torch.rand(1, 3, 192, 640, generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         expected, found = net(x), folded(x)
-    for scale in expected:
-        torch.testing.assert_close(found[scale], expected[scale], atol=1e-4, rtol=0)
+    assert sorted(found) == [0] and expected[0].std() > 1e-4
+    torch.testing.assert_close(found[0], expected[0], atol=1e-5, rtol=0)
 
 
 def test_the_bundle_weights_file_alone_loads_too(tmp_path: Path) -> None:

@@ -16,7 +16,7 @@ from PIL import Image
 
 from hybriddepth.checkpoint import DEPTH_FILE, NetworkCard, save_network, save_stage1
 from hybriddepth.cli import main
-from hybriddepth.errors import DataError
+from hybriddepth.errors import ConfigError, DataError
 from hybriddepth.geometry import post_process_disparity
 from hybriddepth.inference import (
     DepthPredictor,
@@ -807,3 +807,40 @@ def test_files_without_a_recorded_scale_are_relative_and_export(tmp_path: Path) 
     save_network(old, create_depth_net("monodepth2_tiny"), card)
     assert DepthPredictor.from_checkpoint(old, device="cpu").scale == "relative"
     assert export_bundle(old, tmp_path / "bundle")["card"]["scale"] == "relative"
+
+
+# --- precision and compile ----------------------------------------------------------------------
+
+# bf16 keeps 8 bits of mantissa: through a tiny random net a sigmoid disparity in (0, 1) moves by
+# at most a few 1e-3; 2e-2 is the stated bound, and the maps must still agree in their order.
+BF16_ATOL = 2e-2
+
+
+@pytest.mark.parametrize("name", TINY_NETS)
+def test_bf16_autocast_stays_within_its_tolerance_of_fp32(run_dirs, name: str) -> None:
+    fp32 = DepthPredictor.from_checkpoint(run_dirs[name], device="cpu").infer(KITTI_LIKE)
+    bf16 = DepthPredictor.from_checkpoint(run_dirs[name], device="cpu", precision="bf16")
+    found = bf16.infer(KITTI_LIKE)
+    assert found.disparity.dtype == np.float32 and found.disparity.shape == REAL_SIZES[KITTI_LIKE]
+    difference = np.abs(found.disparity - fp32.disparity)
+    assert 0 < difference.max() <= BF16_ATOL  # bf16 did run, and stayed close
+    assert np.corrcoef(found.disparity.ravel(), fp32.disparity.ravel())[0, 1] > 0.99
+
+
+@pytest.mark.parametrize(
+    ("precision", "message"),
+    [("fp16", r"precision fp16 runs on a GPU; on the CPU give bf16"), ("fp8", r"precision='fp8'")],
+)
+def test_a_precision_the_device_cannot_run_is_refused(mono_file, precision, message) -> None:
+    with pytest.raises(ConfigError, match=message):
+        DepthPredictor.from_checkpoint(mono_file, device="cpu", precision=precision)
+
+
+@pytest.mark.slow
+def test_compiled_inference_matches_eager(run_dirs) -> None:
+    eager = DepthPredictor.from_checkpoint(run_dirs["hybrid_tiny"], device="cpu")
+    compiled = DepthPredictor.from_checkpoint(run_dirs["hybrid_tiny"], device="cpu", compile=True)
+    assert compiled.net is not eager.net and hasattr(compiled.net, "_orig_mod")
+    images = [_rgb(KITTI_LIKE), _rgb(SOURCE)]
+    for got, want in zip(compiled.infer(images), eager.infer(images), strict=True):
+        np.testing.assert_allclose(got.disparity, want.disparity, atol=1e-5, rtol=0)

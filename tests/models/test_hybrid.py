@@ -2,10 +2,11 @@
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from hybriddepth.errors import ConfigError
 from hybriddepth.models import create_depth_net
-from hybriddepth.models.hybrid import DepthPrompts
+from hybriddepth.models.hybrid import DECODER_FEATURES, DepthPrompts, DPTDecoder, FusionBlock
 
 
 def _images(b=2, h=64, w=96):
@@ -134,6 +135,42 @@ def test_bad_switches_and_sizes_are_refused():
         DepthPrompts(net.prompts.text, num_tokens=1)
 
 
+@pytest.mark.parametrize("size", [(24, 80), (13, 45)], ids=["upsampling", "downsampling"])
+def test_the_fusion_s_1x1_before_its_resize_is_the_1x1_after_it(size):
+    """The reordering the decoder relies on, against the order written out: resize, then 1x1."""
+    torch.manual_seed(0)
+    block = FusionBlock(8)
+    path, skip = torch.randn(2, 8, 12, 40), torch.randn(2, 8, 12, 40)
+    with torch.no_grad():
+        fused = block.refine(path + block.skip(skip))
+        resized = F.interpolate(fused, size=size, mode="bilinear", align_corners=False)
+        expected = F.conv2d(resized, block.out.weight, block.out.bias)
+        found = block(path, skip, size)
+    torch.testing.assert_close(found, expected, atol=1e-5, rtol=0)
+
+
+def test_the_decoder_at_scale_0_alone_is_its_scale_0_of_all():
+    torch.manual_seed(0)
+    decoder = DPTDecoder([12] * 4, features=16)
+    levels = [torch.randn(1, 12, 5, 7) for _ in range(4)]
+    with torch.no_grad():
+        every, alone = decoder(levels, (64, 96)), decoder(levels, (64, 96), (0,))
+    assert sorted(every) == [0, 1, 2, 3] and sorted(alone) == [0]
+    assert {s: tuple(d.shape[-2:]) for s, d in every.items()} == {
+        0: (64, 96), 1: (32, 48), 2: (16, 24), 3: (8, 12)
+    }  # fmt: skip
+    torch.testing.assert_close(alone[0], every[0], atol=0, rtol=0)
+
+
+def test_the_decoder_width_follows_the_decoder_unless_given():
+    assert (
+        create_depth_net("hybrid_tiny", decoder_features=24).decoder.heads[0].reduce.in_channels
+        == 24
+    )
+    with pytest.raises(ConfigError, match=r"decoder_features=0: give an integer of 2 or more"):
+        create_depth_net("hybrid_tiny", decoder_features=0)
+
+
 @pytest.mark.slow
 def test_full_size_hybrid_forward_at_640x192():
     net = create_depth_net("hybrid_rn50_vitb14").eval()
@@ -146,3 +183,4 @@ def test_full_size_hybrid_forward_at_640x192():
         3: (1, 1, 24, 80),
     }
     assert net.prompts.tokens.shape == (256, 512) and net.prompts().shape == (256, 1024)
+    assert net.decoder.heads[0].reduce.in_channels == DECODER_FEATURES["hybrid"] == 128

@@ -33,6 +33,8 @@ def predict_files(
     post_process: bool = False,
     device: str | None = None,
     progress: bool = True,
+    precision: str = "fp32",
+    compile: bool = False,
 ) -> tuple[list[Path], list[str]]:
     """``hybrid-depth predict``: writes ``formats`` for every input image or video frame into
     ``out``; returns the files written and the inputs that failed (each also warned about).
@@ -48,7 +50,7 @@ def predict_files(
     if "ply" in formats and camera is None:
         raise ConfigError("--save ply needs camera intrinsics: --intrinsics FILE.json")
     out = out_folder(out)
-    predictor = DepthPredictor.from_checkpoint(checkpoint, device)
+    predictor = DepthPredictor.from_checkpoint(checkpoint, device, precision, compile)
     out.mkdir(parents=True, exist_ok=True)
     written, failed, used, warned = [], [], set(), []
 

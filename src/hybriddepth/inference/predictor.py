@@ -31,11 +31,14 @@ import torch.nn.functional as F
 from hybriddepth.checkpoint import parse_device
 from hybriddepth.constants import STEREO_SCALE_FACTOR
 from hybriddepth.data.kitti import DEFAULT_INTRINSICS, pixel_intrinsics
-from hybriddepth.errors import ConfigError
+from hybriddepth.errors import ConfigError, check_choice
 from hybriddepth.geometry import PinholeCamera, disp_to_depth
 from hybriddepth.inference.inputs import ImageLike, to_tensor
 from hybriddepth.inference.loading import LoadedModel, load_model
 from hybriddepth.models.matching import MATCHING_SCALE
+
+PRECISIONS = ("fp32", "bf16", "fp16")
+_AUTOCAST = {"bf16": torch.bfloat16, "fp16": torch.float16}  # fp32: no autocast
 
 
 @dataclass
@@ -56,11 +59,23 @@ class DepthPredictor:
     multi-frame net comes with its run's pose net (``model.pose_net``).
     """
 
-    def __init__(self, model: LoadedModel, device: str | None = None):
+    def __init__(
+        self,
+        model: LoadedModel,
+        device: str | None = None,
+        precision: str = "fp32",
+        compile: bool = False,
+    ):
         self.device = parse_device(device)
+        check_choice("precision", precision, PRECISIONS)
+        if precision == "fp16" and self.device.type == "cpu":
+            raise ConfigError("precision fp16 runs on a GPU; on the CPU give bf16 (or fp32)")
+        self.precision = precision
         if hasattr(model.net, "for_inference"):  # Hybrid-depth: prompts folded, text tower let go
             model.net = model.net.for_inference()
         self.model = model.to(self.device)
+        if compile:  # the same net, traced and fused by torch.compile on its first batch
+            self.model.net = torch.compile(self.model.net)
         self.card = card = model.card
         self.multi_frame = model.multi_frame
         self.num_lookups = len(model.lookups)
@@ -69,10 +84,18 @@ class DepthPredictor:
         self.depth_factor = STEREO_SCALE_FACTOR if self.scale == "metric" else 1.0
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, device: str | None = None) -> DepthPredictor:
+    def from_checkpoint(
+        cls,
+        path: str | os.PathLike,
+        device: str | None = None,
+        precision: str = "fp32",
+        compile: bool = False,
+    ) -> DepthPredictor:
         """From a depth-net file, a training run directory or an export bundle directory (a
-        multi-frame net: its run directory, or its file with the run's pose net beside it)."""
-        return cls(load_model(path), device)
+        multi-frame net: its run directory, or its file with the run's pose net beside it).
+        ``precision``: fp32, or bf16 / fp16 autocast (fp16 on a GPU only); ``compile``: run the
+        net through ``torch.compile``."""
+        return cls(load_model(path), device, precision, compile)
 
     @property
     def net(self) -> torch.nn.Module:
@@ -189,6 +212,29 @@ class DepthPredictor:
         lookups: list[list[torch.Tensor]] | None = None,
         intrinsics: dict[str, float | bool] | None = None,
     ) -> list[DepthResult]:
+        dtype = _AUTOCAST.get(self.precision)
+        with torch.autocast(self.device.type, dtype=dtype, enabled=dtype is not None):
+            disp = self._disparity(tensors, post_process, lookups, intrinsics).float()
+        results = []
+        for t, d in zip(tensors, disp, strict=True):
+            height, width = t.shape[-2:]
+            d = F.interpolate(d[None], size=(height, width), mode="bilinear")[0, 0]
+            depth = disp_to_depth(d, self.min_depth, self.max_depth)[1] * self.depth_factor
+            results.append(
+                DepthResult(
+                    d.cpu().numpy(), depth.cpu().numpy(), self.scale, (int(height), int(width))
+                )
+            )
+        return results
+
+    def _disparity(
+        self,
+        tensors: list[torch.Tensor],
+        post_process: bool,
+        lookups: list[list[torch.Tensor]] | None,
+        intrinsics: dict[str, float | bool] | None,
+    ) -> torch.Tensor:
+        """The net's scale-0 disparity (B, 1, h, w) of the batch at the net's size."""
         x = self._resize(tensors)
         if not self.multi_frame:
             disp = self.model.disparity(x, post_process=post_process)
@@ -213,14 +259,4 @@ class DepthPredictor:
             sizes = [tuple(t.shape[-2:]) for t in tensors]
             camera = self._matching_camera(intrinsics, sizes)
             disp = self.model.disparity(x, frames, camera, present)
-        results = []
-        for t, d in zip(tensors, disp, strict=True):
-            height, width = t.shape[-2:]
-            d = F.interpolate(d[None].float(), size=(height, width), mode="bilinear")[0, 0]
-            depth = disp_to_depth(d, self.min_depth, self.max_depth)[1] * self.depth_factor
-            results.append(
-                DepthResult(
-                    d.cpu().numpy(), depth.cpu().numpy(), self.scale, (int(height), int(width))
-                )
-            )
-        return results
+        return disp

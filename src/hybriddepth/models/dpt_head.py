@@ -115,7 +115,10 @@ class DepthAnythingHead(nn.Module):
         )
         self.scratch = scratch
 
-    def forward(self, levels: Sequence[Tensor], size: tuple[int, int]) -> dict[int, Tensor]:
+    def forward(
+        self, levels: Sequence[Tensor], size: tuple[int, int], scales: Sequence[int] = (0,)
+    ) -> dict[int, Tensor]:
+        """{0: disparity}; ``scales`` is the decoders' common argument (this one has scale 0)."""
         s = self.scratch
         layers = [
             getattr(s, f"layer{k + 1}_rn")(self.resize_layers[k](self.projects[k](x)))

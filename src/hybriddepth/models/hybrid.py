@@ -21,8 +21,10 @@ table gives the source line of each):
 - ``dino_trainable``: "all" (paper), "last_block" (the authors' stage 2: ``blocks.11`` only) or
   "none" (their stage 1 and ManyDepth); ``dino_norm``: the final LayerNorm on every tapped block.
 - ``decoder``: "hybrid" (our DPT-style decoder with sigmoid disparities at the 4 Monodepth2
-  scales) or "authors" (Depth-Anything's DPT head, one ReLU disparity at scale 0;
-  ``hybriddepth.models.dpt_head``).
+  scales, DPT's head at each) or "authors" (Depth-Anything's DPT head, one ReLU disparity at
+  scale 0; ``hybriddepth.models.dpt_head``); ``decoder_features`` its fusion width (default:
+  128 for ours, Depth-Anything's for ViT-B; 256 for the authors', theirs). The paper says only
+  "following DPT".
 """
 
 from __future__ import annotations
@@ -48,6 +50,10 @@ from hybriddepth.models.towers import ClipVisualTower, DinoTower, TextTower, cre
 # tokens ([SOT] this patch appears to be <|depth_i|> [EOT]) end the sentence with one.
 TEMPLATE = "This patch appears to be X"
 CLIP_TEMPERATURE = 0.07  # CLIP's initial temperature: the paper's ALIGN scale is its inverse
+# The fusion width by decoder: ours takes Depth-Anything's for a ViT-B backbone (128: at 640x192
+# the decoder then costs a fifth of the two trunks, not as much again); the authors' head, theirs.
+DECODER_FEATURES = {"hybrid": 128, "authors": 256}
+ALL_SCALES = tuple(range(NUM_SCALES))
 _CHOICES = {
     "fusion": ("project", "authors"),
     "clip_resize": ("bilinear", "nearest"),
@@ -188,25 +194,33 @@ def _authors_clip_projections(
 
 
 def _encode_align_decode(
-    net: nn.Module, images: Tensor, weight: Tensor | None
+    net: nn.Module, images: Tensor, weight: Tensor | None, scales: Sequence[int] | None = None
 ) -> dict[int, Tensor]:
     """The forward of both Hybrid-depth forms: encoder, ALIGN on every level with ``weight`` =
-    scale * g (f_d replaces f, or joins it under "concat"; None: no ALIGN), decoder."""
+    scale * g (f_d replaces f, or joins it under "concat"; None: no ALIGN), decoder (``scales``:
+    those to decode, None for all)."""
     images = network_input(images, net.input_multiple, type(net).__name__)
-    return align_decode(net, net.encoder(images), weight, images.shape[-2:])
+    return align_decode(net, net.encoder(images), weight, images.shape[-2:], scales)
 
 
 def align_decode(
-    net: nn.Module, levels: list[Tensor], weight: Tensor | None, size: tuple[int, int]
+    net: nn.Module,
+    levels: list[Tensor],
+    weight: Tensor | None,
+    size: tuple[int, int],
+    scales: Sequence[int] | None = None,
 ) -> dict[int, Tensor]:
     """ALIGN (as ``net.align_mode`` says) on the fused ``levels``, then ``net.decoder`` to
-    disparities at the input ``size``. "concat" gives the decoder [f_d, f], the authors' order."""
+    disparities at the input ``size`` (at ``scales``, None: all the decoder has). "concat" gives
+    the decoder [f_d, f], the authors' order."""
     if weight is not None:
         aligned = [align(f, weight, 1.0) for f in levels]
         if net.align_mode == "concat":
             aligned = [torch.cat([f_d, f], dim=1) for f, f_d in zip(levels, aligned, strict=True)]
         levels = aligned
-    return net.decoder(levels, size)
+    if scales is None:
+        return net.decoder(levels, size)
+    return net.decoder(levels, size, scales)
 
 
 def align(features: Tensor, g: Tensor, scale: float) -> Tensor:
@@ -216,7 +230,10 @@ def align(features: Tensor, g: Tensor, scale: float) -> Tensor:
 
 
 class FusionBlock(nn.Module):
-    """RefineNet-style fusion: (path + residual(skip)), a residual unit, upsampling to ``size``."""
+    """RefineNet-style fusion: (path + residual(skip)), a residual unit, bilinear resizing to
+    ``size`` and a 1x1 convolution. The 1x1 runs before the resize: the two commute exactly (a
+    bilinear resize mixes pixels with weights summing to 1, the 1x1 mixes channels), and before
+    an upsampling it has a quarter of the pixels to do."""
 
     def __init__(self, channels: int, with_skip: bool = True):
         super().__init__()
@@ -226,15 +243,36 @@ class FusionBlock(nn.Module):
 
     def forward(self, path: Tensor, skip: Tensor | None, size: tuple[int, int]) -> Tensor:
         x = path if self.skip is None else path + self.skip(skip)
-        x = F.interpolate(self.refine(x), size=size, mode="bilinear", align_corners=False)
-        return self.out(x)
+        x = self.out(self.refine(x))
+        return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+
+
+class DisparityHead(nn.Module):
+    """One scale's head: a 3x3 convolution to half the features and ReLU on the fused path,
+    bilinear resizing to the scale's size, a 3x3 convolution to one channel and a sigmoid
+    (Monodepth2's disparity). As in DPT's head, the wide convolution runs before the upsampling
+    (for scale 0: on the stride-2 path, a quarter of the pixels); the other scales' paths are at
+    their own size already."""
+
+    def __init__(self, features: int):
+        super().__init__()
+        self.reduce = nn.Conv2d(features, features // 2, 3, padding=1)
+        self.conv = nn.Conv2d(features // 2, 1, 3, padding=1)
+
+    def forward(self, path: Tensor, size: tuple[int, int]) -> Tensor:
+        x = F.relu(self.reduce(path))
+        if tuple(x.shape[-2:]) != tuple(size):
+            x = F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+        return torch.sigmoid(self.conv(x))
 
 
 class DPTDecoder(nn.Module):
     """DPT-style decoder: 4 maps on any grids -> {s: sigmoid disparity (B, 1, H/2^s, W/2^s)}.
 
     Reassemble: 1x1 projection, resampling to strides 4/8/16/32 of the input, 3x3 convolution.
-    Fusion runs top-down; heads read stride 8 (scale 3), 4 (scale 2), 2 (scale 1) and 1 (scale 0).
+    Fusion runs top-down to strides 16, 8, 4 and 2; heads read stride 8 (scale 3), 4 (scale 2)
+    and 2 (scales 1 and 0, the latter upsampled inside its head). ``scales`` picks the scales
+    decoded (inference needs scale 0 only; training all four).
     """
 
     input_multiple = 32
@@ -248,16 +286,11 @@ class DPTDecoder(nn.Module):
         )
         self.resample = nn.ModuleList(nn.Conv2d(w, features, 3, padding=1) for w in widths)
         self.fuse = nn.ModuleList(FusionBlock(features, with_skip=k < 3) for k in range(4))
-        self.heads = nn.ModuleList(
-            nn.Sequential(
-                nn.Conv2d(features, features // 2, 3, padding=1),
-                nn.ReLU(),
-                nn.Conv2d(features // 2, 1, 3, padding=1),
-            )
-            for _ in range(NUM_SCALES)
-        )
+        self.heads = nn.ModuleList(DisparityHead(features) for _ in range(NUM_SCALES))
 
-    def forward(self, levels: Sequence[Tensor], size: tuple[int, int]) -> dict[int, Tensor]:
+    def forward(
+        self, levels: Sequence[Tensor], size: tuple[int, int], scales: Sequence[int] = ALL_SCALES
+    ) -> dict[int, Tensor]:
         height, width = size
         grid = [(height // s, width // s) for s in (4, 8, 16, 32)]
         maps = [
@@ -269,18 +302,19 @@ class DPTDecoder(nn.Module):
             for k, x in enumerate(levels)
         ]
         path = self.fuse[3](maps[3], None, grid[2])  # stride 32 -> 16
-        path = self.fuse[2](path, maps[2], grid[1])  # -> 8
-        disps = {3: path}
-        path = self.fuse[1](path, maps[1], grid[0])  # -> 4
-        disps[2] = path
-        path = self.fuse[0](path, maps[0], (height // 2, width // 2))  # -> 2
-        disps[1] = path
-        disps[0] = F.interpolate(path, size=size, mode="bilinear", align_corners=False)
-        return {s: torch.sigmoid(self.heads[s](disps[s])) for s in sorted(disps)}
+        paths = {3: self.fuse[2](path, maps[2], grid[1])}  # -> 8: scale 3
+        paths[2] = self.fuse[1](paths[3], maps[1], grid[0])  # -> 4: scale 2
+        paths[1] = self.fuse[0](paths[2], maps[0], (height // 2, width // 2))  # -> 2: scales 1, 0
+        paths[0] = paths[1]
+        return {s: self.heads[s](paths[s], (height >> s, width >> s)) for s in sorted(set(scales))}
 
 
-def _decoder(kind: str, in_channels: int, features: int, has_dino: bool) -> nn.Module:
+def _decoder(kind: str, in_channels: int, features: int | None, has_dino: bool) -> nn.Module:
     _check_choice("decoder", kind)
+    if features is None:
+        features = DECODER_FEATURES[kind]
+    elif isinstance(features, bool) or not isinstance(features, int) or features < 2:
+        raise ConfigError(f"decoder_features={features!r}: give an integer of 2 or more")
     if kind == "hybrid":
         return DPTDecoder([in_channels] * 4, features)
     if not has_dino:
@@ -318,7 +352,7 @@ class HybridDepthNet(_DecodedNet):
         align_scale: float = 1 / CLIP_TEMPERATURE,
         text_norm: str = "row",
         decoder: str = "hybrid",
-        decoder_features: int = 256,
+        decoder_features: int | None = None,
     ):
         super().__init__()
         _check_choice("align", align_mode)
@@ -373,7 +407,8 @@ class FoldedHybridDepthNet(_DecodedNet):
             self.register_buffer("align_weight", weight.detach().clone())
 
     def forward(self, images: Tensor) -> dict[int, Tensor]:
-        return _encode_align_decode(self, images, getattr(self, "align_weight", None))
+        """{0: disparity}: inference reads scale 0 only, so the other heads do not run."""
+        return _encode_align_decode(self, images, getattr(self, "align_weight", None), (0,))
 
 
 @dataclass(frozen=True)
@@ -396,7 +431,7 @@ class HybridConfig:
     dino_trainable: str = "all"
     dino_norm: bool = True
     decoder: str = "hybrid"
-    decoder_features: int = 256
+    decoder_features: int | None = None  # None: DECODER_FEATURES of the decoder
 
 
 HYBRID_OPTIONS = frozenset(f.name for f in fields(HybridConfig))
