@@ -838,8 +838,10 @@ def test_a_precision_the_device_cannot_run_is_refused(mono_file, precision, mess
 
 @pytest.mark.slow
 def test_compiled_inference_matches_eager(run_dirs) -> None:
-    eager = DepthPredictor.from_checkpoint(run_dirs["hybrid_tiny"], device="cpu")
-    compiled = DepthPredictor.from_checkpoint(run_dirs["hybrid_tiny"], device="cpu", compile=True)
+    eager = DepthPredictor.from_checkpoint(run_dirs["monodepth2_tiny"], device="cpu")
+    compiled = DepthPredictor.from_checkpoint(
+        run_dirs["monodepth2_tiny"], device="cpu", compile=True
+    )
     assert compiled.net is not eager.net and hasattr(compiled.net, "_orig_mod")
     images = [_rgb(KITTI_LIKE), _rgb(SOURCE)]
     for got, want in zip(compiled.infer(images), eager.infer(images), strict=True):
