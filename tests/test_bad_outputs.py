@@ -15,7 +15,7 @@ import pytest
 
 from hybriddepth.errors import ConfigError
 from hybriddepth.files import out_file, out_folder, write_folder
-from support.bad_inputs import case, cli, matrix_tests, write
+from support.bad_inputs import case, cli, evaluate_cli, matrix_tests, write
 
 UNWRITABLE = Path("/proc/hybrid-depth")  # no folder can be made there, by anyone
 
@@ -45,21 +45,7 @@ def predict(env, out) -> tuple[int, str]:
 
 
 def evaluate_json(env, json) -> tuple[int, str]:
-    return cli(
-        "evaluate",
-        "--checkpoint",
-        env.mono,
-        "--data-path",
-        env.world / "kitti",
-        "--split-file",
-        env.test_split,
-        "--gt",
-        env.gt,
-        "--device",
-        "cpu",
-        "--json",
-        json,
-    )
+    return evaluate_cli(env, env.mono, "--json", json)
 
 
 def a_file(tmp: Path) -> Path:

@@ -7,8 +7,8 @@ from __future__ import annotations
 from hybriddepth.errors import ConfigError, DataError
 from support.bad_inputs import (
     case,
-    cli,
     evaluate,
+    evaluate_cli,
     matrix_tests,
     write,
 )
@@ -84,21 +84,7 @@ case(
     "evaluate/cli-stage1",
     2,
     r"^hybrid-depth evaluate: error: {env}/coarse/stage1\.safetensors: a stage-1 \(coarse\)",
-)(
-    lambda tmp, env: cli(
-        "evaluate",
-        "--checkpoint",
-        env.stage1,
-        "--data-path",
-        env.world / "kitti",
-        "--split-file",
-        env.test_split,
-        "--gt",
-        env.gt,
-        "--device",
-        "cpu",
-    )
-)
+)(lambda tmp, env: evaluate_cli(env, env.stage1))
 
 case("evaluate/batch-size-zero", ConfigError, r"--batch-size 0: give 1 or more")(
     lambda tmp, env: evaluate(env, env.mono, batch_size=0)

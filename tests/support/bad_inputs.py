@@ -244,6 +244,24 @@ def cli(*args: str | Path) -> tuple[int, str]:
     return status, err.getvalue()
 
 
+def evaluate_cli(env: Env, checkpoint: Path, *options: str | Path) -> tuple[int, str]:
+    """``hybrid-depth evaluate`` of ``checkpoint`` on the world's test split, on the CPU."""
+    return cli(
+        "evaluate",
+        "--checkpoint",
+        checkpoint,
+        "--data-path",
+        env.world / "kitti",
+        "--split-file",
+        env.test_split,
+        "--gt",
+        env.gt,
+        "--device",
+        "cpu",
+        *options,
+    )
+
+
 def predict_cli(env: Env, tmp: Path, *inputs: str | Path, options=()) -> tuple[int, str]:
     return cli(
         "predict",

@@ -248,9 +248,11 @@ class FusionBlock(nn.Module):
 
 
 class DisparityHead(nn.Module):
-    """One scale's head: bilinear resizing of the fused path to the scale's size (scale 0 only:
-    the other paths are at their size already), a 3x3 convolution to half the features, ReLU, a
-    3x3 convolution to one channel and a sigmoid (Monodepth2's disparity)."""
+    """One scale's head: a 3x3 convolution to half the features and ReLU on the fused path,
+    bilinear resizing to the scale's size, a 3x3 convolution to one channel and a sigmoid
+    (Monodepth2's disparity). As in DPT's head, the wide convolution runs before the upsampling
+    (for scale 0: on the stride-2 path, a quarter of the pixels); the other scales' paths are at
+    their own size already."""
 
     def __init__(self, features: int):
         super().__init__()
@@ -258,9 +260,10 @@ class DisparityHead(nn.Module):
         self.conv = nn.Conv2d(features // 2, 1, 3, padding=1)
 
     def forward(self, path: Tensor, size: tuple[int, int]) -> Tensor:
-        if tuple(path.shape[-2:]) != tuple(size):
-            path = F.interpolate(path, size=size, mode="bilinear", align_corners=False)
-        return torch.sigmoid(self.conv(F.relu(self.reduce(path))))
+        x = F.relu(self.reduce(path))
+        if tuple(x.shape[-2:]) != tuple(size):
+            x = F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+        return torch.sigmoid(self.conv(x))
 
 
 class DPTDecoder(nn.Module):
