@@ -6,7 +6,13 @@ import torch.nn.functional as F
 
 from hybriddepth.errors import ConfigError
 from hybriddepth.models import create_depth_net
-from hybriddepth.models.hybrid import DECODER_FEATURES, DepthPrompts, DPTDecoder, FusionBlock
+from hybriddepth.models.hybrid import (
+    DECODER_FEATURES,
+    INITIAL_DISPARITY,
+    DepthPrompts,
+    DPTDecoder,
+    FusionBlock,
+)
 
 
 def _images(b=2, h=64, w=96):
@@ -160,6 +166,17 @@ def test_the_decoder_at_scale_0_alone_is_its_scale_0_of_all():
         0: (64, 96), 1: (32, 48), 2: (16, 24), 3: (8, 12)
     }  # fmt: skip
     torch.testing.assert_close(alone[0], every[0], atol=0, rtol=0)
+
+
+def test_an_untrained_net_starts_near_the_initial_disparity_at_every_scale():
+    # A zero last bias would start every pixel at 0.5 (0.2 m), where stereo training from random
+    # weights can stay (see INITIAL_DISPARITY).
+    torch.manual_seed(0)
+    with torch.no_grad():
+        out = create_depth_net("hybrid_tiny").train()(_images())
+    for s, disp in out.items():
+        median = disp.median().item()
+        assert INITIAL_DISPARITY / 2 < median < 2 * INITIAL_DISPARITY, (s, median)
 
 
 def test_the_decoder_width_follows_the_decoder_unless_given():

@@ -53,6 +53,12 @@ CLIP_TEMPERATURE = 0.07  # CLIP's initial temperature: the paper's ALIGN scale i
 # The fusion width by decoder: ours takes Depth-Anything's for a ViT-B backbone (128: at 640x192
 # the decoder then costs a fifth of the two trunks, not as much again); the authors' head, theirs.
 DECODER_FEATURES = {"hybrid": 128, "authors": 256}
+# Our decoder's heads start at this sigmoid disparity (about 2 m in the [0.1, 100] m range), not
+# at the 0.5 (0.2 m) of a zero bias: from 0.2 m a stereo warp samples outside the image almost
+# everywhere, auto-masking then keeps the identity loss at most pixels, and a net trained from
+# random weights can stay there (the tiny hybrid did at 3 of 4 seeds on one thread; at 0 of 4
+# with this start).
+INITIAL_DISPARITY = 0.05
 ALL_SCALES = tuple(range(NUM_SCALES))
 _CHOICES = {
     "fusion": ("project", "authors"),
@@ -252,12 +258,13 @@ class DisparityHead(nn.Module):
     bilinear resizing to the scale's size, a 3x3 convolution to one channel and a sigmoid
     (Monodepth2's disparity). As in DPT's head, the wide convolution runs before the upsampling
     (for scale 0: on the stride-2 path, a quarter of the pixels); the other scales' paths are at
-    their own size already."""
+    their own size already. The last bias starts at ``INITIAL_DISPARITY``."""
 
     def __init__(self, features: int):
         super().__init__()
         self.reduce = nn.Conv2d(features, features // 2, 3, padding=1)
         self.conv = nn.Conv2d(features // 2, 1, 3, padding=1)
+        nn.init.constant_(self.conv.bias, math.log(INITIAL_DISPARITY / (1 - INITIAL_DISPARITY)))
 
     def forward(self, path: Tensor, size: tuple[int, int]) -> Tensor:
         x = F.relu(self.reduce(path))
