@@ -9,7 +9,8 @@ with the previous frame and as its single-frame teacher). It writes:
 - ``OUT/gt_depths.npz``: Eigen-style LiDAR ground truth of the held-out test drive;
 - ``OUT/runs/<preset>/``: each run (config, TensorBoard logs, checkpoints, safetensors), the
   coarse one included;
-- ``OUT/metrics.json``: ``{"models": {label: {abs_rel, ..., a3, ratio_median, ...}}, "coarse":
+- ``OUT/metrics.json``: ``{"models": {label: {abs_rel, ..., a3, ratio_median, per_class:
+  {road | car | building | ...: {abs_rel, ..., a3, pixels}}, ...}}, "coarse":
   {preset: held-out ordinal metrics before and after stage 1}}``, each trained network and, for
   reference, the same network as its fine stage starts;
 - ``OUT/predictions.png``: input, predicted disparity and true depth for a few test frames;
@@ -30,7 +31,8 @@ from hybriddepth.checkpoint import DEPTH_FILE
 from hybriddepth.config import CoarseConfig, RunConfig, coarse_run_name, load_config, under
 from hybriddepth.data import kitti, tusimple
 from hybriddepth.data.io import read_rgb, read_uint16_png
-from hybriddepth.data.synthetic import generate_world, resolve_config
+from hybriddepth.data.synthetic import CLASS_NAMES, generate_world, read_labels, resolve_config
+from hybriddepth.data.synthetic.scene import SKY
 from hybriddepth.eval import (
     evaluate_checkpoint,
     evaluation_dataset,
@@ -66,6 +68,21 @@ def _lidar_depth(data_path: Path, entry: kitti.SplitEntry) -> np.ndarray:
     return kitti.generate_depth_map(
         data_path / kitti.raw_date(entry), kitti.raw_velodyne_path(data_path, entry)
     )
+
+
+def lidar_labels(data_path: Path, entries: list[kitti.SplitEntry]) -> list[np.ndarray]:
+    """Per test frame, the world's class ids at the LiDAR ground truth's pixels: LiDAR pixel
+    (r, c) lies on rendered pixel (r + 1, c + 1) (see ``lidar_agreement``); the last row and
+    column, which no rendered pixel covers, get 255 (no class), and so do the few LiDAR points
+    whose rendered pixel is sky: they lie on an object's silhouette (the LiDAR sees from behind
+    the camera and between pixel centres), which no class describes."""
+    aligned = []
+    for entry in entries:
+        labels = read_labels(data_path, entry.folder, entry.frame, entry.side)
+        shifted = np.full_like(labels, 255)
+        shifted[:-1, :-1] = np.where(labels[1:, 1:] == SKY, 255, labels[1:, 1:])
+        aligned.append(shifted)
+    return aligned
 
 
 def lidar_agreement(data_path: Path, entries: list[kitti.SplitEntry]) -> dict[str, float]:
@@ -163,6 +180,7 @@ def run_demo(
         world / "kitti", split, out / "gt_depths.npz", source="lidar"
     )
     agreement = lidar_agreement(world / "kitti", entries)
+    labels = lidar_labels(world / "kitti", entries)
     _write_preview(out, world, entries)
 
     rows, runs, coarse = {}, {}, {}
@@ -211,12 +229,20 @@ def run_demo(
                 protocol=protocol,
                 post_process=not multi_frame,
                 mode=mode,
+                labels=labels,
+                classes=CLASS_NAMES,
             )
             ratio = "-" if row["ratio_median"] is None else f"{row['ratio_median']:.3f}"
             print(
                 format_metrics_table(
                     row["metrics"],
                     {"model": name, "protocol": row["protocol"], "scale ratio median": ratio},
+                )
+            )
+            print(
+                "  by class (abs rel / a1): "
+                + ", ".join(
+                    f"{c} {m['abs_rel']:.3f} / {m['a1']:.3f}" for c, m in row["per_class"].items()
                 )
             )
             rows[name] = row
@@ -240,6 +266,7 @@ def run_demo(
             "protocol": row["protocol"],
             "post_process": row["post_process"],
             "resolution": row["resolution"],
+            "per_class": row["per_class"],
             "split": "synthetic test drive",
             "seed": seed,
         }

@@ -11,9 +11,9 @@ import torch
 from hybriddepth.cli import main
 from hybriddepth.data import kitti, tusimple
 from hybriddepth.data.io import read_rgb, read_uint16_png
-from hybriddepth.data.synthetic import generate_world, render, resolve_config
+from hybriddepth.data.synthetic import generate_world, read_labels, render, resolve_config
 from hybriddepth.data.synthetic import scene as S
-from hybriddepth.errors import ConfigError
+from hybriddepth.errors import ConfigError, DataError
 
 DATE = "2030_01_01"
 
@@ -104,11 +104,72 @@ def test_ground_depth_matches_closed_form():
     """For a level camera, road pixels have z = height * fy / (v - cy) exactly."""
     scene = S.make_scene(np.random.default_rng(0), 3)
     K = np.array([[120.0, 0, 104.0], [0, 120.0, 30.0], [0, 0, 1]])
-    _, depth = render.render_view(scene, 1, S.camera_to_road(scene, 1), K, 64, 208)
+    _, depth, _ = render.render_view(scene, 1, S.camera_to_road(scene, 1), K, 64, 208)
     v = np.arange(40, 64)
     expected = scene.camera_height * K[1, 1] / (v - K[1, 2])
     np.testing.assert_allclose(depth[40:, 104], expected, rtol=1e-9)
     assert np.isinf(depth[0, 104])  # sky straight up the middle
+
+
+def test_label_maps_name_what_each_pixel_sees():
+    """Checked against the geometry, not the renderer's hit ids: sky where there is no depth;
+    ground classes exactly where the depth is the road plane's (road between the kerbs, terrain
+    beyond); car pixels on the surface of a car box."""
+    scene = S.make_scene(np.random.default_rng(4), 3, moving_objects=1)
+    K = np.array([[150.0, 0, 160.0], [0, 150.0, 40.0], [0, 0, 1]])
+    pose = S.camera_to_road(scene, 1)
+    _, depth, labels = render.render_view(scene, 1, pose, K, 96, 320)
+    assert labels.dtype == np.uint8 and labels.shape == (96, 320)
+    np.testing.assert_array_equal(labels == S.SKY, np.isinf(depth))
+    v, u = np.indices(depth.shape, dtype=np.float64)
+    with np.errstate(divide="ignore"):
+        plane = np.where(v > K[1, 2], scene.camera_height * K[1, 1] / (v - K[1, 2]), np.inf)
+    ground = np.isin(labels, (S.ROAD, S.TERRAIN))
+    np.testing.assert_allclose(depth[ground], plane[ground], rtol=1e-9)
+    solid = ~ground & ~np.isinf(depth)
+    assert (depth[solid] <= plane[solid] * (1 + 1e-9)).all()  # boxes stand on or above the road
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    points = depth[..., None] * rays @ pose[:3, :3].T + pose[:3, 3]  # road frame
+    x = np.abs(points[..., 0][ground])
+    np.testing.assert_array_equal(labels[ground] == S.TERRAIN, x > scene.road_half_width)
+    assert {S.ROAD, S.TERRAIN, S.CAR, S.BUILDING, S.SIDEWALK} <= set(np.unique(labels).tolist())
+    lo, hi = scene.boxes.at(1)
+    cars = scene.boxes.material == S.CAR
+    on_car = points[labels == S.CAR]
+    outside = np.maximum(
+        np.maximum(lo[cars][None] - on_car[:, None], on_car[:, None] - hi[cars][None]), 0
+    )
+    assert np.linalg.norm(outside, axis=-1).min(1).max() < 1e-6
+
+
+def test_the_world_writes_a_label_map_per_image(world):
+    drive = f"{DATE}/{DATE}_drive_0001_sync"
+    for side in ("l", "r"):
+        labels = read_labels(world / "kitti", drive, 2, side)
+        gt = read_uint16_png(
+            world
+            / f"kitti/{drive}/proj_depth/groundtruth/image_0{2 if side == 'l' else 3}/0000000002.png"
+        )
+        assert labels.shape == gt.shape
+        assert (gt[labels == S.SKY] == 0).all() and (labels[gt > 0] != S.SKY).all()
+    assert json.loads((world / "world.json").read_text())["classes"][S.CAR] == "car"
+    with pytest.raises(DataError, match=r"0000000099.png: no label map"):
+        read_labels(world / "kitti", drive, 99)
+
+
+def test_the_demo_s_labels_sit_on_the_lidar_pixels(world):
+    """LiDAR pixel (r, c) takes the class of rendered pixel (r + 1, c + 1); sky and the uncovered
+    last row and column are no class (255)."""
+    from hybriddepth.demo import lidar_labels
+
+    entries = kitti.read_split_file(world / "splits/synthetic/test_files.txt")[:2]
+    for entry, aligned in zip(entries, lidar_labels(world / "kitti", entries), strict=True):
+        rendered = read_labels(world / "kitti", entry.folder, entry.frame)
+        assert aligned.shape == rendered.shape
+        assert (aligned[-1] == 255).all() and (aligned[:, -1] == 255).all()
+        inner, source = aligned[:-1, :-1], rendered[1:, 1:]
+        np.testing.assert_array_equal(inner[source != S.SKY], source[source != S.SKY])
+        assert (inner[source == S.SKY] == 255).all()
 
 
 def test_lidar_ground_truth_equals_rendered_depth(world):

@@ -219,6 +219,41 @@ def test_result_to_dict_is_json_and_table_names_the_protocol():
     assert table[-2].split()[0] == "abs_rel"
 
 
+def test_per_class_metrics_pool_each_class_s_pixels_over_images():
+    rng = np.random.default_rng(5)
+    gts = [random_gt(rng) / 2, random_gt(rng) / 2]  # twice their depth stays below the clamp
+    labels = [rng.integers(0, 3, gt.shape) for gt in gts]  # 2 is outside the named classes
+    # class 0 exact, class 1 predicted at twice its depth (abs rel 1, no pixel within 1.25)
+    preds = [np.where(label == 1, 2 * gt, gt) for gt, label in zip(gts, labels, strict=True)]
+    disps = [
+        disp_for_depth(np.where(gt > 0, pred, 10.0)) for gt, pred in zip(gts, preds, strict=True)
+    ]
+    result = evaluate_depth_maps(disps, gts, PLAIN, labels, ("near", "far"))
+    assert set(result.per_class) == {"near", "far"}
+    expected_pixels = [
+        sum(int(((g > 0) & (lab == c)).sum()) for g, lab in zip(gts, labels, strict=True))
+        for c in (0, 1)
+    ]
+    assert [result.per_class[c]["pixels"] for c in ("near", "far")] == expected_pixels
+    assert result.per_class["near"]["abs_rel"] == pytest.approx(0, abs=1e-9)
+    assert result.per_class["near"]["a1"] == 1.0
+    assert result.per_class["far"]["abs_rel"] == pytest.approx(1.0)
+    assert result.per_class["far"]["a3"] == 0.0  # a ratio of 2 exceeds even 1.25 ** 3
+    # pooled, not averaged per image: the squared error of all far pixels at once
+    far_gt = np.concatenate([g[(g > 0) & (lab == 1)] for g, lab in zip(gts, labels, strict=True)])
+    assert result.per_class["far"]["rmse"] == pytest.approx(np.sqrt(np.mean(far_gt**2)))
+    assert evaluate_depth_maps(disps, gts, PLAIN).per_class == {}
+
+
+def test_label_maps_must_fit_their_gt():
+    gt = np.full((10, 10), 20.0)
+    disp = [disp_for_depth(np.full((10, 10), 20.0))]
+    with pytest.raises(DataError, match="2 label maps for 1 GT maps"):
+        evaluate_depth_maps(disp, [gt], PLAIN, [np.zeros((10, 10))] * 2, ("a",))
+    with pytest.raises(DataError, match=r"label map 0 is \(10, 9\) but its GT map is \(10, 10\)"):
+        evaluate_depth_maps(disp, [gt], PLAIN, [np.zeros((10, 9))], ("a",))
+
+
 def test_count_mismatch_is_a_data_error():
     gt = np.full((10, 10), 20.0)
     with pytest.raises(DataError, match="GT has 2 maps but there are 1 predictions"):

@@ -12,6 +12,7 @@ from hybriddepth import __version__
 from hybriddepth.cli import main
 from hybriddepth.config import load_config
 from hybriddepth.data.kitti import export_ground_truth
+from hybriddepth.data.synthetic import CLASS_NAMES
 from hybriddepth.errors import ConfigError, DataError
 from hybriddepth.eval import evaluate_checkpoint
 from hybriddepth.train import train
@@ -218,6 +219,9 @@ def test_demo_reduced(tmp_path):
         "hybrid_tiny (coarse-to-fine) (untrained)",
     }
     assert {"abs_rel", "a1", "a3", "ratio_median"} <= set(metrics["models"]["monodepth2_tiny"])
+    per_class = metrics["models"]["monodepth2_tiny"]["per_class"]
+    assert {"road", "building"} <= set(per_class) <= set(CLASS_NAMES) - {"sky"}
+    assert all(row["pixels"] > 0 and 0 <= row["a1"] <= 1 for row in per_class.values())
     coarse = metrics["coarse"]["coarse_tiny"]
     assert set(coarse) == {"untrained", "trained"}
     assert 0 <= coarse["trained"]["ordinal_accuracy"] <= 1

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -100,6 +101,8 @@ def evaluate_checkpoint(
     num_workers: int = 0,
     progress: bool = True,
     mode: str = "previous",
+    labels: Sequence[np.ndarray] | None = None,
+    classes: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Eigen-protocol evaluation of a depth-net file (or run directory) on a split.
 
@@ -108,6 +111,9 @@ def evaluate_checkpoint(
     reference's options: "previous", "zero_cost_volume", "static_camera", or "teacher" (the
     run's single-frame teacher). A frame without a previous one (a drive's first) is matched
     with nothing (a zero pose, as the reference's training treats it); the row counts them.
+
+    ``labels`` and ``classes`` (per split line, a class-id map aligned with its GT) add the
+    per-class metrics (``evaluate_depth_maps``).
 
     Returns a results row: the metrics, the scale-ratio statistics and what the row is (model,
     checkpoint, split, resolution, post-processing, protocol, seed, mode).
@@ -129,7 +135,7 @@ def evaluate_checkpoint(
     chosen = dataclasses.replace(
         get_protocol(protocol), model_min_depth=card.min_depth, model_max_depth=card.max_depth
     )
-    result = evaluate_depth_maps(disps, load_ground_truth(gt_path), chosen)
+    result = evaluate_depth_maps(disps, load_ground_truth(gt_path), chosen, labels, classes)
     row = {
         "model": card.name,
         "checkpoint": str(Path(model.source).resolve()),  # a row read later, from anywhere

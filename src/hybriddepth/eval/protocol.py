@@ -19,7 +19,11 @@ import torch.nn.functional as F
 
 from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH, STEREO_SCALE_FACTOR
 from hybriddepth.errors import ConfigError, DataError
-from hybriddepth.eval.metrics import DepthMetricAccumulator, format_metrics_table
+from hybriddepth.eval.metrics import (
+    DepthMetricAccumulator,
+    compute_depth_errors,
+    format_metrics_table,
+)
 
 GARG_CROP_FRACTIONS = (0.40810811, 0.99189189, 0.03594771, 0.96405229)
 """Garg et al.'s crop as fractions of the GT size: top and bottom rows, left and right columns."""
@@ -184,6 +188,8 @@ class EvalResult:
         ratio_median: median of ``ratios``; None without median scaling.
         ratio_std: standard deviation of ``ratios / ratio_median`` (relative, as Monodepth2 prints
             it); None without median scaling.
+        per_class: with label maps, per class present: the metrics over its pixels of all images
+            pooled, and ``pixels``, their count; empty without.
     """
 
     protocol: str
@@ -193,6 +199,7 @@ class EvalResult:
     ratios: list[float]
     ratio_median: float | None
     ratio_std: float | None
+    per_class: dict[str, dict[str, float]] = dataclasses.field(default_factory=dict)
 
     def to_dict(self) -> dict:
         """Returns the result as plain JSON-serialisable types."""
@@ -210,6 +217,8 @@ def evaluate_depth_maps(
     pred_disps: Sequence[np.ndarray | torch.Tensor],
     gt_depths: Sequence[np.ndarray],
     protocol: EvalProtocol | str,
+    labels: Sequence[np.ndarray] | None = None,
+    classes: Sequence[str] = (),
 ) -> EvalResult:
     """Evaluates sigmoid disparities against GT depth maps, image by image.
 
@@ -217,14 +226,21 @@ def evaluate_depth_maps(
     and then, with median scaling, times median(gt) / median(pred) on the masked pixels; clamped to
     [min_depth, max_depth]; ``compute_depth_errors``. Metrics are averaged over images.
 
+    With ``labels``, the same scaled predictions are also scored class by class: a class's pixels
+    of every image are pooled (a class may cover a handful of pixels of one image), so its row
+    says where the image-averaged error comes from.
+
     Args:
         pred_disps: per image, an (h, w) sigmoid disparity (any resolution).
         gt_depths: per image, its (H, W) ground-truth depth in metres, 0 where there is none.
         protocol: an ``EvalProtocol`` or the name of a preset.
+        labels: per image, an (H, W) map of class ids aligned with its GT (ids outside
+            ``classes`` are left out of the per-class rows).
+        classes: the name of each class id.
 
     Raises:
-        DataError: the counts differ or are zero, a GT map is not 2-D, or a GT map has no pixel
-            the protocol evaluates (named by index).
+        DataError: the counts differ or are zero, a GT or label map does not fit, or a GT map
+            has no pixel the protocol evaluates (named by index).
     """
     protocol = _resolve(protocol)
     if len(gt_depths) != len(pred_disps):
@@ -234,12 +250,22 @@ def evaluate_depth_maps(
         )
     if len(gt_depths) == 0:
         raise DataError("no image to evaluate: the predictions and GT are empty")
+    if labels is not None and len(labels) != len(gt_depths):
+        raise DataError(
+            f"{len(labels)} label maps for {len(gt_depths)} GT maps: give one per GT map"
+        )
     accumulator = DepthMetricAccumulator()
     per_image, ratios = [], []
+    pooled: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
     for index, (disp, gt_depth) in enumerate(zip(pred_disps, gt_depths, strict=True)):
         gt_depth = np.asarray(gt_depth, dtype=np.float64)
         if gt_depth.ndim != 2:
             raise DataError(f"GT map {index} must be (H, W); found shape {gt_depth.shape}")
+        if labels is not None and np.shape(labels[index]) != gt_depth.shape:
+            raise DataError(
+                f"label map {index} is {np.shape(labels[index])} but its GT map is "
+                f"{gt_depth.shape}: give label maps aligned with the GT"
+            )
         mask = eval_mask(gt_depth, protocol)
         if not mask.any():
             raise DataError(
@@ -254,6 +280,12 @@ def evaluate_depth_maps(
             pred *= ratio
         pred = np.clip(pred, protocol.min_depth, protocol.max_depth)
         per_image.append(accumulator.add(gt, pred))
+        if labels is not None:
+            ids = np.asarray(labels[index])[mask]
+            for class_id in np.unique(ids):
+                if 0 <= class_id < len(classes):
+                    chosen = ids == class_id
+                    pooled.setdefault(int(class_id), []).append((gt[chosen], pred[chosen]))
     ratio_median = float(np.median(ratios)) if ratios else None
     ratio_std = float(np.std(np.array(ratios) / ratio_median)) if ratios else None
     return EvalResult(
@@ -264,4 +296,11 @@ def evaluate_depth_maps(
         ratios=ratios,
         ratio_median=ratio_median,
         ratio_std=ratio_std,
+        per_class={
+            classes[class_id]: {
+                **compute_depth_errors(*map(np.concatenate, zip(*parts, strict=True))),
+                "pixels": sum(len(g) for g, _ in parts),
+            }
+            for class_id, parts in sorted(pooled.items())
+        },
     )

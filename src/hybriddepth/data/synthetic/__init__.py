@@ -8,6 +8,20 @@ must come out because the world's geometry is known.
 >>> manifest = generate_world("world", resolve_config("tiny", seed=0))  # doctest: +SKIP
 """
 
-from hybriddepth.data.synthetic.world import PRESETS, WorldConfig, generate_world, resolve_config
+from hybriddepth.data.synthetic.scene import CLASS_NAMES
+from hybriddepth.data.synthetic.world import (
+    PRESETS,
+    WorldConfig,
+    generate_world,
+    read_labels,
+    resolve_config,
+)
 
-__all__ = ["PRESETS", "WorldConfig", "generate_world", "resolve_config"]
+__all__ = [
+    "CLASS_NAMES",
+    "PRESETS",
+    "WorldConfig",
+    "generate_world",
+    "read_labels",
+    "resolve_config",
+]

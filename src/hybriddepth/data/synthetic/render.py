@@ -149,8 +149,8 @@ def surface_albedo(
             normals[m],
             footprint[m],
             boxes.albedo[hit[m]],
-            boxes.lo[hit[m], 1],
-            boxes.hi[hit[m], 1],
+            boxes.lo[hit[m]],
+            boxes.hi[hit[m]],
             seed,
         ),
         S.POLE: lambda m: textures.pole(local[m], footprint[m], boxes.albedo[hit[m]], seed),
@@ -178,7 +178,8 @@ def render_view(
         K: 3x3 intrinsics in pixels; pixel (row v, column u) has its centre at (u, v).
 
     Returns:
-        image (H, W, 3) float in [0, 1]; depth (H, W) camera z in metres, inf where sky.
+        image (H, W, 3) float in [0, 1]; depth (H, W) camera z in metres, inf where sky;
+        labels (H, W) uint8 class ids (``scene.CLASS_NAMES``).
     """
     u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
     rays_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
@@ -203,7 +204,13 @@ def render_view(
     image[solid] = albedo * light[:, None]
     unit = directions[~solid] / np.linalg.norm(directions[~solid], axis=-1, keepdims=True)
     image[~solid] = textures.sky(unit, scene.noise_seed)
-    return np.clip(image, 0.0, 1.0), np.where(solid, t, np.inf)
+    labels = np.where(hit >= 0, scene.boxes.material[np.maximum(hit, 0)], S.SKY)
+    on_ground = np.zeros_like(solid)
+    on_ground[solid] = hit[solid] == GROUND
+    beyond_kerb = np.zeros_like(solid)
+    beyond_kerb[solid] = np.abs(points[:, 0]) > scene.road_half_width
+    labels[on_ground] = np.where(beyond_kerb[on_ground], S.TERRAIN, S.ROAD)
+    return np.clip(image, 0.0, 1.0), np.where(solid, t, np.inf), labels.astype(np.uint8)
 
 
 def lidar_directions(elevations_deg: np.ndarray, n_azimuth: int) -> np.ndarray:

@@ -11,8 +11,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# Material ids shared by the renderer and the LiDAR.
-SKY, ROAD, SIDEWALK, BUILDING, CAR, POLE = range(6)
+# Material ids shared by the renderer and the LiDAR, and the classes of the rendered label maps:
+# ROAD is the ground plane between the kerbs, TERRAIN the ground beyond them (grass), BUILDING
+# the blocks along the road (their facades, mostly).
+SKY, ROAD, SIDEWALK, BUILDING, CAR, POLE, TERRAIN = range(7)
+CLASS_NAMES = ("sky", "road", "sidewalk", "building", "car", "pole", "terrain")
 
 LANE_WIDTH = 3.5  # m
 PARKING_WIDTH = 2.2  # m, asphalt strip between the edge line and the kerb

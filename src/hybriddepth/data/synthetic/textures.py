@@ -144,24 +144,90 @@ def building(
     return color * (1 - window[:, None]) + glass * window[:, None]
 
 
+# Paint wears in blotches from centimetres to half a metre: at the demo's resolutions a car
+# covers 10-100 pixels across, and without detail at that scale photometric losses cannot place it.
+_PAINT = ((1.5, 0.35), (5.0, 0.35), (14.0, 0.3), (40.0, 0.2))
+_WHEEL_RADIUS = 0.33  # m
+
+
 def car(
     points: np.ndarray,
     normals: np.ndarray,
     footprint: np.ndarray,
     albedo: np.ndarray,
-    top: np.ndarray,
-    bottom: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
     seed: int,
 ) -> np.ndarray:
-    """Body colour, a dark window band in the upper part of the sides, dark sills; ``top``/``bottom`` (N,) box Y extent."""
-    grain = fbm(points, footprint, seed + 37, _FINE[1:])
-    color = albedo * (1.0 + 0.3 * grain)[:, None]
-    rel = (points[:, 1] - top) / np.maximum(bottom - top, 1e-6)  # 0 at the roof, 1 at the sill
-    side = np.abs(normals[:, 1]) < 0.5
-    glass = _band(rel, 0.08, 0.42, footprint) * side
-    sill = _band(rel, 0.85, 1.01, footprint) * side
-    color = color * (1 - glass[:, None]) + np.array([0.08, 0.10, 0.13]) * glass[:, None]
-    return color * (1 - 0.7 * sill[:, None])
+    """A car on a box: worn paint, glass, door seams and wheels on the sides, lights and a number
+    plate at the ends, plain roof; ``lo``/``hi`` (N, 3) are the box corners in the car's frame.
+
+    Every face carries detail at the scales a car covers in the image (wheels, windows, lights),
+    dark paint included (the wear adds light as well as multiplies it).
+    """
+    wear = fbm(points, footprint, seed + 37, _PAINT)
+    color = albedo * (1.0 + wear)[:, None] + 0.12 * wear[:, None]
+    size = np.maximum(hi - lo, 1e-6)
+    rel = (points - lo) / size  # 0..1 across the box on each axis
+    height = rel[:, 1]  # 0 at the roof, 1 at the sill
+    side = np.abs(normals[:, 0]) > 0.5  # faces along the car (normal across it)
+    end = np.abs(normals[:, 2]) > 0.5  # front and back
+    blur = footprint
+
+    # Sides: two windows in the cabin, door seams below them, wheels at both axles.
+    along = points[:, 2] - lo[:, 2]
+    length = size[:, 2]
+    window = _band(height, 0.08, 0.42, blur / size[:, 1]) * (
+        _band(along, 0.24 * length, 0.48 * length, blur)
+        + _band(along, 0.52 * length, 0.76 * length, blur)
+    )
+    seam = np.zeros(len(points))
+    for fraction in (0.24, 0.5, 0.76):
+        seam = np.maximum(
+            seam, _band(along, fraction * length - 0.01, fraction * length + 0.01, blur)
+        )
+    seam *= _band(height, 0.42, 0.85, blur / size[:, 1])
+    drop = hi[:, 1] - points[:, 1]  # metres above the sill
+    tyre, rim = np.zeros(len(points)), np.zeros(len(points))
+    for axle in (0.18, 0.82):
+        r = np.hypot(along - axle * length, drop - _WHEEL_RADIUS * 0.8)
+        tyre = np.maximum(tyre, _band(r, -1.0, _WHEEL_RADIUS, blur))
+        rim = np.maximum(rim, _band(r, -1.0, 0.55 * _WHEEL_RADIUS, blur))
+    glass_side = (window * side)[:, None]
+    color = color * (1 - glass_side) + _glass(points, footprint, seed) * glass_side
+    color *= (1 - 0.8 * seam * side)[:, None]
+    wheel = (tyre * side)[:, None]
+    wheel_color = (
+        np.array([0.05, 0.05, 0.06]) * (1 - rim[:, None])
+        + np.array([0.62, 0.63, 0.66]) * rim[:, None]
+    )
+    color = color * (1 - wheel) + wheel_color * wheel
+
+    # Ends: a wide screen above, two lights and a plate below; the +Z end is the front.
+    across = rel[:, 0]
+    screen = _band(height, 0.08, 0.42, blur / size[:, 1]) * _band(
+        across, 0.08, 0.92, blur / size[:, 0]
+    )
+    lights = _band(height, 0.5, 0.62, blur / size[:, 1]) * (
+        _band(across, 0.05, 0.25, blur / size[:, 0]) + _band(across, 0.75, 0.95, blur / size[:, 0])
+    )
+    plate = _band(height, 0.66, 0.76, blur / size[:, 1]) * _band(
+        across, 0.36, 0.64, blur / size[:, 0]
+    )
+    front = normals[:, 2] > 0
+    lamp = np.where(front[:, None], np.array([0.95, 0.93, 0.80]), np.array([0.80, 0.08, 0.06]))
+    for mask, value in ((screen, _glass(points, footprint, seed)), (lights, lamp), (plate, 0.92)):
+        weight = (mask * end)[:, None]
+        color = color * (1 - weight) + value * weight
+    return np.clip(color, 0.0, 1.0)
+
+
+def _glass(points: np.ndarray, footprint: np.ndarray, seed: int) -> np.ndarray:
+    """Dark glass with soft reflections, (N, 3)."""
+    return (
+        np.array([0.10, 0.12, 0.16])
+        * (1.0 + 1.2 * fbm(points, footprint, seed + 39, _FINE[:2]))[:, None]
+    )
 
 
 def pole(points: np.ndarray, footprint: np.ndarray, albedo: np.ndarray, seed: int) -> np.ndarray:
