@@ -1,9 +1,10 @@
 import os
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # a hub call would otherwise retry for ~47 s
-os.environ.setdefault(
-    "OMP_NUM_THREADS", "1"
-)  # one thread per pytest-xdist worker: no oversubscription
+# One thread per pytest-xdist worker, no oversubscription; torch.compile too compiles in the
+# worker (no pool of compile processes to start beside it: 85 -> 77 s for a cold compile test).
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("TORCHINDUCTOR_COMPILE_THREADS", "1")
 
 import pytest
 

@@ -1,7 +1,8 @@
 # The demo: Monodepth2-R18 from scratch on the procedural world (small preset, 320x96), trained
-# on stereo pairs (Monodepth2's "S" mode), a few minutes on a 2-core CPU. Stereo converges in
-# minutes from random weights; monocular training from scratch needs far longer (see the README).
-# Paths are set by `hybrid-depth demo`.
+# on stereo pairs (Monodepth2's "S" mode) for 8 epochs (352 steps, about 5 minutes on a 2-core
+# CPU: what the 10-minute demo affords). Stereo converges in minutes from random weights;
+# monocular training from scratch needs far longer (see the README). Paths are set by
+# `hybrid-depth demo`.
 base: monodepth2_r18
 name: demo
 data:
@@ -19,9 +20,9 @@ model:
   depth_args: {pretrained: false}
   pose_args: {pretrained: false}
 optim:
-  lr: 2.0e-4
-  epochs: 5
-  lr_step_epochs: 4
+  lr: 3.0e-4
+  epochs: 8
+  lr_step_epochs: 6
 trainer:
   accelerator: cpu
   devices: 1

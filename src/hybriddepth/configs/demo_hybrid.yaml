@@ -14,4 +14,6 @@ model:
   init_from: runs/demo_coarse/stage1.safetensors
 optim:
   optimizer: adamw
-  lr: 1.0e-3  # the tiny net needs it; at the baseline's 2e-4 it barely moves in 5 epochs
+  lr: 1.0e-3  # the tiny net needs it; at 2e-4 it barely moves in 5 epochs
+  epochs: 5
+  lr_step_epochs: 4

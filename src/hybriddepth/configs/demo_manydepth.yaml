@@ -14,5 +14,9 @@ model:
   teacher_net: monodepth2_r18
   teacher_args: {pretrained: false}
   teacher_from: runs/demo
+optim:  # as the demo's Monodepth2 row trained before it got 8 epochs
+  lr: 2.0e-4
+  epochs: 5
+  lr_step_epochs: 4
 multi:
   freeze_epoch: 4
