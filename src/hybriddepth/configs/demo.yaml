@@ -22,7 +22,7 @@ model:
 optim:
   lr: 3.0e-4
   epochs: 8
-  lr_step_epochs: 6
+  lr_step_epochs: 8  # no decay: in so short a run the last epochs at 3e-5 lose ground (a1 0.876 against 0.895)
 trainer:
   accelerator: cpu
   devices: 1

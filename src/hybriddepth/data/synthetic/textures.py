@@ -172,7 +172,8 @@ def car(
     height = rel[:, 1]  # 0 at the roof, 1 at the sill
     side = np.abs(normals[:, 0]) > 0.5  # faces along the car (normal across it)
     end = np.abs(normals[:, 2]) > 0.5  # front and back
-    blur = footprint
+    blur = footprint  # metres; divided by the box size where a band is in box units
+    glass = _glass(points, footprint, seed)
 
     # Sides: two windows in the cabin, door seams below them, wheels at both axles.
     along = points[:, 2] - lo[:, 2]
@@ -190,11 +191,11 @@ def car(
     drop = hi[:, 1] - points[:, 1]  # metres above the sill
     tyre, rim = np.zeros(len(points)), np.zeros(len(points))
     for axle in (0.18, 0.82):
-        r = np.hypot(along - axle * length, drop - _WHEEL_RADIUS * 0.8)
+        r = np.hypot(along - axle * length, drop - _WHEEL_RADIUS * 0.8)  # hub 0.8 R up
         tyre = np.maximum(tyre, _band(r, -1.0, _WHEEL_RADIUS, blur))
         rim = np.maximum(rim, _band(r, -1.0, 0.55 * _WHEEL_RADIUS, blur))
     glass_side = (window * side)[:, None]
-    color = color * (1 - glass_side) + _glass(points, footprint, seed) * glass_side
+    color = color * (1 - glass_side) + glass * glass_side
     color *= (1 - 0.8 * seam * side)[:, None]
     wheel = (tyre * side)[:, None]
     wheel_color = (
@@ -216,7 +217,7 @@ def car(
     )
     front = normals[:, 2] > 0
     lamp = np.where(front[:, None], np.array([0.95, 0.93, 0.80]), np.array([0.80, 0.08, 0.06]))
-    for mask, value in ((screen, _glass(points, footprint, seed)), (lights, lamp), (plate, 0.92)):
+    for mask, value in ((screen, glass), (lights, lamp), (plate, 0.92)):
         weight = (mask * end)[:, None]
         color = color * (1 - weight) + value * weight
     return np.clip(color, 0.0, 1.0)
