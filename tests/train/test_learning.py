@@ -2,20 +2,22 @@
 
 A tiny Monodepth2 is trained on stereo pairs (Monodepth2's "S" mode) of the tiny world for six
 epochs at 5e-4, then evaluated on the held-out test drive with the Eigen protocol. Measured (seed
-0, one thread of a 2-core CPU, ~2 min): abs rel 0.488 -> 0.201, a1 0.266 -> 0.726; the tiny
-hybrid (ALIGN concat, 5 epochs at 1e-3) 0.484 -> 0.213. At the tiny preset's 1e-3 the stereo run
-can settle on a degenerate disparity whose loss falls while the depth stays at the untrained level
-(abs rel 0.513 after 8 epochs), depending on float rounding.
+0, one thread of a 2-core CPU, ~2 min): abs rel 0.486 -> 0.229, a1 0.265 -> 0.626; the tiny
+hybrid (ALIGN concat, 5 epochs at 1e-3) 0.488 -> 0.192, a1 0.746 (its heads start at
+``INITIAL_DISPARITY``: from a zero bias it stayed at 0.487 on this seed). At the tiny preset's
+1e-3 the stereo run can settle on a degenerate disparity whose loss falls while the depth stays at
+the untrained level (abs rel 0.513 after 8 epochs), depending on float rounding.
 
 ManyDepth w/ Hybrid-depth (tiny) then trains from that run as its teacher (the reference's
 ``--mono_weights_folder``), on the stereo pair and the previous and next frames (M+S): from
 random weights, monocular pose and depth do not converge in a CPU test's few hundred steps, but
 with a teacher whose depth already makes sense the pose net learns and the multi-frame net with
 it. Measured (3 epochs at 5e-4, teacher and pose frozen for the last, one thread, ~2.5 min):
-multi-frame abs rel 0.486 -> 0.268, a1 0.266 -> 0.512 with the previous frame (about the same
-with a zero cost volume: in so few steps the net does not yet exploit the matching); its teacher
-0.199, having started from the stereo run's 0.201. At 1e-3 the multi-frame a1 ends 0.45-0.51. Training this short is chaotic: thread counts and float rounding move these
-numbers by a few hundredths, hence the margins of the assertions.
+multi-frame abs rel 0.484 -> 0.242 with the previous frame (0.239 with a zero cost volume: in so
+few steps the net does not yet exploit the matching); its teacher 0.223, having started from the
+stereo run's 0.229. At 1e-3 the multi-frame a1 ends 0.45-0.51. Training this short is chaotic:
+thread counts and float rounding move these numbers by a few hundredths, hence the margins of the
+assertions.
 """
 
 from pathlib import Path
