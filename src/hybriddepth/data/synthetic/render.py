@@ -205,11 +205,10 @@ def render_view(
     unit = directions[~solid] / np.linalg.norm(directions[~solid], axis=-1, keepdims=True)
     image[~solid] = textures.sky(unit, scene.noise_seed)
     labels = np.where(hit >= 0, scene.boxes.material[np.maximum(hit, 0)], S.SKY)
-    on_ground = np.zeros_like(solid)
-    on_ground[solid] = hit[solid] == GROUND
-    beyond_kerb = np.zeros_like(solid)
-    beyond_kerb[solid] = np.abs(points[:, 0]) > scene.road_half_width
-    labels[on_ground] = np.where(beyond_kerb[on_ground], S.TERRAIN, S.ROAD)
+    across = np.zeros(hit.shape)  # road-frame X of each hit
+    across[solid] = points[:, 0]
+    ground = hit == GROUND
+    labels[ground] = np.where(np.abs(across[ground]) > scene.road_half_width, S.TERRAIN, S.ROAD)
     return np.clip(image, 0.0, 1.0), np.where(solid, t, np.inf), labels.astype(np.uint8)
 
 
