@@ -131,7 +131,8 @@ def test_label_maps_name_what_each_pixel_sees():
     rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
     points = depth[..., None] * rays @ pose[:3, :3].T + pose[:3, 3]  # road frame
     x = np.abs(points[..., 0][ground])
-    np.testing.assert_array_equal(labels[ground] == S.TERRAIN, x > scene.road_half_width)
+    # grass, and the terrain class, from 5 cm beyond the kerb line
+    np.testing.assert_array_equal(labels[ground] == S.TERRAIN, x > scene.road_half_width + 0.05)
     assert {S.ROAD, S.TERRAIN, S.CAR, S.BUILDING, S.SIDEWALK} <= set(np.unique(labels).tolist())
     lo, hi = scene.boxes.at(1)
     cars = scene.boxes.material == S.CAR

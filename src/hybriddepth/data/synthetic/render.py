@@ -208,7 +208,7 @@ def render_view(
     across = np.zeros(hit.shape)  # road-frame X of each hit
     across[solid] = points[:, 0]
     ground = hit == GROUND
-    labels[ground] = np.where(np.abs(across[ground]) > scene.road_half_width, S.TERRAIN, S.ROAD)
+    labels[ground] = np.where(S.off_road(scene, across[ground]), S.TERRAIN, S.ROAD)
     return np.clip(image, 0.0, 1.0), np.where(solid, t, np.inf), labels.astype(np.uint8)
 
 

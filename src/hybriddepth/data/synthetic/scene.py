@@ -67,6 +67,12 @@ def rotation_y(angle: float) -> np.ndarray:
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
+def off_road(scene: Scene, x: np.ndarray) -> np.ndarray:
+    """Which ground points (road-frame X, metres) are grass, not asphalt: from 5 cm beyond the
+    kerb line (the foot of the kerb stays asphalt). The road texture and the label maps share it."""
+    return np.abs(x) > scene.road_half_width + 0.05
+
+
 def camera_to_road(scene: Scene, frame: int) -> np.ndarray:
     """4x4 pose of rectified camera 0 (camera -> road frame) at ``frame``."""
     pose = np.eye(4)

@@ -97,10 +97,10 @@ def road(points: np.ndarray, footprint: np.ndarray, scene: S.Scene) -> np.ndarra
         paint = np.maximum(paint, line)
     paint *= 0.85 + 0.15 * value_noise(points, 5.0, seed + 3)  # worn paint
     color = color * (1 - paint[:, None]) + np.array([0.92, 0.92, 0.88]) * paint[:, None]
-    off_road = np.abs(x) > scene.road_half_width + 0.05
-    if off_road.any():
-        grass = 1.0 + 1.5 * fbm(points[off_road], footprint[off_road], seed + 11, _FINE)
-        color[off_road] = np.array([0.28, 0.42, 0.18]) * grass[:, None]
+    grassy = S.off_road(scene, x)
+    if grassy.any():
+        grass = 1.0 + 1.5 * fbm(points[grassy], footprint[grassy], seed + 11, _FINE)
+        color[grassy] = np.array([0.28, 0.42, 0.18]) * grass[:, None]
     return color
 
 
