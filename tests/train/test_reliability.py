@@ -9,6 +9,7 @@ import torch
 from lightning.pytorch.callbacks import Callback
 from safetensors.torch import load_file
 
+from hybriddepth.cli import main
 from hybriddepth.config import load_config, under
 from hybriddepth.errors import TrainingError
 from hybriddepth.train.run import train
@@ -102,24 +103,22 @@ def test_non_finite_steps_in_a_row_stop_the_run_with_a_checkpoint(
     assert not checkpoint["optimizer_states"][0]["state"]
 
 
-def _cli(run: Path, world_paths: list[str], *extra: str) -> list[str]:
-    import sys
-
+def _args(run: Path, world_paths: list[str], *extra: str) -> list[str]:
+    """``hybrid-depth train``'s arguments for a 6-epoch tiny run into ``run``."""
     overrides = [
         f"run_dir={run}",
         "optim.epochs=6",
         "data.val_split=",
         "trainer.progress_bar=false",
     ]
-    return [
-        sys.executable,
-        "-m",
-        "hybriddepth.cli",
-        "train",
-        "--config",
-        "tiny",
-        *under(world_paths, [*overrides, *extra]),
-    ]
+    return ["train", "--config", "tiny", *under(world_paths, [*overrides, *extra])]
+
+
+def _cli(run: Path, world_paths: list[str], *extra: str) -> list[str]:
+    """The same run as a process of its own, to be signalled."""
+    import sys
+
+    return [sys.executable, "-m", "hybriddepth.cli", *_args(run, world_paths, *extra)]
 
 
 def _start_and_signal(command: list[str], run: Path, signum: int):
@@ -144,17 +143,14 @@ def _checkpoint(path: Path) -> dict:
 
 def test_a_killed_run_resumes_as_if_it_had_never_stopped(world_paths, tmp_path):
     import signal
-    import subprocess
 
     whole, killed = tmp_path / "whole", tmp_path / "killed"
-    subprocess.run(_cli(whole, world_paths), check=True, capture_output=True, timeout=300)
+    assert main(_args(whole, world_paths)) == 0  # the reference, never stopped, in this process
     code, _ = _start_and_signal(_cli(killed, world_paths), killed, signal.SIGKILL)
     assert code == -signal.SIGKILL
     assert not (killed / "checkpoints/epoch05.ckpt").exists()  # it died mid-run
     resumed_from = _checkpoint(killed / "checkpoints/last.ckpt")["global_step"]
-    subprocess.run(
-        _cli(killed, world_paths, "--resume"), check=True, capture_output=True, timeout=300
-    )
+    assert main(_args(killed, world_paths, "--resume")) == 0
     # the same steps, optimiser state and random draws: the same losses and the same weights
     expected = _losses(whole)
     assert _losses_of(killed / "csv/version_1/metrics.csv") == expected[resumed_from:]
@@ -168,14 +164,13 @@ def test_a_killed_run_resumes_as_if_it_had_never_stopped(world_paths, tmp_path):
 
 def test_sigterm_writes_a_checkpoint_of_the_current_step_before_exiting(world_paths, tmp_path):
     import signal
-    import subprocess
 
     run = tmp_path / "run"
     code, err = _start_and_signal(_cli(run, world_paths), run, signal.SIGTERM)
     assert code == 2 and "stopped by SIGTERM at step" in err and "--resume" in err
     last, first = (_checkpoint(run / f"checkpoints/{n}.ckpt") for n in ("last", "epoch00"))
     assert last["global_step"] >= first["global_step"] > 0
-    subprocess.run(_cli(run, world_paths, "--resume"), check=True, capture_output=True, timeout=300)
+    assert main(_args(run, world_paths, "--resume")) == 0
     assert _checkpoint(run / "checkpoints/last.ckpt")["global_step"] > last["global_step"]
 
 
