@@ -39,8 +39,51 @@ GEOMETRY = ("tests/test_geometry.py", "tests/losses/test_photometric.py")
 LOSSES = ("tests/losses/test_photometric.py",)
 METRICS = ("tests/eval/test_metrics.py", "tests/eval/test_protocol.py")
 MATCHING = ("tests/models/test_matching.py",)
+VFI = ("tests/models/test_ifrnet.py",)
 
 MUTANTS = (
+    Mutant(
+        "flow_warp: flow sign",
+        "geometry.py",
+        "[:2].reshape(1, 2, height, width) + flow",
+        "[:2].reshape(1, 2, height, width) - flow",
+        VFI,
+    ),
+    Mutant(
+        "flow_warp: zero padding instead of the border",
+        "geometry.py",
+        'align_corners=True, padding_mode="border")',
+        'align_corners=True, padding_mode="zeros")',
+        VFI,
+    ),
+    Mutant(
+        "IFRNet: flow scaled by the other axis's factor",
+        "models/ifrnet.py",
+        "[width / inner_w, height / inner_h]",
+        "[height / inner_h, width / inner_w]",
+        VFI,
+    ),
+    Mutant(
+        "IFRNet: merge mask on the wrong frame",
+        "models/ifrnet.py",
+        "mask * flow_warp(img0, flow0) + (1 - mask) * flow_warp(img1, flow1)",
+        "(1 - mask) * flow_warp(img0, flow0) + mask * flow_warp(img1, flow1)",
+        VFI,
+    ),
+    Mutant(
+        "census: gradients into the target",
+        "losses/vfi.py",
+        "neighbourhood_transform(target.mean(dim=1, keepdim=True), patch).detach()",
+        "neighbourhood_transform(target.mean(dim=1, keepdim=True), patch)",
+        VFI,
+    ),
+    Mutant(
+        "VFI losses: one border row too many in the mean",
+        "losses/vfi.py",
+        "pad : x.shape[-2] - pad,",
+        "pad : x.shape[-2] - pad + 1,",
+        VFI,
+    ),
     Mutant(
         "project: grid offset sign",
         "geometry.py",

@@ -31,6 +31,7 @@ __all__ = [
     "PinholeCamera",
     "backproject",
     "disp_to_depth",
+    "flow_warp",
     "post_process_disparity",
     "project",
     "rotation_from_axisangle",
@@ -205,6 +206,28 @@ def warp(source: Tensor, depth: Tensor, T: Tensor, camera: PinholeCamera) -> Ten
     # align_corners=True matches how project() normalises. Monodepth2 omits the flag and so,
     # on PyTorch >= 1.3, samples with False: a half-pixel misregistration we do not reproduce.
     return F.grid_sample(source, grid, padding_mode="border", align_corners=True)
+
+
+def flow_warp(source: Tensor, flow: Tensor) -> Tensor:
+    """Backward warping by optical flow: ``out(u, v) = source(u + flow_x(u, v), v + flow_y(u, v))``.
+
+    Args:
+        source: (B, C, H, W) image or feature map.
+        flow: (B, 2, H, W) displacement in pixels of ``source`` (x right, y down), from each
+            output pixel to where it is read.
+
+    Returns:
+        (B, C, H, W), bilinear; reads outside the image take the nearest border value.
+    """
+    if source.shape[-2:] != flow.shape[-2:]:
+        raise ValueError(
+            f"source {tuple(source.shape)} and flow {tuple(flow.shape)} must share (H, W)"
+        )
+    height, width = flow.shape[-2:]
+    pixels = _pixel_coordinates(height, width, flow)[:2].reshape(1, 2, height, width) + flow
+    size = torch.tensor([width - 1, height - 1], dtype=flow.dtype, device=flow.device)
+    grid = pixels.permute(0, 2, 3, 1) / size.clamp(min=1) * 2.0 - 1.0
+    return F.grid_sample(source, grid, align_corners=True, padding_mode="border")
 
 
 def _pixel_coordinates(height: int, width: int, like: Tensor) -> Tensor:

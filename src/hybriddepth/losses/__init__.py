@@ -1,5 +1,6 @@
 """The losses: Monodepth2's and ManyDepth's self-supervised ones for the fine stage
-(``photometric``), and the ordinal ranking hinges of the coarse stage (``ranking``)."""
+(``photometric``), the ordinal ranking hinges of the coarse stage (``ranking``) and the frame
+interpolator's (``vfi``)."""
 
 from hybriddepth.losses.photometric import (
     ManyDepthLoss,
@@ -16,17 +17,23 @@ from hybriddepth.losses.ranking import (
     intramodal_rank_loss,
     language_rank_loss,
 )
+from hybriddepth.losses.vfi import census_loss, charbonnier, geometry_loss, psnr, vfi_loss
 
 __all__ = [
     "ManyDepthLoss",
     "Monodepth2Loss",
+    "census_loss",
+    "charbonnier",
     "distance_weighted_cosine_loss",
     "edge_aware_smoothness",
+    "geometry_loss",
     "intramodal_rank_loss",
     "language_rank_loss",
     "manydepth_loss",
     "min_reprojection",
     "monodepth2_loss",
     "photometric_error",
+    "psnr",
     "ssim",
+    "vfi_loss",
 ]

@@ -1,4 +1,4 @@
-"""Build networks by name: one factory for depth nets, one for pose nets.
+"""Build networks by name: one factory each for depth, pose and frame-interpolation (VFI) nets.
 
 A registered builder is a plain function returning an ``nn.Module``; its keyword arguments (or
 the ``option_names`` it declares) are the network's configuration, so presets and checkpoints can store ``(name, kwargs)`` and rebuild
@@ -15,7 +15,7 @@ from torch import nn
 
 from hybriddepth.errors import ConfigError
 
-_REGISTRIES: dict[str, dict[str, Callable[..., nn.Module]]] = {"depth": {}, "pose": {}}
+_REGISTRIES: dict[str, dict[str, Callable[..., nn.Module]]] = {"depth": {}, "pose": {}, "vfi": {}}
 
 
 def _register(kind: str) -> Callable[[Callable[..., nn.Module]], Callable[..., nn.Module]]:
@@ -31,6 +31,7 @@ def _register(kind: str) -> Callable[[Callable[..., nn.Module]], Callable[..., n
 
 register_depth_net = _register("depth")
 register_pose_net = _register("pose")
+register_vfi_net = _register("vfi")
 _MULTI_FRAME: set[str] = set()
 
 
@@ -79,7 +80,7 @@ def without_weights(kwargs: dict[str, Any]) -> dict[str, Any]:
 
 
 def create_net(kind: str, name: str, **kwargs: Any) -> nn.Module:
-    """A registered ``kind`` ("depth" or "pose") net, as ``create_depth_net`` / ``create_pose_net``."""
+    """A registered ``kind`` ("depth", "pose" or "vfi") net, as ``create_depth_net`` ..."""
     return _create(kind, name, kwargs)
 
 
@@ -93,9 +94,24 @@ def create_pose_net(name: str, **kwargs: Any) -> nn.Module:
     return _create("pose", name, kwargs)
 
 
+def create_vfi_net(name: str, **kwargs: Any) -> nn.Module:
+    """A registered frame interpolator: two [0, 1] frames and a time -> the frame between
+    (``hybriddepth.models.ifrnet``)."""
+    return _create("vfi", name, kwargs)
+
+
+def list_nets(kind: str) -> list[str]:
+    """The registered nets of ``kind``."""
+    return sorted(_REGISTRIES[kind])
+
+
 def list_depth_nets() -> list[str]:
-    return sorted(_REGISTRIES["depth"])
+    return list_nets("depth")
 
 
 def list_pose_nets() -> list[str]:
-    return sorted(_REGISTRIES["pose"])
+    return list_nets("pose")
+
+
+def list_vfi_nets() -> list[str]:
+    return list_nets("vfi")
