@@ -26,7 +26,7 @@ from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
 from hybriddepth.errors import CheckpointError, ConfigError
 from hybriddepth.files import atomic_write
 from hybriddepth.models import create_net, is_multi_frame, without_weights
-from hybriddepth.models.registry import list_depth_nets, list_pose_nets
+from hybriddepth.models.registry import list_nets
 from hybriddepth.models.weights import check_finite, shapes, state_mismatch
 
 FORMAT = "hybriddepth/2"
@@ -34,8 +34,9 @@ FORMAT_V1 = "hybriddepth/1"  # before cards: kind, name, kwargs and the rest as 
 STAGE1_FORMAT = "hybriddepth-stage1/1"
 DEPTH_FILE, POSE_FILE = "depth_net.safetensors", "pose_net.safetensors"
 TEACHER_FILE = "teacher_net.safetensors"  # a multi-frame run's single-frame teacher
+VFI_FILE = "vfi_net.safetensors"  # a frame interpolator (hybrid-depth train-vfi)
 STAGE1_FILE = "stage1.safetensors"  # beside it, stage1.json says what it holds
-KINDS = ("depth", "pose")
+KINDS = ("depth", "pose", "vfi")
 SCALES = ("metric", "relative")  # metric: stereo-trained, depth x5.4 in metres (Monodepth2's S)
 STAGES = ("coarse", "fine")  # coarse: a stage-1 file (towers only); fine: a trained net
 
@@ -159,7 +160,7 @@ def card_problem(data: dict[str, Any]) -> str | None:
         test, expected = _FIELD_TESTS[key]
         if not test(value):
             return f"network card field {key!r} is {value!r}, expected {expected}"
-    names = list_depth_nets() if data["kind"] == "depth" else list_pose_nets()
+    names = list_nets(data["kind"])
     if data["name"] not in names:
         return (
             f"network card field 'name': no {data['kind']} net {data['name']!r} is registered "
@@ -310,11 +311,14 @@ def load_network_into(net: nn.Module, path: str | Path, kind: str, name: str) ->
     return card
 
 
+_RUN_FILES = {"depth": DEPTH_FILE, "pose": POSE_FILE, "vfi": VFI_FILE}
+
+
 def resolve_network_file(checkpoint: str | Path, kind: str = "depth") -> Path:
     """A network file from a path that is one, or a run directory holding one."""
     checkpoint = Path(checkpoint)
     if checkpoint.is_dir():
-        candidate = checkpoint / (DEPTH_FILE if kind == "depth" else POSE_FILE)
+        candidate = checkpoint / _RUN_FILES[kind]
         if not candidate.is_file():
             raise CheckpointError(
                 f"{checkpoint}: run directory without {candidate.name}; has training finished?"
@@ -325,8 +329,8 @@ def resolve_network_file(checkpoint: str | Path, kind: str = "depth") -> Path:
     if checkpoint.suffix == ".ckpt":
         raise CheckpointError(
             f"{checkpoint}: a Lightning training checkpoint (for resuming); pass the run "
-            f"directory or its {DEPTH_FILE if kind == 'depth' else POSE_FILE} (exported from the "
-            "checkpoint at every epoch end)"
+            f"directory or its {_RUN_FILES[kind]} (exported from the checkpoint at every epoch "
+            "end)"
         )
     if checkpoint.suffix == ".onnx":
         raise CheckpointError(

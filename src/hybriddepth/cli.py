@@ -407,16 +407,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     imports = sub.add_parser(
         "import-weights",
-        help="a published model (Monodepth2's, ManyDepth's, the Hybrid-depth authors') as a run directory",
+        help="a published model (Monodepth2's, ManyDepth's, the Hybrid-depth authors', "
+        "Mono-ViFI's interpolator) as a run directory",
     )
     imports.add_argument(
         "--format",
         required=True,
         help="monodepth2 | manydepth | hybrid-depth-authors (weights folders) | "
-        "hybrid-depth-authors-stage1 "
-        "(their stage1.ckpt)",
+        "hybrid-depth-authors-stage1 (their stage1.ckpt) | mono-vifi-vfi (an IFRNet .pth)",
     )
-    imports.add_argument("source", help="the published weights folder (or the stage-1 file)")
+    imports.add_argument("source", help="the published weights folder (or the one file)")
     imports.add_argument("--out", required=True, help="a new folder: the run directory to write")
     imports.set_defaults(func=_cmd_import_weights)
 

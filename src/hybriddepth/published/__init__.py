@@ -19,6 +19,7 @@ from hybriddepth.checkpoint import (
     POSE_FILE,
     STAGE1_FILE,
     TEACHER_FILE,
+    VFI_FILE,
     NetworkCard,
     atomic_write,
     save_network,
@@ -32,15 +33,26 @@ from hybriddepth.published.formats import (
     read_authors,
     read_authors_stage1,
     read_manydepth,
+    read_mono_vifi_vfi,
     read_monodepth2,
 )
 
-FORMATS = ("monodepth2", "manydepth", "hybrid-depth-authors", "hybrid-depth-authors-stage1")
+FORMATS = (
+    "monodepth2",
+    "manydepth",
+    "hybrid-depth-authors",
+    "hybrid-depth-authors-stage1",
+    "mono-vifi-vfi",
+)
 IMPORTED_FILE = "IMPORTED.md"
 _FOLDER_FORMATS = {
     "monodepth2": read_monodepth2,
     "manydepth": read_manydepth,
     "hybrid-depth-authors": read_authors,
+}
+_FILE_FORMATS = {  # what each reads
+    "hybrid-depth-authors-stage1": "the stage1.ckpt",
+    "mono-vifi-vfi": "an interpolator file (IFRNet_L_KITTI.pth ...)",
 }
 
 
@@ -59,8 +71,10 @@ def import_weights(format: str, source: str | os.PathLike, out: str | os.PathLik
     source, out = Path(source), Path(out)
     if format in _FOLDER_FORMATS and not source.is_dir():
         raise CheckpointError(f"{source}: not a folder; --format {format} reads a weights folder")
-    if format not in _FOLDER_FORMATS and not source.is_file():
-        raise CheckpointError(f"{source}: not a file; --format {format} reads the stage1.ckpt")
+    if format in _FILE_FORMATS and not source.is_file():
+        raise CheckpointError(
+            f"{source}: not a file; --format {format} reads {_FILE_FORMATS[format]}"
+        )
     out_folder(out, empty=True)
     if format in _FOLDER_FORMATS:
         imported = _FOLDER_FORMATS[format](source)
@@ -75,6 +89,12 @@ def import_weights(format: str, source: str | os.PathLike, out: str | os.PathLik
             summary.append(f"{POSE_FILE}: {pose.name} {pose.options}")
         if teacher:
             summary.append(f"{TEACHER_FILE}: {teacher.name} (the single-frame teacher)")
+    elif format == "mono-vifi-vfi":
+        (name, options, net), height, width, dropped = read_mono_vifi_vfi(source)
+        card = NetworkCard("vfi", name, options, height=height, width=width)
+        written = [save_network(out / VFI_FILE, net, card)]
+        files = [source]
+        summary = [f"{VFI_FILE}: {name}, trained at {width}x{height}"]
     else:
         (name, options, net), dropped, config = read_authors_stage1(source)
         modules = net.stage1_modules()

@@ -14,6 +14,10 @@
   ``monodepth2_hybrid_authors`` preset's net with the file's number of tokens.
 - ``hybrid-depth-authors-stage1``: the authors' Lightning ``stage1.ckpt`` (``model.*``), as a
   stage-1 file of the ``coarse_authors`` preset's net, for ``model.init_from``.
+- ``mono-vifi-vfi``: one of Mono-ViFI's interpolator files (``IFRNet_L_KITTI.pth`` ...: the
+  state dict under ``"VFI"``, beside ``height``, ``width``, ``vfi_scale`` and training counters),
+  or a plain IFRNet state dict (the Vimeo90K weights Mono-ViFI starts from); the size (S or L)
+  is read from the stem's shape.
 
 The facts (file contents, which tensors their forward uses) come from the published code and
 the authors' files' key listings; no published code is imported.
@@ -354,6 +358,46 @@ def read_authors_stage1(path: Path) -> tuple[ImportedNet, dict[str, str], Any]:
         part = {k.partition(".")[2]: v for k, v in state.items() if k.partition(".")[0] == group}
         load_state(module, part, str(path), f"the {group} of a {config.model.depth_net}")
     return ImportedNet(config.model.depth_net, options, net), dropped, config
+
+
+# Mono-ViFI's interpolators, told apart by their first convolution (out, in, k, k)
+VFI_STEMS = {(24, 3, 3, 3): ("ifrnet_s", "small"), (64, 3, 7, 7): ("ifrnet_l", "large")}
+VFI_STEM = "encoder.pyramid1.0.0.weight"
+MONO_VIFI_VFI = KeyMap(renames=((r"(encoder|decoder[1-4])\..+", r"\g<0>"),))
+MONO_VIFI_SIZE = (192, 640)  # what its KITTI interpolators were trained at
+
+
+def read_mono_vifi_vfi(path: Path) -> tuple[ImportedNet, int, int, dict[str, str]]:
+    """A Mono-ViFI interpolator file as our IFRNet of its size, with its training size (the
+    file's ``height`` / ``width``, else Mono-ViFI's 640x192) and the entries not imported."""
+    data = read_torch_file(path)
+    if isinstance(data.get("VFI"), dict):
+        values, source = {k: v for k, v in data.items() if k != "VFI"}, dict(data["VFI"])
+    else:
+        values = {k: v for k, v in data.items() if not isinstance(v, torch.Tensor)}
+        source = {k: v for k, v in data.items() if isinstance(v, torch.Tensor)}
+    stem = source.get(VFI_STEM)
+    if not isinstance(stem, torch.Tensor) or tuple(stem.shape) not in VFI_STEMS:
+        found = tuple(stem.shape) if isinstance(stem, torch.Tensor) else None
+        raise CheckpointError(
+            f"{path}: {VFI_STEM} is {found}, not IFRNet-S's (24, 3, 3, 3) or IFRNet-L's "
+            "(64, 3, 7, 7): not a Mono-ViFI interpolator file; check --format"
+        )
+    name, scale = VFI_STEMS[tuple(stem.shape)]
+    if values.get("vfi_scale", scale) != scale:
+        raise CheckpointError(
+            f"{path}: says vfi_scale {values['vfi_scale']!r}, but its tensors are IFRNet-{scale}'s"
+        )
+    height, width = values.get("height", MONO_VIFI_SIZE[0]), values.get("width", MONO_VIFI_SIZE[1])
+    if not (is_int(height) and is_int(width) and height > 0 and width > 0):
+        raise CheckpointError(f"{path}: height {height!r} and width {width!r}: not a size")
+    dropped = {
+        f"vfi: {k}": "a training record beside the weights (epoch, step, optimiser, schedule)"
+        for k in values
+        if k not in ("height", "width", "vfi_scale")
+    }
+    net = _load(MONO_VIFI_VFI, source, "vfi", name, {}, str(path), dropped)
+    return net, height, width, dropped
 
 
 # Monodepth2's, ManyDepth's and the authors' disp_to_depth(0.1, 100)
