@@ -10,16 +10,18 @@ import yaml
 from hybriddepth.config import (
     CoarseConfig,
     RunConfig,
+    VFIConfig,
     coarse_run_name,
     config_from_dict,
     config_to_dict,
     list_presets,
     load_config,
     parse_override,
+    preset_stage,
     save_config,
 )
 from hybriddepth.errors import ConfigError
-from hybriddepth.models import list_depth_nets, list_pose_nets
+from hybriddepth.models import list_depth_nets, list_pose_nets, list_vfi_nets
 
 
 def _write(path, text):
@@ -33,8 +35,15 @@ def test_the_documented_presets_ship():
     )
 
 
-COARSE_PRESETS = [p for p in list_presets() if "coarse" in p]
-FINE_PRESETS = [p for p in list_presets() if p not in COARSE_PRESETS]
+COARSE_PRESETS = [p for p in list_presets() if preset_stage(p) == "coarse"]
+VFI_PRESETS = [p for p in list_presets() if preset_stage(p) == "vfi"]
+FINE_PRESETS = [p for p in list_presets() if preset_stage(p) == "fine"]
+
+
+def test_every_preset_is_of_one_stage_and_the_coarse_ones_say_so_in_their_name():
+    assert sorted(COARSE_PRESETS + VFI_PRESETS + FINE_PRESETS) == list_presets()
+    assert COARSE_PRESETS == [p for p in list_presets() if "coarse" in p]
+    assert VFI_PRESETS == ["vfi_ifrnet_l", "vfi_ifrnet_s", "vfi_tiny"]
 
 
 @pytest.mark.parametrize("preset", FINE_PRESETS)
@@ -44,6 +53,26 @@ def test_every_fine_preset_loads_and_names_registered_nets(preset):
     assert config.name == preset
     assert config.model.depth_net in list_depth_nets()
     assert config.model.pose_net in list_pose_nets()
+
+
+@pytest.mark.parametrize("preset", VFI_PRESETS)
+def test_every_vfi_preset_loads_and_names_a_registered_interpolator(preset):
+    config = load_config(preset, kind=VFIConfig)
+    assert config.name == preset and config.stage == "vfi"
+    assert config.model.vfi_net in list_vfi_nets()
+
+
+def test_the_ifrnet_presets_train_as_mono_vifis_configs_say():
+    """configs/vfi/IFRNet_{L,S}_KITTI.txt and options.py: AdamW 1e-4 (decay 0.01) to 1e-5 by a
+    per-step cosine, 150 epochs, batch 16, 640x192 cropped to 576x160, gradient norm 5."""
+    for preset, net in (("vfi_ifrnet_l", "ifrnet_l"), ("vfi_ifrnet_s", "ifrnet_s")):
+        config = load_config(preset, kind=VFIConfig)
+        optim, data = config.optim, config.data
+        assert config.model.vfi_net == net
+        assert (optim.optimizer, optim.lr, optim.weight_decay) == ("adamw", 1e-4, 1e-2)
+        assert (optim.scheduler, optim.cosine_min_lr, optim.epochs) == ("cosine", 1e-5, 150)
+        assert (data.height, data.width, data.crop, data.batch_size) == (192, 640, [160, 576], 16)
+        assert config.trainer.gradient_clip_val == 5.0
 
 
 @pytest.mark.parametrize("preset", COARSE_PRESETS)

@@ -58,6 +58,14 @@ def _cmd_coarse(args: argparse.Namespace) -> None:
     )
 
 
+def _cmd_train_vfi(args: argparse.Namespace) -> None:
+    from hybriddepth.config import VFIConfig, load_config
+    from hybriddepth.train.vfi import train_vfi
+
+    run_dir = train_vfi(load_config(args.config, args.overrides, VFIConfig), resume=args.resume)
+    print(f"run directory: {run_dir}; its interpolator: {run_dir / 'vfi_net.safetensors'}")
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> None:
     from hybriddepth.eval import evaluate_checkpoint, format_metrics_table
 
@@ -292,6 +300,12 @@ def build_parser() -> argparse.ArgumentParser:
     for name, func, what, example in (
         ("coarse", _cmd_coarse, "stage 1: rank lane patches against depth prompts", "coarse"),
         ("train", _cmd_train, "self-supervised depth training (Lightning)", "monodepth2_r18"),
+        (
+            "train-vfi",
+            _cmd_train_vfi,
+            "train a frame interpolator (Mono-ViFI's IFRNet) on a video's triplets",
+            "vfi_ifrnet_l",
+        ),
     ):
         run = sub.add_parser(name, help=what)
         run.add_argument(

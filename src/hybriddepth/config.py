@@ -73,11 +73,12 @@ class OptimConfig:
     lr: float = 1e-4  # the rate (onecycle: its peak)
     weight_decay: float = 0.0  # (decoupled for adamw; the paper presets take PyTorch's 1e-2)
     epochs: int = 20
-    scheduler: str = "step"  # step (StepLR per epoch) | onecycle (OneCycleLR per step)
+    scheduler: str = "step"  # step (StepLR per epoch) | onecycle | cosine (per step)
     lr_step_epochs: int = 15  # StepLR step size in epochs
     lr_gamma: float = 0.1  # StepLR decay factor
     onecycle_div_factor: float = 25.0  # OneCycleLR: the start rate is lr / this
     onecycle_final_div_factor: float = 1e4  # OneCycleLR: the last rate is the start / this
+    cosine_min_lr: float = 0.0  # cosine: the rate it anneals to at the last step
 
 
 @dataclass
@@ -197,6 +198,60 @@ class CoarseConfig(_Run):
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
 
 
+@dataclass
+class VFIDataConfig:
+    data_path: str = "kitti_data"  # KITTI raw root
+    train_split: str = "eigen_zhou/train"  # its lines' frames with both neighbours: triplets
+    val_split: str = "eigen_zhou/val"  # held-out triplets for PSNR; "" skips validation
+    height: int = 192  # frames are resized to this ...
+    width: int = 640
+    crop: list[int] = field(default_factory=lambda: [160, 576])  # ... then cropped (H, W) to train
+    channel_flip_prob: float = 0.5  # training augmentation: RGB -> BGR
+    vertical_flip_prob: float = 0.3
+    horizontal_flip_prob: float = 0.5
+    time_reversal_prob: float = 0.5  # the outer frames swapped
+    batch_size: int = 16  # per device
+    num_workers: int = 4
+    img_ext: str | None = None  # png | jpg | None to detect
+
+
+@dataclass
+class VFIModelConfig:
+    vfi_net: str = "ifrnet_l"  # a registered interpolator (hybriddepth.models.list_vfi_nets())
+    vfi_args: dict[str, Any] = field(default_factory=dict)  # its options
+    init_from: str | None = None  # a vfi_net.safetensors (or run) to start from
+
+
+@dataclass
+class VFILossConfig:
+    census_weight: float = 1.0  # the 7x7 census term beside the Charbonnier one
+    geometry_weight: float = 0.01  # the decoders' feature estimates against the true frame's
+
+
+@dataclass
+class VFIConfig(_Run):
+    """The frame interpolator's training (``hybrid-depth train-vfi``): triplets of a video."""
+
+    stage: str = "vfi"
+    name: str = "vfi"
+    run_dir: str | None = None
+    seed: int = 1234
+    data: VFIDataConfig = field(default_factory=VFIDataConfig)
+    model: VFIModelConfig = field(default_factory=VFIModelConfig)
+    loss: VFILossConfig = field(default_factory=VFILossConfig)
+    optim: OptimConfig = field(
+        default_factory=lambda: OptimConfig(
+            optimizer="adamw",
+            lr=1e-4,
+            weight_decay=1e-2,
+            epochs=150,
+            scheduler="cosine",
+            cosine_min_lr=1e-5,
+        )
+    )
+    trainer: TrainerConfig = field(default_factory=lambda: TrainerConfig(gradient_clip_val=5.0))
+
+
 def coarse_run_name(init_from: str | None) -> str | None:
     """The coarse run a fine config starts from, when ``model.init_from`` is the conventional
     ``runs/<name>/stage1.safetensors`` (``<name>`` then also names the coarse preset)."""
@@ -204,7 +259,11 @@ def coarse_run_name(init_from: str | None) -> str | None:
     return match[1] if match else None
 
 
-_STAGE_COMMANDS = {"fine": "hybrid-depth train", "coarse": "hybrid-depth coarse"}
+_STAGE_COMMANDS = {
+    "fine": "hybrid-depth train",
+    "coarse": "hybrid-depth coarse",
+    "vfi": "hybrid-depth train-vfi",
+}
 
 
 def list_presets() -> list[str]:
@@ -213,6 +272,11 @@ def list_presets() -> list[str]:
         for p in resources.files("hybriddepth.configs").iterdir()
         if p.name.endswith(".yaml")
     )
+
+
+def preset_stage(name_or_path: str) -> str:
+    """The stage a preset configures: "fine" (``hybrid-depth train``), "coarse" or "vfi"."""
+    return _read_yaml(_preset_path(name_or_path)).get("stage", "fine")
 
 
 def _preset_path(name_or_path: str) -> Path:

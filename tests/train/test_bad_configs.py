@@ -102,6 +102,47 @@ config_case(
 )(lambda tmp, env: cli("coarse", "--config", "tiny"))
 
 config_case(
+    "vfi-config-to-train",
+    2,
+    r"^hybrid-depth train: error: vfi_tiny: 'vfi' config given to hybrid-depth train; "
+    r"run it with hybrid-depth train-vfi",
+)(lambda tmp, env: cli("train", "--config", "vfi_tiny"))
+
+config_case(
+    "fine-config-to-train-vfi",
+    2,
+    r"^hybrid-depth train-vfi: error: tiny: 'fine' config given to hybrid-depth train-vfi; "
+    r"run it with hybrid-depth train",
+)(lambda tmp, env: cli("train-vfi", "--config", "tiny"))
+
+
+def _vfi_setup(*overrides: str) -> None:
+    """The interpolator's task and its data, built from the tiny preset on the world."""
+    from hybriddepth.config import VFIConfig, config_to_dict
+    from hybriddepth.train.vfi import TripletDataModule, VFITask
+
+    config = load_config("vfi_tiny", list(overrides), VFIConfig)
+    VFITask(config_to_dict(config))
+    TripletDataModule(config.data).setup("fit")
+
+
+for _key, _value, _pattern in (
+    ("data.crop", "[96,160]", r"data\.crop=\[96, 160\]: a crop within the 64x192 frames"),
+    ("data.time_reversal_prob", "1.5", r"data\.time_reversal_prob=1\.5: give a probability"),
+    ("loss.census_weight", "-1", r"loss\.census_weight=-1\.0: give 0 or more"),
+    ("model.vfi_net", "ifrnet_xl", r"unknown vfi net 'ifrnet_xl'; registered: ifrnet_l, ifrnet_s"),
+    ("model.vfi_args", "{scale: 2}", r"vfi net 'ifrnet_tiny' has no option\(s\) \['scale'\]"),
+):
+    config_case(f"vfi-{_key}", (ConfigError,), _pattern)(
+        lambda tmp, env, key=_key, value=_value: _vfi_setup(
+            f"data.data_path={env.world / 'kitti'}",
+            f"data.train_split={env.world / 'splits/synthetic/train_files.txt'}",
+            f"data.val_split={env.world / 'splits/synthetic/val_files.txt'}",
+            f"{key}={value}",
+        )
+    )
+
+config_case(
     "cli-unknown-key",
     2,
     r"^hybrid-depth train: error: unknown config key\(s\) \['trainer\.max_step'\]",
@@ -305,8 +346,14 @@ for key, value, pattern in (
 config_case(
     "unknown-scheduler",
     ConfigError,
-    r"optim\.scheduler='cosine': choose one of \('step', 'onecycle'\)",
-)(lambda tmp, env: task("tiny", "optim.scheduler=cosine"))
+    r"optim\.scheduler='linear': choose one of \('step', 'onecycle', 'cosine'\)",
+)(lambda tmp, env: task("tiny", "optim.scheduler=linear"))
+
+config_case(
+    "cosine-floor-above-the-rate",
+    ConfigError,
+    r"optim\.cosine_min_lr=0\.01: give 0 \.\. optim\.lr",
+)(lambda tmp, env: task("tiny", "optim.scheduler=cosine", "optim.cosine_min_lr=1e-2"))
 
 config_case(
     "onecycle-div-factor",
@@ -330,6 +377,12 @@ config_case(
     r"optim\.scheduler=onecycle runs over the whole run's steps: it takes no optimiser restart "
     r"at the freeze; set multi\.restart_optimizer_at_freeze=false",
 )(lambda tmp, env: task("manydepth_tiny", "optim.scheduler=onecycle", cls=MultiFrameDepthTask))
+
+config_case(
+    "cosine-with-optimiser-restart",
+    ConfigError,
+    r"optim\.scheduler=cosine runs over the whole run's steps",
+)(lambda tmp, env: task("manydepth_tiny", "optim.scheduler=cosine", cls=MultiFrameDepthTask))
 
 
 def _coarse_setup(*overrides: str) -> None:

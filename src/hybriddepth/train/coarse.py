@@ -39,7 +39,7 @@ from hybriddepth.models.coarse import (
 )
 from hybriddepth.train.data import make_loader
 from hybriddepth.train.run import fit, make_trainer, record_run, start_run
-from hybriddepth.train.task import build_optimizers, check_optim, log_losses, one_cycle_steps
+from hybriddepth.train.task import build_optimizers, check_optim, log_losses, schedule_steps
 from hybriddepth.viz import plot_similarity_matrix
 
 INTRAMODAL_VARIANTS = ("two_view", "authors")
@@ -217,7 +217,7 @@ class CoarseDepthTask(L.LightningModule):
 
     def configure_optimizers(self):
         return build_optimizers(
-            self.model.parameters(), self.config.optim, total_steps=one_cycle_steps(self)
+            self.model.parameters(), self.config.optim, total_steps=schedule_steps(self)
         )
 
 

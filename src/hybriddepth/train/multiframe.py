@@ -42,7 +42,12 @@ from hybriddepth.models.matching import (
     lookup_poses,
     matching_mask,
 )
-from hybriddepth.train.task import SelfSupervisedDepthTask, build_optimizers, one_cycle_steps
+from hybriddepth.train.task import (
+    PER_STEP_SCHEDULERS,
+    SelfSupervisedDepthTask,
+    build_optimizers,
+    schedule_steps,
+)
 
 LOSS_KEYS = (
     "loss",
@@ -84,10 +89,11 @@ class MultiFrameDepthTask(SelfSupervisedDepthTask):
                 raise ConfigError(f"multi.{name}={getattr(multi, name)}: give a probability")
         if multi.static_camera_prob + multi.zero_pose_prob > 1.0:
             raise ConfigError("multi.static_camera_prob + multi.zero_pose_prob must be at most 1")
-        if multi.restart_optimizer_at_freeze and self.config.optim.scheduler == "onecycle":
+        scheduler = self.config.optim.scheduler
+        if multi.restart_optimizer_at_freeze and scheduler in PER_STEP_SCHEDULERS:
             raise ConfigError(
-                "optim.scheduler=onecycle runs over the whole run's steps: it takes no optimiser "
-                "restart at the freeze; set multi.restart_optimizer_at_freeze=false"
+                f"optim.scheduler={scheduler} runs over the whole run's steps: it takes no "
+                "optimiser restart at the freeze; set multi.restart_optimizer_at_freeze=false"
             )
         if multi.freeze_epoch < 0:
             raise ConfigError(f"multi.freeze_epoch={multi.freeze_epoch}: give an epoch >= 0")
@@ -166,9 +172,7 @@ class MultiFrameDepthTask(SelfSupervisedDepthTask):
     def configure_optimizers(self):
         multi = self.config.multi
         restart = multi.freeze_epoch if multi.restart_optimizer_at_freeze else None
-        return build_optimizers(
-            self.parameters(), self.config.optim, restart, one_cycle_steps(self)
-        )
+        return build_optimizers(self.parameters(), self.config.optim, restart, schedule_steps(self))
 
     def _lookups(
         self, batch: dict[str, Any], first_pose: torch.Tensor

@@ -21,7 +21,8 @@ from hybriddepth.train.data import dataset_frame_ids
 from hybriddepth.viz import colorize_disparity
 
 OPTIMIZERS = {"adam": torch.optim.Adam, "adamw": torch.optim.AdamW}
-SCHEDULERS = ("step", "onecycle")
+SCHEDULERS = ("step", "onecycle", "cosine")
+PER_STEP_SCHEDULERS = ("onecycle", "cosine")  # they span the run's optimiser steps
 LOSS_KEYS = ("loss", "photometric", "smoothness", "automask_fraction")
 
 
@@ -165,7 +166,7 @@ class SelfSupervisedDepthTask(L.LightningModule):
 
     def configure_optimizers(self):
         return build_optimizers(
-            self.parameters(), self.config.optim, total_steps=one_cycle_steps(self)
+            self.parameters(), self.config.optim, total_steps=schedule_steps(self)
         )
 
 
@@ -206,13 +207,15 @@ def check_optim(optim: OptimConfig) -> None:
         ("lr_gamma", lambda v: 0 < v <= 1, "a factor in (0, 1]"),
         ("onecycle_div_factor", lambda v: v >= 1, "a factor of 1 or more"),
         ("onecycle_final_div_factor", lambda v: v >= 1, "a factor of 1 or more"),
+        ("cosine_min_lr", lambda v: 0 <= v <= optim.lr, "0 .. optim.lr"),
     ):
         check_number(f"optim.{key}", getattr(optim, key), ok, want)
 
 
-def one_cycle_steps(task: L.LightningModule) -> int | None:
-    """The optimiser steps of the whole run, which a OneCycle schedule spans (None otherwise)."""
-    if task.config.optim.scheduler != "onecycle":
+def schedule_steps(task: L.LightningModule) -> int | None:
+    """The optimiser steps of the whole run, which a OneCycle or cosine schedule spans (None
+    for the step schedule)."""
+    if task.config.optim.scheduler not in PER_STEP_SCHEDULERS:
         return None
     return int(task.trainer.estimated_stepping_batches)
 
@@ -225,20 +228,26 @@ def build_optimizers(
 ) -> dict[str, Any]:
     """The configured optimiser (checked by ``check_optim`` when the task was built) over the
     trainable ``parameters``, with its schedule: StepLR per epoch, or with ``restart_epoch`` the
-    step schedule started again from the full rate at that epoch; or OneCycleLR per step over
-    ``total_steps`` (cosine, momentum cycled 0.85-0.95, PyTorch's defaults)."""
+    step schedule started again from the full rate at that epoch; or per step over
+    ``total_steps`` OneCycleLR (cosine, momentum cycled 0.85-0.95, PyTorch's defaults) or a
+    cosine annealing from ``lr`` to ``cosine_min_lr``."""
     trainable = [p for p in parameters if p.requires_grad]
     optimizer = OPTIMIZERS[optim.optimizer](trainable, lr=optim.lr, weight_decay=optim.weight_decay)
-    if optim.scheduler == "onecycle":
+    if optim.scheduler in PER_STEP_SCHEDULERS:
         if restart_epoch is not None or not total_steps:
-            raise ValueError("a OneCycle schedule needs total_steps and takes no restart_epoch")
-        scheduler = torch.optim.lr_scheduler.OneCycleLR(
-            optimizer,
-            max_lr=optim.lr,
-            total_steps=total_steps,
-            div_factor=optim.onecycle_div_factor,
-            final_div_factor=optim.onecycle_final_div_factor,
-        )
+            raise ValueError(f"a {optim.scheduler} schedule needs total_steps, no restart_epoch")
+        if optim.scheduler == "onecycle":
+            scheduler = torch.optim.lr_scheduler.OneCycleLR(
+                optimizer,
+                max_lr=optim.lr,
+                total_steps=total_steps,
+                div_factor=optim.onecycle_div_factor,
+                final_div_factor=optim.onecycle_final_div_factor,
+            )
+        else:
+            scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
+                optimizer, T_max=total_steps, eta_min=optim.cosine_min_lr
+            )
         return {
             "optimizer": optimizer,
             "lr_scheduler": {"scheduler": scheduler, "interval": "step"},
