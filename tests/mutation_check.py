@@ -39,9 +39,37 @@ GEOMETRY = ("tests/test_geometry.py", "tests/losses/test_photometric.py")
 LOSSES = ("tests/losses/test_photometric.py",)
 METRICS = ("tests/eval/test_metrics.py", "tests/eval/test_protocol.py")
 MATCHING = ("tests/models/test_matching.py",)
-VFI = ("tests/models/test_ifrnet.py",)
+VFI = ("tests/models/test_ifrnet.py", "tests/models/test_vfi_fusion.py")
 
 MUTANTS = (
+    Mutant(
+        "VFI fusion: neighbours blended by the wrong weight",
+        "models/vfi_fusion.py",
+        "blend = weight * sides[0] + (1 - weight) * sides[1]",
+        "blend = (1 - weight) * sides[0] + weight * sides[1]",
+        VFI,
+    ),
+    Mutant(
+        "VFI fusion: a flow resized with the other axis's factor",
+        "models/vfi_fusion.py",
+        "[size[1] / width, size[0] / height]",
+        "[size[0] / height, size[1] / width]",
+        VFI,
+    ),
+    Mutant(
+        "flow embedding: cosine before sine",
+        "models/vfi_fusion.py",
+        "parts += [torch.sin(flow * 2.0**k), torch.cos(flow * 2.0**k)]",
+        "parts += [torch.cos(flow * 2.0**k), torch.sin(flow * 2.0**k)]",
+        VFI,
+    ),
+    Mutant(
+        "depth consistency: beta's sign",
+        "losses/consistency.py",
+        "return (squares - beta * mean**2).mean()",
+        "return (squares + beta * mean**2).mean()",
+        ("tests/losses/test_consistency.py",),
+    ),
     Mutant(
         "flow_warp: flow sign",
         "geometry.py",

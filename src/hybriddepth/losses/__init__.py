@@ -1,7 +1,8 @@
 """The losses: Monodepth2's and ManyDepth's self-supervised ones for the fine stage
-(``photometric``), the ordinal ranking hinges of the coarse stage (``ranking``) and the frame
-interpolator's (``vfi``)."""
+(``photometric``), the ordinal ranking hinges of the coarse stage (``ranking``), the frame
+interpolator's (``vfi``) and Mono-ViFI's depth consistency (``consistency``)."""
 
+from hybriddepth.losses.consistency import log_depth_consistency
 from hybriddepth.losses.photometric import (
     ManyDepthLoss,
     Monodepth2Loss,
@@ -29,6 +30,7 @@ __all__ = [
     "geometry_loss",
     "intramodal_rank_loss",
     "language_rank_loss",
+    "log_depth_consistency",
     "manydepth_loss",
     "min_reprojection",
     "monodepth2_loss",
