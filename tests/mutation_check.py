@@ -40,8 +40,37 @@ LOSSES = ("tests/losses/test_photometric.py",)
 METRICS = ("tests/eval/test_metrics.py", "tests/eval/test_protocol.py")
 MATCHING = ("tests/models/test_matching.py",)
 VFI = ("tests/models/test_ifrnet.py", "tests/models/test_vfi_fusion.py")
+AFFINE = ("tests/test_affine_views.py",)
 
 MUTANTS = (
+    Mutant(
+        "affine view: the zoom about the pixel corner",
+        "affine_views.py",
+        "[[r, 0, (r - 1) / 2], [0, r, (r - 1) / 2], [0, 0, 1]]",
+        "[[r, 0, 0], [0, r, 0], [0, 0, 1]]",
+        AFFINE,
+    ),
+    Mutant(
+        "affine view: clockwise rotation",
+        "affine_views.py",
+        "[[c, s, cx - c * cx - s * cy], [-s, c, cy + s * cx - c * cy], [0, 0, 1]]",
+        "[[c, -s, cx - c * cx + s * cy], [s, c, cy - s * cx - c * cy], [0, 0, 1]]",
+        AFFINE,
+    ),
+    Mutant(
+        "affine view: the camera transform without the zoom's depth",
+        "affine_views.py",
+        "return torch.linalg.inv(k) @ matrices @ k / ratios.to(matrices.dtype).reshape(-1, 1, 1)",
+        "return torch.linalg.inv(k) @ matrices @ k",
+        AFFINE,
+    ),
+    Mutant(
+        "conjugated pose: translation left in the frame's coordinates",
+        "affine_views.py",
+        "out[:, :3, 3:] = C @ T[:, :3, 3:]",
+        "out[:, :3, 3:] = T[:, :3, 3:]",
+        AFFINE,
+    ),
     Mutant(
         "VFI fusion: neighbours blended by the wrong weight",
         "models/vfi_fusion.py",
