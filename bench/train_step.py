@@ -21,7 +21,6 @@ from torch.utils.data import default_collate
 from hybriddepth.config import config_to_dict, load_config
 from hybriddepth.data.kitti import KittiRawDataset, read_split_file
 from hybriddepth.data.synthetic import generate_world, resolve_config
-from hybriddepth.train.task import SelfSupervisedDepthTask
 
 
 def world_batch(batch: int, height: int, width: int, frame_ids=(0, -1, 1)) -> dict:
@@ -46,11 +45,10 @@ def measure_step(
 ) -> dict:
     """Median step time and peak memory of ``preset``'s task (its loss: Monodepth2's or
     ManyDepth's) on ``batch``; ``precision`` "bf16-mixed" / "16-mixed" autocasts the forward."""
-    from hybriddepth.train.multiframe import MultiFrameDepthTask
+    from hybriddepth.train.run import task_class
 
     config = load_config(preset, overrides)
-    kind = MultiFrameDepthTask if config.model.depth_net.startswith("manydepth") else None
-    task = (kind or SelfSupervisedDepthTask)(config_to_dict(config)).to(device)
+    task = task_class(config.model.depth_net)(config_to_dict(config)).to(device)
     batch = {
         k: ({s: v.to(device) for s, v in x.items()} if isinstance(x, dict) else x.to(device))
         for k, x in batch.items()

@@ -7,7 +7,9 @@ size and batch for scale, all in one run.
 - ``train_step_ms``: one step of ``hybrid-depth train-vfi`` (VFI loss, backward, AdamW) on
   ``--batch`` random triplets cropped to 576x160, as Mono-ViFI trains;
 - ``monodepth2_r18_step_ms``: one Monodepth2-R18 step (frames 0, -1, +1) at 640x192 and batch
-  ``--batch`` (bench/train_step.py's), the reference the interpolator's cost is read against.
+  ``--batch`` (bench/train_step.py's), the reference the others are read against;
+- ``monovifi_r18_step_ms``: one Mono-ViFI step of ``monovifi_r18`` (IFRNet-L's virtual frames,
+  the fused depth, the affine views: 9 photometric terms) on the same batch.
 
 Usage: python bench/vfi.py [--device cpu|cuda] [--batch 2] [--repeats 3] [--out bench/results/vfi.json]
 """
@@ -17,11 +19,13 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import tempfile
 import time
 from pathlib import Path
 
 import torch
 
+from hybriddepth.checkpoint import VFI_FILE, NetworkCard, save_network
 from hybriddepth.losses import vfi_loss
 from hybriddepth.models import create_vfi_net
 
@@ -97,6 +101,18 @@ def main() -> None:
         row["train_step_vs_monodepth2_step"] = round(
             row["train_step_ms"] / result["monodepth2_r18_step_ms"], 2
         )
+    with tempfile.TemporaryDirectory() as tmp:
+        vfi = Path(tmp) / VFI_FILE
+        save_network(
+            vfi, create_vfi_net("ifrnet_l"), NetworkCard("vfi", "ifrnet_l", {}, HEIGHT, WIDTH)
+        )
+        monovifi = measure_step(
+            "monovifi_r18", [*random_weights, f"vifi.vfi_from={vfi}"], batch, device, args.repeats
+        )
+    result["monovifi_r18_step_ms"] = round(1000 * monovifi["step_seconds_median"], 1)
+    result["monovifi_step_vs_monodepth2_step"] = round(
+        result["monovifi_r18_step_ms"] / result["monodepth2_r18_step_ms"], 2
+    )
     print(json.dumps(result, indent=2))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")

@@ -92,7 +92,12 @@ _FINE_ONLY_OPTIONS |= {
 }
 _FINE_ONLY_OPTIONS |= {"num_depth_bins", "binning"}  # the multi-frame nets'
 # A multi-frame Hybrid-depth net holds the single-frame net whose stage 1 it loads.
-_SINGLE_FRAME = {"manydepth_hybrid": "hybrid_rn50_vitb14", "manydepth_hybrid_tiny": "hybrid_tiny"}
+_SINGLE_FRAME = {
+    "manydepth_hybrid": "hybrid_rn50_vitb14",
+    "manydepth_hybrid_tiny": "hybrid_tiny",
+    "monovifi_hybrid": "hybrid_rn50_vitb14",
+    "monovifi_hybrid_tiny": "hybrid_tiny",
+}
 
 
 def _init_from(preset: str) -> str | None:
@@ -107,6 +112,7 @@ UNSTAGED_HYBRID_PRESETS = {
     "monodepth2_hybrid_wo_co",
     "hybrid_tiny",
     "manydepth_hybrid_tiny",
+    "monovifi_hybrid_tiny",
 }
 
 
@@ -151,6 +157,7 @@ _PAPER_PRESETS = {
     "hybrid_tokens_512": RunConfig,
     "hybrid_tokens_1024": RunConfig,
     "manydepth_hybrid": RunConfig,
+    "monovifi_hybrid": RunConfig,
 }
 
 

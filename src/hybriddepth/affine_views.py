@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import random
+import types
 from dataclasses import dataclass
 
 import torch
@@ -47,10 +48,11 @@ class AffineView:
         cls,
         height: int,
         width: int,
-        rng: random.Random,
+        rng: random.Random | types.ModuleType,
         ratio_range: tuple[float, float] = RATIO_RANGE,
         angle_range: tuple[float, float] = ANGLE_RANGE,
     ) -> AffineView:
+        """A view drawn from ``rng`` (a ``random.Random``, or the ``random`` module itself)."""
         ratio = rng.uniform(*ratio_range)
         angle = rng.uniform(*angle_range)
         offset = (rng.random() * (ratio - 1) * width, rng.random() * (ratio - 1) * height)

@@ -92,6 +92,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
         extra["multi-frame mode"] = row["mode"]
     if "frames_without_previous" in row:
         extra["frames without a previous frame"] = row["frames_without_previous"]
+    if "frames_without_neighbours" in row:
+        extra["frames missing a neighbour"] = row["frames_without_neighbours"]
     if row["ratio_median"] is not None:
         extra["scale ratio median / std"] = f"{row['ratio_median']:.3f} / {row['ratio_std']:.3f}"
     print(format_metrics_table(row["metrics"], extra))
@@ -360,10 +362,11 @@ def build_parser() -> argparse.ArgumentParser:
             )
             ev.add_argument(
                 "--mode",
-                default="previous",
-                help="multi-frame (ManyDepth) runs: previous (match the previous frame), "
-                "zero_cost_volume (single-frame mode), static_camera (the current frame as "
-                "the previous one), or teacher (the run's single-frame teacher)",
+                default=None,
+                help="multi-frame (ManyDepth) runs: previous (match the previous frame: the "
+                "default), zero_cost_volume (single-frame mode), static_camera (the current "
+                "frame as the previous one), or teacher (the run's single-frame teacher); "
+                "Mono-ViFI runs: neighbours (frames -1 and +1: the default) or single_frame",
             )
 
     predict = sub.add_parser(

@@ -95,6 +95,20 @@ class MultiFrameConfig:
 
 
 @dataclass
+class MonoViFiConfig:
+    """Mono-ViFI's training of a neighbour-frame depth net (its ``ResNet18_KITTI_MR``'s values)."""
+
+    vfi_from: str | None = None  # the frozen interpolator of training: a vfi_net.safetensors or
+    # run (hybrid-depth train-vfi, or import-weights --format mono-vifi-vfi); Mono-ViFI's IFRNet-L
+    test_vfi_from: str | None = None  # the interpolator evaluation and inference run (IFRNet-S
+    # in Mono-ViFI); None: vfi_from's
+    consistency_weight: float = 0.2  # its lamda: the log-depth consistency terms
+    affine: bool = True  # the zoom-rotate-crop views and their photometric and consistency terms
+    affine_ratio: list[float] = field(default_factory=lambda: [1.2, 2.0])  # zoom range
+    affine_angle: list[float] = field(default_factory=lambda: [-5.0, 5.0])  # degrees
+
+
+@dataclass
 class TrainerConfig:
     accelerator: str = "auto"  # cpu | gpu | auto
     devices: int | str = "auto"  # devices per node
@@ -132,6 +146,7 @@ class RunConfig(_Run):
     optim: OptimConfig = field(default_factory=OptimConfig)
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
     multi: MultiFrameConfig = field(default_factory=MultiFrameConfig)  # multi-frame nets only
+    vifi: MonoViFiConfig = field(default_factory=MonoViFiConfig)  # neighbour-frame nets only
 
 
 @dataclass

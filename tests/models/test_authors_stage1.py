@@ -422,9 +422,9 @@ def test_bad_one_cycle_factors_are_refused_naming_the_key(key, value):
 
 
 def test_an_unknown_scheduler_is_refused():
-    """Only step (ours) and onecycle (the authors') schedules exist."""
-    with pytest.raises(ConfigError, match=r"optim\.scheduler='cosine'"):
-        check_optim(OptimConfig(scheduler="cosine"))
+    """Only step (ours), onecycle (the authors') and cosine (the interpolator's) exist."""
+    with pytest.raises(ConfigError, match=r"optim\.scheduler='linear'"):
+        check_optim(OptimConfig(scheduler="linear"))
 
 
 # --- gradient clipping ------------------------------------------------------------------------

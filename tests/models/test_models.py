@@ -19,6 +19,7 @@ from hybriddepth.models import (
     create_pose_net,
     list_depth_nets,
     list_pose_nets,
+    uses_neighbour_frames,
 )
 
 HEIGHT, WIDTH = 64, 96  # the deepest (stride-32) map is 2x3
@@ -80,6 +81,13 @@ def test_depth_net_forward_backward(name):
         assert torch.isfinite(disp).all(), scale
         assert disp.min() > 0 and disp.max() < 1, f"scale {scale}: not a sigmoid disparity"
     loss = sum(disp.mean() for disp in disps.values())
+    if uses_neighbour_frames(name):  # Mono-ViFI: the multi-frame path trains the fusion too
+        levels = net.encode(images)  # one encoding as all three frames': the full-size net is slow
+        flow = torch.rand(batch, 2, height, width) - 0.5
+        mask = torch.rand(batch, 1, height, width)
+        fused = net.fused((levels, levels, levels), (flow, -flow), mask, (height, width))
+        assert sorted(fused) == sorted(disps) and fused[0].shape == disps[0].shape
+        loss = loss + sum(disp.mean() for disp in fused.values())
     loss.backward()
     _assert_every_parameter_has_a_gradient(net)
 

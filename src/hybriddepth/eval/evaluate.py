@@ -26,10 +26,11 @@ from hybriddepth.errors import ConfigError, DataError, check_choice
 from hybriddepth.eval.pose import evaluate_pose_snippets
 from hybriddepth.eval.protocol import evaluate_depth_maps, get_protocol
 from hybriddepth.geometry import PinholeCamera, transformation_from_parameters
-from hybriddepth.inference.loading import LoadedModel, load_model
+from hybriddepth.inference.loading import NEIGHBOUR_MODES, LoadedModel, load_model
 from hybriddepth.models.matching import MATCHING_MODES, MATCHING_SCALE
 
-EVAL_MODES = (*MATCHING_MODES, "teacher")  # "teacher": a multi-frame run's single-frame teacher
+# "teacher": a multi-frame run's single-frame teacher; NEIGHBOUR_MODES: a Mono-ViFI net's
+EVAL_MODES = (*MATCHING_MODES, "teacher", *NEIGHBOUR_MODES)
 
 
 @torch.no_grad()
@@ -47,7 +48,8 @@ def predict_disparities(
     with the prediction of the mirrored image, blended at the borders).
 
     A multi-frame ``model`` takes the dataset's frames after the first as its lookups (-1, -2,
-    ...), matched as ``mode`` says (see ``infer_with_lookups``).
+    ...), matched as ``mode`` says (see ``infer_with_lookups``); a Mono-ViFI one its frames -1
+    and +1 (``LoadedModel.disparity_with_neighbours``).
     """
     if batch_size < 1:
         raise ConfigError(f"--batch-size {batch_size}: give 1 or more")
@@ -57,10 +59,17 @@ def predict_disparities(
     loader = DataLoader(dataset, batch_size=batch_size, num_workers=num_workers)
     for batch in tqdm(loader, desc="predicting", unit="batch", disable=not progress):
         images = batch["color"][0][:, 0].to(device)
-        if not model.multi_frame:
+        present = batch.get("frame_present")
+        if model.neighbour_frames:
+            disp = model.disparity_with_neighbours(
+                images,
+                batch["color"][0][:, 1:].to(device),
+                None if present is None else present[:, 1:].to(device),
+                mode,
+            )
+        elif not model.multi_frame:
             disp = model.disparity(images, post_process=post_process)
         else:
-            present = batch.get("frame_present")
             disp = model.disparity(
                 images,
                 batch["color"][0][:, 1:].to(device),
@@ -100,7 +109,7 @@ def evaluate_checkpoint(
     device: str | None = None,
     num_workers: int = 0,
     progress: bool = True,
-    mode: str = "previous",
+    mode: str | None = None,
     labels: Sequence[np.ndarray] | None = None,
     classes: Sequence[str] = (),
 ) -> dict[str, Any]:
@@ -110,7 +119,10 @@ def evaluate_checkpoint(
     pose net finds (``pose_net.safetensors`` beside the depth file); ``mode`` picks the
     reference's options: "previous", "zero_cost_volume", "static_camera", or "teacher" (the
     run's single-frame teacher). A frame without a previous one (a drive's first) is matched
-    with nothing (a zero pose, as the reference's training treats it); the row counts them.
+    with nothing (a zero pose, as the reference's training treats it); the row counts them. A
+    Mono-ViFI net is given frames -1 and +1 and its run's interpolator: ``mode`` "neighbours"
+    (its multi-frame depth; a frame missing a neighbour takes itself as both, counted) or
+    "single_frame". ``mode`` None: the net's multi-frame default ("previous", "neighbours").
 
     ``labels`` and ``classes`` (per split line, a class-id map aligned with its GT) add the
     per-class metrics (``evaluate_depth_maps``).
@@ -119,8 +131,9 @@ def evaluate_checkpoint(
     checkpoint, split, resolution, post-processing, protocol, seed, mode).
     """
     model = load_evaluated_network(checkpoint, mode)
+    mode = mode or ("neighbours" if model.neighbour_frames else "previous")
     card = model.card
-    if model.multi_frame and post_process:
+    if (model.multi_frame or model.neighbour_frames) and post_process:
         raise ConfigError(
             "post-processing (the flipped prediction) is not defined for a multi-frame net, "
             "as in the reference; evaluate without --post-process (or the teacher with it)"
@@ -146,10 +159,12 @@ def evaluate_checkpoint(
         "seed": card.seed,
         **result.to_dict(),
     }
-    if model.multi_frame or mode == "teacher":
+    if model.multi_frame or model.neighbour_frames or mode == "teacher":
         row["mode"] = mode
     if model.multi_frame:
         row["frames_without_previous"] = int((~dataset.frames_present()[:, 1]).sum())
+    if model.neighbour_frames:
+        row["frames_without_neighbours"] = int((~dataset.frames_present()[:, 1:].all(1)).sum())
     return row
 
 
@@ -166,17 +181,25 @@ def evaluation_dataset(model: LoadedModel, data_path: str | Path, entries) -> Ki
     )
 
 
-def load_evaluated_network(checkpoint: str | Path, mode: str = "previous") -> LoadedModel:
+def load_evaluated_network(checkpoint: str | Path, mode: str | None = None) -> LoadedModel:
     """The depth net of a run directory or depth file, as ``mode`` evaluates it (see
     ``evaluate_checkpoint``): "teacher" loads a multi-frame run's single-frame teacher."""
-    check_choice("--mode", mode, EVAL_MODES)
+    if mode is not None:
+        check_choice("--mode", mode, EVAL_MODES)
     if mode == "teacher":
         return load_model(checkpoint, teacher=True)
     model = load_model(checkpoint)
-    if mode != "previous" and not model.multi_frame:
+    name = f"{model.source}: {model.card.name}"
+    if model.neighbour_frames:
+        if mode not in (None, *NEIGHBOUR_MODES):
+            raise ConfigError(
+                f"{name} is a Mono-ViFI net; its modes are {', '.join(NEIGHBOUR_MODES)}"
+            )
+    elif mode in NEIGHBOUR_MODES:
+        raise ConfigError(f"{name}: the {mode} mode is for Mono-ViFI runs")
+    elif mode not in (None, "previous") and not model.multi_frame:
         raise ConfigError(
-            f"{model.source}: {model.card.name} is a single-frame net; the {mode} mode is for "
-            "multi-frame (ManyDepth) runs"
+            f"{name} is a single-frame net; the {mode} mode is for multi-frame (ManyDepth) runs"
         )
     return model
 

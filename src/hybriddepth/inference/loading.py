@@ -4,7 +4,9 @@
 bundle directory (``hybrid-depth export``); anything else (a stage-1 file, a Lightning
 checkpoint, an ONNX graph, a pose net, an empty folder) stops with a ``CheckpointError`` saying
 what it is and what to give instead. A multi-frame (ManyDepth) net comes with the pose net of its
-run, found beside its file; ``teacher=True`` loads a multi-frame run's single-frame teacher.
+run, found beside its file; ``teacher=True`` loads a multi-frame run's single-frame teacher. A
+Mono-ViFI net comes with its run's interpolator (``vfi_net.safetensors``), which its multi-frame
+depth needs.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from hybriddepth.checkpoint import (
     POSE_FILE,
     STAGE1_FILE,
     TEACHER_FILE,
+    VFI_FILE,
     NetworkCard,
     load_network,
     read_card,
@@ -29,33 +32,64 @@ from hybriddepth.checkpoint import (
 from hybriddepth.errors import CheckpointError, ConfigError
 from hybriddepth.geometry import PinholeCamera, post_process_disparity
 from hybriddepth.inference.bundle import BUNDLE_CONFIG, read_bundle
+from hybriddepth.models import uses_neighbour_frames
 from hybriddepth.models.matching import infer_with_lookups, lookup_frame_ids
+
+NEIGHBOUR_MODES = ("neighbours", "single_frame")  # a Mono-ViFI net's: fused, or its own path
 
 
 @dataclass
 class LoadedModel:
-    """A depth net ready to run, with what it needs: a multi-frame net's pose net, and its card."""
+    """A depth net ready to run, with what it needs: a multi-frame net's pose net, a Mono-ViFI
+    net's interpolator, and its card."""
 
     net: nn.Module
     card: NetworkCard
     source: Path  # the depth file, or the bundle directory
-    pose_net: nn.Module | None = None  # multi-frame nets only
+    pose_net: nn.Module | None = None  # multi-frame (ManyDepth) nets only
+    vfi_net: nn.Module | None = None  # neighbour-frame (Mono-ViFI) nets only
 
     @property
     def multi_frame(self) -> bool:
         return self.pose_net is not None
 
     @property
+    def neighbour_frames(self) -> bool:
+        return self.vfi_net is not None
+
+    @property
     def lookups(self) -> tuple[int, ...]:
-        """The previous frames it matches: -1, ..., -n (a single-frame net: none)."""
+        """The other frames it reads: a ManyDepth net's previous ones -1, ..., -n, a Mono-ViFI
+        net's -1 and +1 (a single-frame net: none)."""
+        if self.neighbour_frames:
+            return (-1, 1)
         return lookup_frame_ids(self.card.matching_frames or 1) if self.multi_frame else ()
 
     def to(self, device: torch.device) -> LoadedModel:
         """Moved to ``device``, in eval mode."""
         self.net = self.net.to(device).eval()
-        if self.pose_net is not None:
-            self.pose_net = self.pose_net.to(device).eval()
+        for name in ("pose_net", "vfi_net"):
+            if getattr(self, name) is not None:
+                setattr(self, name, getattr(self, name).to(device).eval())
         return self
+
+    def disparity_with_neighbours(
+        self, images: Tensor, neighbours: Tensor, present: Tensor | None, mode: str = "neighbours"
+    ) -> Tensor:
+        """A Mono-ViFI net's scale-0 disparity (B, 1, H, W): ``mode`` "neighbours" fuses frames
+        -1 and +1 (``neighbours`` (B, 2, 3, H, W)) by the interpolator's flows; a frame missing
+        either (``present`` (B, 2) False) takes itself as both, as Mono-ViFI's evaluation.
+        "single_frame": the net's single-frame path."""
+        if mode == "single_frame":
+            return self.net(images)[0]
+        before, after = neighbours[:, 0], neighbours[:, 1]
+        if present is not None:
+            alone = ~present.all(dim=1)
+            before = torch.where(alone[:, None, None, None], images, before)
+            after = torch.where(alone[:, None, None, None], images, after)
+        flows = self.vfi_net.flows(before, after)
+        levels = tuple(self.net.encode(x) for x in (before, images, after))
+        return self.net.fused(levels, (flows.flow0, flows.flow1), flows.mask, images.shape[-2:])[0]
 
     def disparity(
         self,
@@ -114,6 +148,9 @@ def load_model(source: str | os.PathLike, teacher: bool = False) -> LoadedModel:
         net, card = load_network(path, "depth")
         return LoadedModel(net, card, path)
     net, card = load_network(path, "depth")
+    if uses_neighbour_frames(card.name):
+        vfi_net, _ = load_network(_beside(path, VFI_FILE, "its run's interpolator"), "vfi")
+        return LoadedModel(net, card, path, vfi_net=vfi_net)
     if not card.multi_frame:
         return LoadedModel(net, card, path)
     pose_net, _ = load_network(_beside(path, POSE_FILE, "its run's pose net"), "pose")

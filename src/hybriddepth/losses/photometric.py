@@ -150,6 +150,7 @@ def monodepth2_loss(
     automask: bool = True,
     smoothness_weight: float = 1e-3,
     generator: torch.Generator | None = None,
+    mask: Tensor | None = None,
 ) -> Monodepth2Loss:
     """Monodepth2's multi-scale self-supervised loss for one target frame.
 
@@ -170,6 +171,8 @@ def monodepth2_loss(
         automask: Let unwarped sources join the minimum (see :func:`min_reprojection`).
         smoothness_weight: Weight of the smoothness term at scale 0.
         generator: Random generator for the auto-mask tie-breaker (None: the global one).
+        mask: (B, 1, H, W) weights of the per-pixel minimum before its mean over all pixels
+            (Mono-ViFI's for the pixels of an affine view that its frame fills); None: all 1.
 
     Returns:
         A :class:`Monodepth2Loss`.
@@ -187,6 +190,8 @@ def monodepth2_loss(
             disp, target, sources, poses, camera, min_depth, max_depth
         )
         per_pixel, warp_chosen = min_reprojection(reprojection, identity, generator)
+        if mask is not None:
+            per_pixel = per_pixel * mask[:, 0]
         terms[scale] = _ScaleTerms(
             photometric=per_pixel.mean(),
             smoothness=edge_aware_smoothness(disp, target_pyramid[scale]),

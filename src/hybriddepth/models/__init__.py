@@ -9,7 +9,14 @@ Frame interpolators (``create_vfi_net``, Mono-ViFI's IFRNet): two [0, 1] frames 
 the frame at t, its flows to both frames and their merge mask (``hybriddepth.models.ifrnet``).
 """
 
-from hybriddepth.models import hybrid, ifrnet, manydepth, monodepth2, pose  # noqa: F401  (registers the nets)
+from hybriddepth.models import (  # noqa: F401  (registers the nets)
+    hybrid,
+    ifrnet,
+    manydepth,
+    monodepth2,
+    monovifi,
+    pose,
+)
 from hybriddepth.models.registry import (
     create_depth_net,
     create_net,
@@ -20,6 +27,7 @@ from hybriddepth.models.registry import (
     list_nets,
     list_pose_nets,
     list_vfi_nets,
+    uses_neighbour_frames,
     without_weights,
 )
 
@@ -33,5 +41,6 @@ __all__ = [
     "list_nets",
     "list_pose_nets",
     "list_vfi_nets",
+    "uses_neighbour_frames",
     "without_weights",
 ]

@@ -217,16 +217,23 @@ def align_decode(
     scales: Sequence[int] | None = None,
 ) -> dict[int, Tensor]:
     """ALIGN (as ``net.align_mode`` says) on the fused ``levels``, then ``net.decoder`` to
-    disparities at the input ``size`` (at ``scales``, None: all the decoder has). "concat" gives
-    the decoder [f_d, f], the authors' order."""
-    if weight is not None:
-        aligned = [align(f, weight, 1.0) for f in levels]
-        if net.align_mode == "concat":
-            aligned = [torch.cat([f_d, f], dim=1) for f, f_d in zip(levels, aligned, strict=True)]
-        levels = aligned
+    disparities at the input ``size`` (at ``scales``, None: all the decoder has)."""
+    levels = aligned_levels(net.align_mode, levels, weight)
     if scales is None:
         return net.decoder(levels, size)
     return net.decoder(levels, size, scales)
+
+
+def aligned_levels(mode: str, levels: list[Tensor], weight: Tensor | None) -> list[Tensor]:
+    """The levels the decoder reads: ALIGN's f_d with ``weight`` = scale * g in place of each
+    fused level f, or ``[f_d, f]`` under "concat" (the authors' order); ``levels`` as they are
+    without ALIGN (``weight`` None)."""
+    if weight is None:
+        return levels
+    aligned = [align(f, weight, 1.0) for f in levels]
+    if mode == "concat":
+        aligned = [torch.cat([f_d, f], dim=1) for f, f_d in zip(levels, aligned, strict=True)]
+    return aligned
 
 
 def align(features: Tensor, g: Tensor, scale: float) -> Tensor:
@@ -370,8 +377,9 @@ class HybridDepthNet(_DecodedNet):
         self.align_mode, self.align_scale, self.text_norm = align_mode, align_scale, text_norm
         num_tokens, text_dim = prompts.tokens.shape[0], prompts.text.embed_dim
         width = {"replace": num_tokens, "concat": text_dim + num_tokens, "none": text_dim}
+        self.level_width = width[align_mode]  # of each level the decoder reads
         has_dino = encoder.dino is not None
-        self.decoder = _decoder(decoder, width[align_mode], decoder_features, has_dino)
+        self.decoder = _decoder(decoder, self.level_width, decoder_features, has_dino)
         if align_mode == "none":
             prompts.tokens.requires_grad_(False)  # unused: nothing may wait for its gradient
 

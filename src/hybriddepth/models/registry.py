@@ -46,6 +46,23 @@ def is_multi_frame(name: str) -> bool:
     return name in _MULTI_FRAME
 
 
+_NEIGHBOUR_FRAME: set[str] = set()
+
+
+def register_neighbour_frame_depth_net(
+    builder: Callable[..., nn.Module],
+) -> Callable[..., nn.Module]:
+    """Registers a depth net whose multi-frame path fuses both neighbours of a frame by an
+    interpolator's flows (``hybriddepth.models.monovifi``)."""
+    _NEIGHBOUR_FRAME.add(builder.__name__)
+    return register_depth_net(builder)
+
+
+def uses_neighbour_frames(name: str) -> bool:
+    """Whether the registered depth net ``name`` is a Mono-ViFI net (frames -1 and +1)."""
+    return name in _NEIGHBOUR_FRAME
+
+
 def _create(kind: str, name: str, kwargs: dict[str, Any]) -> nn.Module:
     registry = _REGISTRIES[kind]
     if name not in registry:

@@ -26,11 +26,19 @@ from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.utilities import rank_zero_only
 from lightning.pytorch.utilities.exceptions import MisconfigurationException, SIGTERMException
 
-from hybriddepth.checkpoint import DEPTH_FILE, POSE_FILE, TEACHER_FILE, NetworkCard, save_network
+from hybriddepth.checkpoint import (
+    DEPTH_FILE,
+    POSE_FILE,
+    TEACHER_FILE,
+    VFI_FILE,
+    NetworkCard,
+    resolve_network_file,
+    save_network,
+)
 from hybriddepth.config import CoarseConfig, RunConfig, code_revision, config_to_dict, save_config
 from hybriddepth.errors import ConfigError, DataError, TrainingError
 from hybriddepth.files import atomic_write, out_folder
-from hybriddepth.models import is_multi_frame
+from hybriddepth.models import is_multi_frame, uses_neighbour_frames
 from hybriddepth.models.weights import read_torch_file, shapes, state_mismatch
 from hybriddepth.train.data import KittiDataModule
 from hybriddepth.train.faults import (
@@ -313,13 +321,38 @@ def train(config: RunConfig, resume: bool = False) -> Path:
     ``depth_net.safetensors`` / ``pose_net.safetensors``. ``resume`` continues from ``last.ckpt``.
     """
     last = start_run(config, resume)
-    multi_frame = is_multi_frame(config.model.depth_net)
-    task = (MultiFrameDepthTask if multi_frame else SelfSupervisedDepthTask)(config_to_dict(config))
+    task = task_class(config.model.depth_net)(config_to_dict(config))
     trainer = make_trainer(config, [ExportNetworks(config.directory)])
     datamodule = KittiDataModule(config.data, task.loaded_ids, task.optional_frames)
     record_run(config, task, last)
+    if uses_neighbour_frames(config.model.depth_net) and trainer.is_global_zero:
+        _copy_test_interpolator(config)
     fit(trainer, task, datamodule, last)
     return config.directory
+
+
+def task_class(depth_net: str) -> type[L.LightningModule]:
+    """The task that trains ``depth_net``: ManyDepth's, Mono-ViFI's or the single-frame one."""
+    if is_multi_frame(depth_net):
+        return MultiFrameDepthTask
+    if uses_neighbour_frames(depth_net):
+        from hybriddepth.train.monovifi import MonoViFiTask
+
+        return MonoViFiTask
+    return SelfSupervisedDepthTask
+
+
+def _copy_test_interpolator(config: RunConfig) -> None:
+    """A Mono-ViFI run's ``vfi_net.safetensors``: the interpolator its evaluation and inference
+    run (``vifi.test_vfi_from``, else the frozen one of training), frozen, so copied once."""
+    from hybriddepth.train.monovifi import load_interpolator
+
+    vifi = config.vifi
+    key = "vifi.test_vfi_from" if vifi.test_vfi_from else "vifi.vfi_from"
+    load_interpolator(vifi.test_vfi_from or vifi.vfi_from, key)  # checked before it lands
+    source = resolve_network_file(vifi.test_vfi_from or vifi.vfi_from, kind="vfi")
+    target = config.directory / VFI_FILE
+    atomic_write(target, lambda tmp: shutil.copyfile(source, tmp))
 
 
 def fit(trainer: L.Trainer, task: L.LightningModule, datamodule, last: Path | None) -> None:

@@ -1,0 +1,189 @@
+"""Mono-ViFI's nets, its training step (virtual frames, fusion, consistency, affine views) and the
+evaluation of its multi-frame depth with both neighbours, on the tiny world."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from hybriddepth.checkpoint import VFI_FILE, NetworkCard, save_network
+from hybriddepth.config import config_to_dict, load_config, under
+from hybriddepth.data.kitti import export_ground_truth
+from hybriddepth.errors import CheckpointError, ConfigError
+from hybriddepth.eval import evaluate_checkpoint
+from hybriddepth.inference import load_model
+from hybriddepth.models import create_depth_net, create_vfi_net
+from hybriddepth.train.data import KittiDataModule
+from hybriddepth.train.monovifi import MonoViFiTask
+from hybriddepth.train.run import train
+
+
+@pytest.fixture(scope="module")
+def vfi_file(tmp_path_factory) -> Path:
+    """A random ifrnet_tiny as train-vfi writes it."""
+    path = tmp_path_factory.mktemp("vfi") / VFI_FILE
+    torch.manual_seed(0)
+    save_network(
+        path, create_vfi_net("ifrnet_tiny"), NetworkCard("vfi", "ifrnet_tiny", {}, 64, 192)
+    )
+    return path
+
+
+def _config(world_paths, vfi_file, tmp_path, *overrides, preset="monovifi_tiny"):
+    defaults = [*world_paths, f"vifi.vfi_from={vfi_file}", f"run_dir={tmp_path / 'run'}"]
+    return load_config(preset, under(defaults, list(overrides)))
+
+
+def _batch(config, size=2):
+    data = KittiDataModule(config.data)
+    data.setup("fit")
+    return next(iter(torch.utils.data.DataLoader(data.train_set, batch_size=size)))
+
+
+def test_the_hybrid_single_frame_path_is_the_hybrid_net():
+    torch.manual_seed(0)
+    net = create_depth_net("monovifi_hybrid_tiny", align="concat").eval()
+    images = torch.rand(2, 3, 64, 192)
+    with torch.no_grad():
+        ours, theirs = net(images), net.hybrid(images)
+    assert sorted(ours) == sorted(theirs)
+    assert all(torch.equal(ours[s], theirs[s]) for s in ours)
+    assert set(net.stage1_modules()) == {"encoder", "text"}  # its stage 1 loads as the hybrid's
+
+
+@pytest.mark.parametrize("name", ["monovifi_tiny", "monovifi_hybrid_tiny"])
+def test_the_fused_path_reads_three_frames_and_decodes_full_size(name):
+    torch.manual_seed(0)
+    net = create_depth_net(name).eval()
+    frames = [torch.rand(2, 3, 64, 192) for _ in range(3)]
+    flows = create_vfi_net("ifrnet_tiny").flows(frames[0], frames[2])
+    with torch.no_grad():
+        levels = tuple(net.encode(f) for f in frames)
+        fused = net.fused(levels, (flows.flow0, flows.flow1), flows.mask, (64, 192))
+        single = net(frames[1])
+    assert fused[0].shape == single[0].shape == (2, 1, 64, 192)
+    assert not torch.allclose(fused[0], single[0])  # its own decoder, on the fused levels
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["data.frame_ids=[0, -1]"], r"data\.frame_ids=\[0, -1\].*frames \[0, -1, 1\]"),
+        (["data.stereo=true"], r"data\.stereo=True: Mono-ViFI trains on frames"),
+        (["model.depth_net=monodepth2_tiny"], r"'monodepth2_tiny' is not a Mono-ViFI net"),
+        (["vifi.vfi_from="], r"vifi\.vfi_from is not set: give the interpolator's"),
+        (["vifi.consistency_weight=-1"], r"vifi\.consistency_weight=-1\.0: give 0 or more"),
+        (["vifi.affine_ratio=[0.5, 2.0]"], r"vifi\.affine_ratio=\[0\.5, 2\.0\]: give a range"),
+    ],
+    ids=["frames", "stereo", "net", "no-vfi", "weight", "ratio"],
+)
+def test_bad_settings_stop_naming_the_key(world_paths, vfi_file, tmp_path, overrides, message):
+    with pytest.raises(ConfigError, match=message):
+        MonoViFiTask(config_to_dict(_config(world_paths, vfi_file, tmp_path, *overrides)))
+
+
+def test_a_depth_file_where_the_interpolator_should_be_is_refused(world_paths, tmp_path):
+    depth = tmp_path / "depth.safetensors"
+    save_network(
+        depth,
+        create_depth_net("monodepth2_tiny"),
+        NetworkCard("depth", "monodepth2_tiny", {}, 64, 192),
+    )
+    with pytest.raises(CheckpointError, match="holds a depth net, expected a vfi net"):
+        MonoViFiTask(config_to_dict(_config(world_paths, depth, tmp_path)))
+
+
+@pytest.mark.parametrize("affine, terms", [(True, 9), (False, 6)])
+def test_a_step_sums_mono_vifis_terms_and_trains_all_but_the_interpolator(
+    world_paths, vfi_file, tmp_path, monkeypatch, affine, terms
+):
+    import hybriddepth.train.monovifi as module
+
+    config = _config(world_paths, vfi_file, tmp_path, f"vifi.affine={str(affine).lower()}")
+    task = MonoViFiTask(config_to_dict(config)).train()
+    calls = []
+    real = module.monodepth2_loss
+
+    def counted(*args, **kwargs):
+        calls.append(kwargs.get("mask") is not None)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(module, "monodepth2_loss", counted)
+    vfi_before = {k: v.clone() for k, v in task.vfi.state_dict().items()}
+    losses, disps = task.compute_losses(_batch(config))
+    # the three targets (0, -t, +t) by single- and multi-frame depth, and with affine views the
+    # three views (over the pixels their frame fills)
+    assert len(calls) == terms and sum(calls) == terms - 6
+    torch.testing.assert_close(losses["loss"], losses["photometric"] + 0.2 * losses["consistency"])
+    assert disps[0].shape == (2, 1, 64, 192)
+    losses["loss"].backward()
+    for name, p in [*task.depth_net.named_parameters(), *task.pose_net.named_parameters()]:
+        if name.startswith(("decoder.heads.", "decoder_mf.heads.")) and ".heads.0." not in name:
+            assert p.grad is None, name  # Mono-ViFI's losses read scale 0 alone
+        else:
+            assert p.grad is not None and p.grad.abs().sum() > 0, name
+    assert all(p.grad is None for p in task.vfi.parameters())
+    assert all(torch.equal(v, vfi_before[k]) for k, v in task.vfi.state_dict().items())
+
+
+def test_training_lowers_the_loss_of_a_batch(world_paths, vfi_file, tmp_path):
+    """Measured (seed 0, one thread): the last three of ten steps at 0.86 of the first three."""
+    torch.manual_seed(0)
+    config = _config(
+        world_paths, vfi_file, tmp_path, "vifi.affine=false", preset="monovifi_hybrid_tiny"
+    )
+    task = MonoViFiTask(config_to_dict(config)).train()
+    batch = _batch(config, size=4)
+    optimizer = torch.optim.Adam([p for p in task.parameters() if p.requires_grad], lr=1e-3)
+    losses = []
+    for _ in range(10):
+        loss = task.compute_losses(batch)[0]["loss"]
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    assert sum(losses[-3:]) < 0.92 * sum(losses[:3]), losses
+
+
+@pytest.mark.e2e
+def test_a_run_evaluates_with_both_neighbours_and_counts_the_frames_missing_one(
+    world, world_paths, vfi_file, tmp_path
+):
+    config = _config(world_paths, vfi_file, tmp_path, "trainer.max_steps=2", "data.val_split=")
+    run = train(config)
+    assert (run / VFI_FILE).read_bytes() == vfi_file.read_bytes()  # the one evaluation runs
+    # the test drive from its first frame: it has no frame -1
+    split = world / "splits/synthetic/test_files.txt"
+    lines = split.read_text().splitlines()
+    first = lines[0].split()
+    with_first = tmp_path / "test_with_first.txt"
+    with_first.write_text("\n".join([f"{first[0]} 0 {first[2]}", *lines]) + "\n")
+    gt = export_ground_truth(world / "kitti", with_first, tmp_path / "gt.npz", progress=False)
+    rows = {
+        mode: evaluate_checkpoint(run, world / "kitti", with_first, gt, progress=False, mode=mode)
+        for mode in (None, "single_frame")
+    }
+    assert rows[None]["mode"] == "neighbours" and rows[None]["frames_without_neighbours"] >= 1
+    assert rows[None]["metrics"] != rows["single_frame"]["metrics"]
+    with pytest.raises(ConfigError, match="its modes are neighbours, single_frame"):
+        evaluate_checkpoint(run, world / "kitti", with_first, gt, progress=False, mode="previous")
+
+    model = load_model(run).to(torch.device("cpu"))
+    images, neighbours = torch.rand(2, 3, 64, 192), torch.rand(2, 2, 3, 64, 192)
+    present = torch.tensor([[True, True], [False, True]])
+    with torch.no_grad():
+        found = model.disparity_with_neighbours(images, neighbours, present)
+        # the second frame lacks frame -1: it is given itself as both neighbours (Mono-ViFI's)
+        alone = model.disparity_with_neighbours(
+            images[1:], images[1:, None].expand(-1, 2, -1, -1, -1), None
+        )
+        both = model.disparity_with_neighbours(images[:1], neighbours[:1], None)
+    torch.testing.assert_close(found[1:], alone)
+    torch.testing.assert_close(found[:1], both)
+    (run / VFI_FILE).unlink()
+    with pytest.raises(
+        CheckpointError, match=r"vfi_net\.safetensors not found: .* its run's interpolator"
+    ):
+        load_model(run)
