@@ -20,7 +20,6 @@ import argparse
 import json
 import platform
 import tempfile
-import time
 from pathlib import Path
 
 import torch
@@ -28,20 +27,13 @@ import torch
 from hybriddepth.checkpoint import VFI_FILE, NetworkCard, save_network
 from hybriddepth.losses import vfi_loss
 from hybriddepth.models import create_vfi_net
+from inference import median_seconds  # bench/, beside this script
 
 HEIGHT, WIDTH, CROP = 192, 640, (160, 576)
 
 
 def median_ms(fn, repeats: int, sync) -> float:
-    fn()
-    sync()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        sync()
-        times.append(time.perf_counter() - start)
-    return 1000 * sorted(times)[len(times) // 2]
+    return 1000 * median_seconds(fn, repeats, sync)
 
 
 def measure(name: str, device: torch.device, batch: int, repeats: int, sync) -> dict:

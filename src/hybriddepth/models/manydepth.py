@@ -35,7 +35,11 @@ from hybriddepth.models.matching import (
     lowest_cost_depth,
 )
 from hybriddepth.models.monodepth2 import DepthDecoder
-from hybriddepth.models.registry import option_names, register_multi_frame_depth_net
+from hybriddepth.models.registry import (
+    derived_builder,
+    option_names,
+    register_multi_frame_depth_net,
+)
 from hybriddepth.models.resnet import ResnetEncoder
 
 
@@ -197,10 +201,8 @@ def _multi_frame_hybrid(name: str, single_frame, doc: str):
     ) -> nn.Module:
         return ManyDepthHybridNet(single_frame(**options), num_depth_bins, binning)
 
-    build.option_names = (option_names(single_frame) - {"use_clip"}) | {"num_depth_bins", "binning"}
-    build.__name__ = build.__qualname__ = name
-    build.__doc__ = doc
-    return register_multi_frame_depth_net(build)
+    options = (option_names(single_frame) - {"use_clip"}) | {"num_depth_bins", "binning"}
+    return register_multi_frame_depth_net(derived_builder(name, build, options, doc))
 
 
 manydepth_hybrid = _multi_frame_hybrid(

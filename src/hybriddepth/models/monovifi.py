@@ -30,7 +30,11 @@ from hybriddepth.models.hybrid import (
     hybrid_tiny,
 )
 from hybriddepth.models.monodepth2 import DepthDecoder
-from hybriddepth.models.registry import option_names, register_neighbour_frame_depth_net
+from hybriddepth.models.registry import (
+    derived_builder,
+    option_names,
+    register_neighbour_frame_depth_net,
+)
 from hybriddepth.models.resnet import ResnetEncoder
 from hybriddepth.models.vfi_fusion import VFIFusion
 
@@ -147,10 +151,8 @@ def _monovifi_hybrid(name: str, single_frame, doc: str):
     def build(**options) -> nn.Module:
         return MonoViFiHybrid(single_frame(**options))
 
-    build.option_names = option_names(single_frame)
-    build.__name__ = build.__qualname__ = name
-    build.__doc__ = doc
-    return register_neighbour_frame_depth_net(build)
+    options = option_names(single_frame)
+    return register_neighbour_frame_depth_net(derived_builder(name, build, options, doc))
 
 
 monovifi_hybrid = _monovifi_hybrid(

@@ -77,6 +77,17 @@ def _create(kind: str, name: str, kwargs: dict[str, Any]) -> nn.Module:
     return builder(**kwargs)
 
 
+def derived_builder(
+    name: str, build: Callable[..., nn.Module], options: frozenset[str], doc: str
+) -> Callable[..., nn.Module]:
+    """``build`` (taking ``**options``) named ``name``, declaring ``options`` and ``doc``: a
+    builder wrapping another's net, ready for a ``register_*`` decorator."""
+    build.option_names = frozenset(options)
+    build.__name__ = build.__qualname__ = name
+    build.__doc__ = doc
+    return build
+
+
 def option_names(builder: Callable[..., nn.Module]) -> frozenset[str]:
     """The options ``builder`` takes: its ``option_names`` where it declares them (a builder
     taking a config dataclass's fields as ``**options``), otherwise its keyword parameters."""

@@ -9,8 +9,6 @@ config, logs and Lightning checkpoints every run has. The fine stage starts from
 
 from __future__ import annotations
 
-import json
-import math
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +22,6 @@ from hybriddepth.config import CoarseConfig, LaneDataConfig, config_from_dict, c
 from hybriddepth.data.lanes import LanePatchDataset, collate_lane_patches
 from hybriddepth.errors import ConfigError, check_choice, check_number
 from hybriddepth.eval.ordinal import OrdinalStats, ordinal_stats
-from hybriddepth.files import atomic_write
 from hybriddepth.losses import (
     distance_weighted_cosine_loss,
     intramodal_rank_loss,
@@ -38,7 +35,13 @@ from hybriddepth.models.coarse import (
     rank_prompts,
 )
 from hybriddepth.train.data import make_loader
-from hybriddepth.train.run import fit, make_trainer, record_run, start_run
+from hybriddepth.train.run import (
+    finite_metrics,
+    fit_measured,
+    make_trainer,
+    record_run,
+    start_run,
+)
 from hybriddepth.train.task import build_optimizers, check_optim, log_losses, schedule_steps
 from hybriddepth.viz import plot_similarity_matrix
 
@@ -256,14 +259,9 @@ class ExportStage1(Callback):
                     task.config,
                     epoch=trainer.current_epoch,
                     step=trainer.global_step,
-                    metrics=_finite(task.val_metrics),
+                    metrics=finite_metrics(task.val_metrics),
                 ),
             )
-
-
-def _finite(metrics: dict[str, float | None]) -> dict[str, float | None]:
-    """JSON-safe metrics: None for NaN (nothing to measure)."""
-    return {k: (v if v is not None and math.isfinite(v) else None) for k, v in metrics.items()}
 
 
 def train_coarse(config: CoarseConfig, resume: bool = False) -> Path:
@@ -274,26 +272,15 @@ def train_coarse(config: CoarseConfig, resume: bool = False) -> Path:
     datamodule = LanePatchDataModule(config.data, task.model.num_patches)
     trainer = make_trainer(config, [ExportStage1(run_dir)])
     record_run(config, task, last)
-    before = {}
-    if last is not None and (run_dir / "metrics.json").is_file():  # resumed: measured at the start
-        before = json.loads((run_dir / "metrics.json").read_text())["untrained"]
-    elif config.data.val_labels and last is None:
-        trainer.validate(task, datamodule=datamodule, verbose=False)
-        before = task.val_metrics
-    fit(trainer, task, datamodule, last)
-    after = task.val_metrics
-    if trainer.is_global_zero:
-        summary = {"untrained": _finite(before), "trained": _finite(after)}  # None: unmeasured
-        text = json.dumps(summary, indent=2) + "\n"
-        atomic_write(run_dir / "metrics.json", lambda tmp: Path(tmp).write_text(text))
-        if after:
-            plot_similarity_matrix(
-                run_dir / "similarity.png",
-                task.val_similarity.numpy(),
-                task.model.prompts,
-                f"{config.name}: mean cosine s[i, j] over held-out lanes",
-            )
-            print(format_ordinal_metrics(before, after, datamodule))
+    before, after = fit_measured(trainer, task, datamodule, last, bool(config.data.val_labels))
+    if trainer.is_global_zero and after:
+        plot_similarity_matrix(
+            run_dir / "similarity.png",
+            task.val_similarity.numpy(),
+            task.model.prompts,
+            f"{config.name}: mean cosine s[i, j] over held-out lanes",
+        )
+        print(format_ordinal_metrics(before, after, datamodule))
     return run_dir
 
 

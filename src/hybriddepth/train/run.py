@@ -5,6 +5,7 @@ from __future__ import annotations
 import datetime
 import json
 import logging
+import math
 import os
 import re
 import shutil
@@ -374,6 +375,34 @@ def fit(trainer: L.Trainer, task: L.LightningModule, datamodule, last: Path | No
         if trainer.interrupted:  # Lightning ends a Ctrl-C with exit(1) after its checkpoint
             raise KeyboardInterrupt from None
         raise
+
+
+def fit_measured(
+    trainer: L.Trainer, task: L.LightningModule, datamodule, last: Path | None, validates: bool
+) -> tuple[dict, dict]:
+    """``fit``, with the task's held-out metrics (its ``val_metrics``) before and after training
+    written to the run's ``metrics.json`` as ``{"untrained": ..., "trained": ...}`` (None where
+    not finite: unmeasured); a resumed run keeps those measured at its start. ``validates``:
+    whether the run has held-out data. Returns ``(before, after)``."""
+    record = Path(trainer.default_root_dir) / "metrics.json"
+    before = {}
+    if last is not None and record.is_file():
+        before = json.loads(record.read_text())["untrained"]
+    elif validates and last is None:
+        trainer.validate(task, datamodule=datamodule, verbose=False)
+        before = task.val_metrics
+    fit(trainer, task, datamodule, last)
+    after = task.val_metrics
+    if trainer.is_global_zero:
+        summary = {"untrained": finite_metrics(before), "trained": finite_metrics(after)}
+        text = json.dumps(summary, indent=2) + "\n"
+        atomic_write(record, lambda tmp: Path(tmp).write_text(text))
+    return before, after
+
+
+def finite_metrics(metrics: dict[str, float | None]) -> dict[str, float | None]:
+    """JSON-safe metrics: None for NaN and infinities."""
+    return {k: (v if v is not None and math.isfinite(v) else None) for k, v in metrics.items()}
 
 
 def summarise(trainer: L.Trainer, run_dir: Path, seconds: float) -> str:

@@ -14,8 +14,6 @@ every epoch end, and ``metrics.json``: the held-out PSNRs before and after train
 
 from __future__ import annotations
 
-import json
-import math
 from pathlib import Path
 from typing import Any
 
@@ -34,11 +32,10 @@ from hybriddepth.checkpoint import (
 from hybriddepth.config import VFIConfig, VFIDataConfig, config_from_dict, config_to_dict
 from hybriddepth.data.vfi import TripletAugmentation, TripletDataset
 from hybriddepth.errors import check_number
-from hybriddepth.files import atomic_write
 from hybriddepth.losses import psnr, vfi_loss
 from hybriddepth.models import create_vfi_net
 from hybriddepth.train.data import make_loader
-from hybriddepth.train.run import fit, make_trainer, record_run, start_run
+from hybriddepth.train.run import fit_measured, make_trainer, record_run, start_run
 from hybriddepth.train.task import build_optimizers, check_optim, log_losses, schedule_steps
 
 LOSS_KEYS = ("loss", "charbonnier", "census", "geometry")
@@ -170,25 +167,10 @@ def train_vfi(config: VFIConfig, resume: bool = False) -> Path:
     datamodule = TripletDataModule(config.data)
     trainer = make_trainer(config, [ExportVFINet(run_dir)])
     record_run(config, task, last)
-    before = {}
-    if last is not None and (run_dir / "metrics.json").is_file():  # resumed: measured at the start
-        before = json.loads((run_dir / "metrics.json").read_text())["untrained"]
-    elif config.data.val_split and last is None:
-        trainer.validate(task, datamodule=datamodule, verbose=False)
-        before = task.val_metrics
-    fit(trainer, task, datamodule, last)
-    after = task.val_metrics
-    if trainer.is_global_zero:
-        summary = {"untrained": _finite(before), "trained": _finite(after)}
-        text = json.dumps(summary, indent=2) + "\n"
-        atomic_write(run_dir / "metrics.json", lambda tmp: Path(tmp).write_text(text))
-        if after:
-            print(format_scores(before, after))
+    before, after = fit_measured(trainer, task, datamodule, last, bool(config.data.val_split))
+    if trainer.is_global_zero and after:
+        print(format_scores(before, after))
     return run_dir
-
-
-def _finite(metrics: dict[str, float]) -> dict[str, float | None]:
-    return {k: (v if math.isfinite(v) else None) for k, v in metrics.items()}
 
 
 def format_scores(before: dict, after: dict) -> str:
