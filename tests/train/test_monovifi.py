@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -147,12 +148,17 @@ def test_training_lowers_the_loss_of_a_batch(world_paths, vfi_file, tmp_path):
     assert sum(losses[-3:]) < 0.92 * sum(losses[:3]), losses
 
 
+@pytest.fixture(scope="module")
+def run(world_paths, vfi_file, tmp_path_factory) -> Path:
+    """Two steps of monovifi_tiny: a run with its depth, pose and interpolator files."""
+    tmp = tmp_path_factory.mktemp("monovifi")
+    return train(_config(world_paths, vfi_file, tmp, "trainer.max_steps=2", "data.val_split="))
+
+
 @pytest.mark.e2e
 def test_a_run_evaluates_with_both_neighbours_and_counts_the_frames_missing_one(
-    world, world_paths, vfi_file, tmp_path
+    world, run, vfi_file, tmp_path
 ):
-    config = _config(world_paths, vfi_file, tmp_path, "trainer.max_steps=2", "data.val_split=")
-    run = train(config)
     assert (run / VFI_FILE).read_bytes() == vfi_file.read_bytes()  # the one evaluation runs
     # the test drive from its first frame: it has no frame -1
     split = world / "splits/synthetic/test_files.txt"
@@ -182,8 +188,42 @@ def test_a_run_evaluates_with_both_neighbours_and_counts_the_frames_missing_one(
         both = model.disparity_with_neighbours(images[:1], neighbours[:1], None)
     torch.testing.assert_close(found[1:], alone)
     torch.testing.assert_close(found[:1], both)
-    (run / VFI_FILE).unlink()
+    copy = tmp_path / "copy"  # the run without its interpolator (the run itself is shared)
+    copy.mkdir()
+    for name in ("depth_net.safetensors", "pose_net.safetensors"):
+        (copy / name).write_bytes((run / name).read_bytes())
     with pytest.raises(
         CheckpointError, match=r"vfi_net\.safetensors not found: .* its run's interpolator"
     ):
-        load_model(run)
+        load_model(copy)
+
+
+@pytest.mark.e2e
+def test_predict_gives_each_frame_of_a_folder_the_frames_before_and_after_it(
+    world, run, tmp_path, write_depth_net
+):
+    from PIL import Image
+
+    from hybriddepth.inference import DepthPredictor
+    from hybriddepth.inference.predict import predict_files
+
+    folder = sorted((world / "kitti").glob("*/*_drive_*_sync"))[0] / "image_02/data"
+    frames = sorted(folder.iterdir())
+    out = tmp_path / "out"
+    written, failed = predict_files(run, [str(folder)], out, ("npy",), 2, progress=False)
+    assert not failed and len(written) == len(frames) >= 3
+    predictor = DepthPredictor.from_checkpoint(run, device="cpu")
+    images = [Image.open(f).convert("RGB") for f in frames]
+    # inside the sequence its true neighbours; at its ends the image itself as both (Mono-ViFI's)
+    for k, pair in (
+        (1, (images[0], images[2])),
+        (0, (images[0], images[0])),
+        (len(frames) - 1, (images[-1], images[-1])),
+    ):
+        expected = predictor.infer(images[k], neighbours=[pair]).depth
+        saved = np.load(out / f"{frames[k].stem}_depth.npy")
+        np.testing.assert_allclose(saved, expected, rtol=1e-5, atol=1e-6)
+    write_depth_net(tmp_path / "single.safetensors", "monodepth2_tiny")
+    single = DepthPredictor.from_checkpoint(tmp_path / "single.safetensors", device="cpu")
+    with pytest.raises(ConfigError, match="not a Mono-ViFI net: it takes no neighbour frames"):
+        single.infer(images[0], neighbours=[(images[0], images[1])])

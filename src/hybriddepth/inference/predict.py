@@ -40,7 +40,9 @@ def predict_files(
     ``out``; returns the files written and the inputs that failed (each also warned about).
 
     A multi-frame net is given, for each image, the images before it in the same folder or video
-    (none for the first, or after an unreadable one)."""
+    (none for the first, or after an unreadable one); a Mono-ViFI net the images before and
+    after it (each image waits for the next of its sequence; at a sequence's ends, or beside an
+    unreadable image, it is missing one and takes itself as both)."""
     from tqdm import tqdm
 
     unknown = sorted(set(formats) - set(SAVE_FORMATS))
@@ -56,8 +58,10 @@ def predict_files(
 
     def flush(pending: list[tuple[str, Image.Image, list | None]]) -> None:
         images = [image for _, image, _ in pending]
-        previous = [frames for _, _, frames in pending] if predictor.multi_frame else None
-        results = predictor.infer(images, post_process, batch_size, previous, camera)
+        others = [frames for _, _, frames in pending]
+        previous = others if predictor.multi_frame else None
+        pairs = others if predictor.neighbour_frames else None
+        results = predictor.infer(images, post_process, batch_size, previous, camera, pairs)
         for (name, image, _), result in zip(pending, results, strict=True):
             written.extend(save_result(out, name, image, result, formats, camera))
             if "png16" in formats and not warned:
@@ -66,6 +70,22 @@ def predict_files(
 
     pending: list[tuple[str, Image.Image, list | None]] = []
     history: dict[str, list[Image.Image]] = {}  # per sequence, its latest frames, latest first
+    waiting: dict[str, tuple[str, Image.Image, Image.Image | None]] = {}  # Mono-ViFI: per
+    # sequence, its latest image (its name, the image, the one before it), until the next comes
+
+    def add(entry: tuple[str, Image.Image, list | None]) -> None:
+        pending.append(entry)
+        if len(pending) == batch_size:
+            flush(pending)
+
+    def release(sequence: str, after: Image.Image | None) -> Image.Image | None:
+        """The image waiting in ``sequence`` goes with ``after`` as its next frame."""
+        if sequence not in waiting:
+            return None
+        name, image, before = waiting.pop(sequence)
+        add((name, image, [before, after]))
+        return image
+
     found = resolve_inputs(inputs)
     bar = tqdm(found, desc="predicting", unit="image", disable=not progress, total=found.count())
     for item in bar:
@@ -73,17 +93,21 @@ def predict_files(
             tqdm.write(f"warning: skipped {item.name}: {item.problem}", file=sys.stderr)
             failed.append(item.name)
             history.pop(item.sequence, None)
+            release(item.sequence, None)
             continue
         unique, k = item.name, 1
         while unique in used:
             unique, k = f"{item.name}_{k}", k + 1
         used.add(unique)
+        if predictor.neighbour_frames:
+            waiting[item.sequence] = (unique, item.image, release(item.sequence, item.image))
+            continue
         before = history.get(item.sequence, [])
         previous = before or None
         history[item.sequence] = [item.image, *before][: predictor.num_lookups]
-        pending.append((unique, item.image, previous))
-        if len(pending) == batch_size:
-            flush(pending)
+        add((unique, item.image, previous))
+    for sequence in list(waiting):
+        release(sequence, None)
     if pending:
         flush(pending)
     return written, failed

@@ -15,7 +15,10 @@ What comes out, per image (``DepthResult``):
 
 A multi-frame (ManyDepth) run also matches each image's previous frame (``infer(previous=...)``),
 with the poses of the run's pose net and the camera's intrinsics (KITTI's by default). Without a
-previous frame it predicts from the current frame alone, as at the start of a sequence.
+previous frame it predicts from the current frame alone, as at the start of a sequence. A
+Mono-ViFI run fuses each image with the frames before and after it (``infer(neighbours=...)``)
+through its run's interpolator; an image missing either takes itself as both, as Mono-ViFI's
+evaluation does.
 """
 
 from __future__ import annotations
@@ -78,7 +81,8 @@ class DepthPredictor:
             self.model.net = torch.compile(self.model.net)
         self.card = card = model.card
         self.multi_frame = model.multi_frame
-        self.num_lookups = len(model.lookups)
+        self.neighbour_frames = model.neighbour_frames
+        self.num_lookups = len(model.lookups) if self.multi_frame else 0
         self.name, self.height, self.width = card.name, card.height, card.width
         self.min_depth, self.max_depth, self.scale = card.min_depth, card.max_depth, card.scale
         self.depth_factor = STEREO_SCALE_FACTOR if self.scale == "metric" else 1.0
@@ -119,6 +123,7 @@ class DepthPredictor:
         batch_size: int = 8,
         previous: ImageLike | Sequence[ImageLike | None] | None = None,
         intrinsics: dict[str, float | bool] | None = None,
+        neighbours: Sequence[tuple[ImageLike | None, ImageLike | None] | None] | None = None,
     ) -> DepthResult | list[DepthResult]:
         """Depth of one image (a ``DepthResult``) or of several (a list), ``batch_size`` at a
         time; ``post_process`` averages with the prediction of the mirrored image.
@@ -128,6 +133,9 @@ class DepthPredictor:
         ``read_intrinsics`` returns them; KITTI's normalised ones by default). A net that
         matches n > 1 frames takes, per image, a list of up to n previous frames, latest first
         (fewer at a sequence's start: the missing ones are skipped, as in evaluation).
+
+        Mono-ViFI nets only: ``neighbours`` is, per image, the pair (frame before, frame after)
+        (for one image, a list of one pair); None, or None in a pair, where a frame is missing.
         """
         if batch_size < 1:
             raise ConfigError(f"batch_size {batch_size}: give 1 or more")
@@ -136,19 +144,35 @@ class DepthPredictor:
         )
         batch = [images] if single else list(images)
         before = self._previous_frames(previous, len(batch), single)
-        if self.multi_frame and post_process:
+        pairs = self._neighbour_pairs(neighbours, len(batch))
+        if (self.multi_frame or self.neighbour_frames) and post_process:
             raise ConfigError(
                 "post-processing (the flipped prediction) is not defined for a multi-frame net"
             )
         results = []
         for start in range(0, len(batch), batch_size):
             tensors = [to_tensor(image) for image in batch[start : start + batch_size]]
-            lookups = [
-                [to_tensor(frame) for frame in frames]
-                for frames in before[start : start + batch_size]
-            ]
+            window = (pairs if self.neighbour_frames else before)[start : start + batch_size]
+            lookups = [[None if f is None else to_tensor(f) for f in frames] for frames in window]
             results.extend(self._infer_tensors(tensors, post_process, lookups, intrinsics))
         return results[0] if single else results
+
+    def _neighbour_pairs(self, neighbours, count: int) -> list[list]:
+        """``neighbours`` as one [before, after] per image (None where missing)."""
+        if neighbours is None:
+            return [[None, None] for _ in range(count)]
+        if not self.neighbour_frames:
+            raise ConfigError(f"{self.name} is not a Mono-ViFI net: it takes no neighbour frames")
+        pairs = list(neighbours)
+        if len(pairs) != count:
+            raise ConfigError(f"give one (before, after) pair per image: {len(pairs)} for {count}")
+        out = []
+        for pair in pairs:
+            pair = (None, None) if pair is None else tuple(pair)
+            if len(pair) != 2:
+                raise ConfigError(f"a neighbour pair is (before, after), got {len(pair)} frames")
+            out.append(list(pair))
+        return out
 
     def _previous_frames(self, previous, count: int, single: bool) -> list[list]:
         """``previous`` as one list of lookup frames per image (empty: none)."""
@@ -236,7 +260,19 @@ class DepthPredictor:
     ) -> torch.Tensor:
         """The net's scale-0 disparity (B, 1, h, w) of the batch at the net's size."""
         x = self._resize(tensors)
-        if not self.multi_frame:
+        if self.neighbour_frames:
+            pairs = lookups or [[None, None] for _ in tensors]
+            present = torch.tensor(
+                [[f is not None for f in pair] for pair in pairs], device=self.device
+            )
+            frames = torch.stack(
+                [
+                    torch.cat([x[i : i + 1] if f is None else self._resize([f]) for f in pair])
+                    for i, pair in enumerate(pairs)
+                ]
+            )
+            disp = self.model.disparity_with_neighbours(x, frames, present)
+        elif not self.multi_frame:
             disp = self.model.disparity(x, post_process=post_process)
         else:
             lookups = lookups or [[] for _ in tensors]
