@@ -102,6 +102,8 @@ class MonoViFiConfig:
     # run (hybrid-depth train-vfi, or import-weights --format mono-vifi-vfi); Mono-ViFI's IFRNet-L
     test_vfi_from: str | None = None  # the interpolator evaluation and inference run (IFRNet-S
     # in Mono-ViFI); None: vfi_from's
+    start_from: str | None = None  # a single-frame run (or its depth file) of the same encoder
+    # and decoder: both decoders start from its decoder, the pose net from its pose net if any
     consistency_weight: float = 0.2  # its lamda: the log-depth consistency terms
     affine: bool = True  # the zoom-rotate-crop views and their photometric and consistency terms
     affine_ratio: list[float] = field(default_factory=lambda: [1.2, 2.0])  # zoom range

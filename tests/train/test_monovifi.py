@@ -77,8 +77,9 @@ def test_the_fused_path_reads_three_frames_and_decodes_full_size(name):
         (["vifi.vfi_from="], r"vifi\.vfi_from is not set: give the interpolator's"),
         (["vifi.consistency_weight=-1"], r"vifi\.consistency_weight=-1\.0: give 0 or more"),
         (["vifi.affine_ratio=[0.5, 2.0]"], r"vifi\.affine_ratio=\[0\.5, 2\.0\]: give a range"),
+        (["vifi.affine_angle=[5.0]"], r"vifi\.affine_angle=\[5\.0\]: give a range \[low, high\]"),
     ],
-    ids=["frames", "stereo", "net", "no-vfi", "weight", "ratio"],
+    ids=["frames", "stereo", "net", "no-vfi", "weight", "ratio", "one-angle"],
 )
 def test_bad_settings_stop_naming_the_key(world_paths, vfi_file, tmp_path, overrides, message):
     with pytest.raises(ConfigError, match=message):
@@ -94,6 +95,69 @@ def test_a_depth_file_where_the_interpolator_should_be_is_refused(world_paths, t
     )
     with pytest.raises(CheckpointError, match="holds a depth net, expected a vfi net"):
         MonoViFiTask(config_to_dict(_config(world_paths, depth, tmp_path)))
+
+
+@pytest.mark.parametrize(
+    "name, single, options",
+    [
+        ("monovifi_tiny", "monodepth2_tiny", {}),
+        ("monovifi_hybrid_tiny", "hybrid_tiny", {"align": "concat"}),
+    ],
+)
+def test_a_single_frame_run_starts_both_decoders_and_the_pose_net(
+    world_paths, vfi_file, tmp_path, write_depth_net, name, single, options
+):
+    from safetensors.torch import load_file
+
+    from hybriddepth.models import create_pose_net
+
+    run = tmp_path / "single"
+    run.mkdir()
+    write_depth_net(run / "depth_net.safetensors", single, options)
+    torch.manual_seed(1)
+    save_network(
+        run / "pose_net.safetensors",
+        create_pose_net("posenet_tiny"),
+        NetworkCard("pose", "posenet_tiny", {}, 64, 192),
+    )
+    config = _config(
+        world_paths,
+        vfi_file,
+        tmp_path,
+        f"vifi.start_from={run}",
+        f"model.depth_net={name}",
+        f"model.depth_args={options}".replace("'", ""),
+        preset="monovifi_tiny",
+    )
+    task = MonoViFiTask(config_to_dict(config))
+    net, theirs = task.depth_net, load_file(str(run / "depth_net.safetensors"))
+    ours = net.single_frame_net.state_dict()
+    assert sorted(ours) == sorted(theirs) and all(
+        torch.equal(ours[k], v) for k, v in theirs.items()
+    )
+    decoder = net.single_frame_decoder.state_dict()
+    assert all(torch.equal(v, decoder[k]) for k, v in net.decoder_mf.state_dict().items())
+    pose = load_file(str(run / "pose_net.safetensors"))
+    assert all(torch.equal(v, pose[k]) for k, v in task.pose_net.state_dict().items())
+
+
+def test_a_start_from_another_architecture_or_a_multi_frame_run_is_refused(
+    world_paths, vfi_file, tmp_path, write_depth_net
+):
+    write_depth_net(tmp_path / "r18.safetensors", "monodepth2_r18")
+    config = _config(
+        world_paths, vfi_file, tmp_path, f"vifi.start_from={tmp_path / 'r18.safetensors'}"
+    )
+    with pytest.raises(CheckpointError, match="do not fit the single-frame path of monovifi_tiny"):
+        MonoViFiTask(config_to_dict(config))
+    write_depth_net(tmp_path / "many.safetensors", "manydepth_tiny", matching_frames=1)
+    config = _config(
+        world_paths, vfi_file, tmp_path, f"vifi.start_from={tmp_path / 'many.safetensors'}"
+    )
+    with pytest.raises(
+        ConfigError, match="holds depth net manydepth_tiny, not a single-frame depth net"
+    ):
+        MonoViFiTask(config_to_dict(config))
 
 
 @pytest.mark.parametrize("affine, terms", [(True, 9), (False, 6)])

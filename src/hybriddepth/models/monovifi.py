@@ -61,6 +61,12 @@ class MonoViFiNet(nn.Module, abc.ABC):
     def single_frame_decoder(self) -> nn.Module:
         """The decoder of the single-frame path."""
 
+    @property
+    @abc.abstractmethod
+    def single_frame_net(self) -> nn.Module:
+        """The single-frame path as a module whose state is the single-frame net's (what a
+        Monodepth2 or Hybrid-depth network file holds)."""
+
     def forward(self, images: Tensor) -> dict[int, Tensor]:
         images = network_input(images, self.input_multiple, type(self).__name__)
         return self.decode(self.single_frame_decoder, self.encode(images), images.shape[-2:])
@@ -92,6 +98,10 @@ class MonoViFiResnet(MonoViFiNet):
     def single_frame_decoder(self) -> nn.Module:
         return self.decoder
 
+    @property
+    def single_frame_net(self) -> nn.Module:
+        return nn.ModuleDict({"encoder": self.encoder, "decoder": self.decoder})
+
     def encode(self, images: Tensor) -> list[Tensor]:
         return self.encoder(images)
 
@@ -119,6 +129,10 @@ class MonoViFiHybrid(MonoViFiNet):
     @property
     def single_frame_decoder(self) -> nn.Module:
         return self.hybrid.decoder
+
+    @property
+    def single_frame_net(self) -> nn.Module:
+        return self.hybrid
 
     def encode(self, images: Tensor) -> list[Tensor]:
         hybrid = self.hybrid

@@ -18,7 +18,9 @@ Each step, with the frozen interpolator (``vifi.vfi_from``) on frames -1, 0, +1:
   depth restored to the frame against both of the frame's depths.
 
 The loss is the nine photometric terms' sum plus ``vifi.consistency_weight`` (0.2) times the
-consistencies'. Validation scores the multi-frame depth of frame 0.
+consistencies'. Validation scores the multi-frame depth of frame 0. ``vifi.start_from`` starts
+the single-frame path and both decoders (and the pose net, if the run has one) from a trained
+single-frame run of the same encoder and decoder, as Mono-ViFI's ``--pretrained_path`` does.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import random
 from typing import Any
 
 import torch
+from safetensors.torch import load_file
 from torch import Tensor
 
 from hybriddepth.affine_views import (
@@ -37,7 +40,14 @@ from hybriddepth.affine_views import (
     to_view,
     view_matrices,
 )
-from hybriddepth.checkpoint import load_network, resolve_network_file
+from hybriddepth.checkpoint import (
+    POSE_FILE,
+    load_network,
+    load_network_into,
+    load_state,
+    read_card,
+    resolve_network_file,
+)
 from hybriddepth.errors import ConfigError, check_number
 from hybriddepth.geometry import PinholeCamera, disp_to_depth, transformation_from_parameters
 from hybriddepth.losses import log_depth_consistency, monodepth2_loss
@@ -80,13 +90,40 @@ class MonoViFiTask(SelfSupervisedDepthTask):
         check_number(
             "vifi.consistency_weight", vifi.consistency_weight, lambda v: v >= 0, "0 or more"
         )
-        for key, (low, high), ok in (
+        for key, values, ok in (
             ("affine_ratio", vifi.affine_ratio, lambda lo, hi: 1 <= lo <= hi),
             ("affine_angle", vifi.affine_angle, lambda lo, hi: -90 < lo <= hi < 90),
         ):
-            if not ok(low, high):
-                raise ConfigError(f"vifi.{key}={[low, high]}: give a range [low, high] (zoom >= 1)")
+            if len(values) != 2 or not ok(*values):
+                raise ConfigError(
+                    f"vifi.{key}={list(values)}: give a range [low, high] (a zoom of 1 or more, "
+                    "angles within +-90 degrees)"
+                )
         self.vfi = load_interpolator(vifi.vfi_from, "vifi.vfi_from")
+        if vifi.start_from:
+            self._start_from(vifi.start_from)
+
+    def _start_from(self, source: str) -> None:
+        """The single-frame path, both decoders and (if the run has one) the pose net from a
+        single-frame run: Mono-ViFI's pretrained start (its ``--pretrained_path``)."""
+        path = resolve_network_file(source, "depth")
+        card = read_card(path, trained=True)
+        net = self.depth_net
+        if card.kind != "depth" or card.multi_frame or uses_neighbour_frames(card.name):
+            raise ConfigError(
+                f"vifi.start_from={source}: holds {card.kind} net {card.name}, not a single-frame "
+                "depth net; give a run of the net this one's encoder and decoder come from"
+            )
+        load_state(
+            net.single_frame_net,
+            load_file(str(path)),
+            str(path),
+            f"the single-frame path of {self.config.model.depth_net}",
+        )
+        net.decoder_mf.load_state_dict(net.single_frame_decoder.state_dict())
+        pose = path.parent / POSE_FILE
+        if pose.is_file():
+            load_network_into(self.pose_net, pose, "pose", self.config.model.pose_net)
 
     def train(self, mode: bool = True):
         super().train(mode)
