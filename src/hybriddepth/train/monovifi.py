@@ -179,7 +179,7 @@ class MonoViFiTask(SelfSupervisedDepthTask):
             "-t": (early.image, ("-1", "0"), early, (self._pose(before, early.image, True), self._pose(early.image, after, False))),
             "+t": (late.image, ("0", "+1"), late, (self._pose(before, late.image, True), self._pose(late.image, after, False))),
         }  # fmt: skip
-        photometric, consistency, terms = [], [], []
+        consistency, terms = [], []
         depths, fused_disps = {}, {}
         for name, (target, (left, right), flows, poses) in targets.items():
             single = net.decode(net.single_frame_decoder, levels[name], size)[0]
@@ -225,7 +225,7 @@ class MonoViFiTask(SelfSupervisedDepthTask):
         before, after = (to_view(color[:, FRAMES.index(i)], matrices)[0] for i in (-1, 1))
         for name, (target, _, _, poses) in targets.items():
             seen, filled = to_view(target, matrices)
-            shown = to_view(color_aug[:, 0], matrices)[0] if name == "0" else seen
+            shown = to_view(color_aug[:, FRAMES.index(0)], matrices)[0] if name == "0" else seen
             disp = self.depth_net(shown)[0]
             view_poses = [conjugate_pose(T, C) for T in poses]
             terms.append(self._photometric(disp, seen, [before, after], view_poses, camera, filled))
