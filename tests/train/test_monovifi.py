@@ -3,6 +3,8 @@ evaluation of its multi-frame depth with both neighbours, on the tiny world."""
 
 from __future__ import annotations
 
+import csv
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -291,3 +293,34 @@ def test_predict_gives_each_frame_of_a_folder_the_frames_before_and_after_it(
     single = DepthPredictor.from_checkpoint(tmp_path / "single.safetensors", device="cpu")
     with pytest.raises(ConfigError, match="not a Mono-ViFI net: it takes no neighbour frames"):
         single.infer(images[0], neighbours=[(images[0], images[1])])
+
+
+def _losses(metrics_csv: Path) -> list[float]:
+    with open(metrics_csv) as f:
+        return [float(row["train/loss"]) for row in csv.DictReader(f) if row.get("train/loss")]
+
+
+@pytest.mark.e2e
+def test_a_run_stopped_after_an_epoch_resumes_as_if_it_had_never_stopped(
+    world_paths, vfi_file, tmp_path
+):
+    """The affine views draw from Python's generator, the colour augmentation from torch's: a
+    resume restores both. The stop: the run as it stood after epoch 0 (its ``last.ckpt`` is
+    that epoch's checkpoint, the later ones never written)."""
+    overrides = ["optim.epochs=2", "data.val_split="]
+    whole = train(_config(world_paths, vfi_file, tmp_path / "whole", *overrides))
+    stopped = train(_config(world_paths, vfi_file, tmp_path / "stopped", *overrides))
+    checkpoints = stopped / "checkpoints"
+    (checkpoints / "epoch01.ckpt").unlink()
+    shutil.copyfile(checkpoints / "epoch00.ckpt", checkpoints / "last.ckpt")
+    train(_config(world_paths, vfi_file, tmp_path / "stopped", *overrides), resume=True)
+
+    expected = _losses(whole / "csv/version_0/metrics.csv")
+    resumed = _losses(stopped / "csv/version_1/metrics.csv")
+    assert len(expected) == 2 * len(resumed) > 0
+    assert resumed == expected[len(resumed) :]
+    a, b = (
+        torch.load(r / "checkpoints/epoch01.ckpt", map_location="cpu", weights_only=True)
+        for r in (whole, stopped)
+    )
+    assert all(torch.equal(v, b["state_dict"][k]) for k, v in a["state_dict"].items())
