@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import pytest
 import yaml
@@ -19,9 +20,15 @@ from hybriddepth.config import (
     parse_override,
     preset_stage,
     save_config,
+    vfi_run_name,
 )
 from hybriddepth.errors import ConfigError
-from hybriddepth.models import list_depth_nets, list_pose_nets, list_vfi_nets
+from hybriddepth.models import (
+    list_depth_nets,
+    list_pose_nets,
+    list_vfi_nets,
+    uses_neighbour_frames,
+)
 
 
 def _write(path, text):
@@ -43,7 +50,7 @@ FINE_PRESETS = [p for p in list_presets() if preset_stage(p) == "fine"]
 def test_every_preset_is_of_one_stage_and_the_coarse_ones_say_so_in_their_name():
     assert sorted(COARSE_PRESETS + VFI_PRESETS + FINE_PRESETS) == list_presets()
     assert COARSE_PRESETS == [p for p in list_presets() if "coarse" in p]
-    assert VFI_PRESETS == ["vfi_ifrnet_l", "vfi_ifrnet_s", "vfi_tiny"]
+    assert VFI_PRESETS == ["demo_vfi", "vfi_ifrnet_l", "vfi_ifrnet_s", "vfi_tiny"]
 
 
 @pytest.mark.parametrize("preset", FINE_PRESETS)
@@ -97,6 +104,8 @@ _SINGLE_FRAME = {
     "manydepth_hybrid_tiny": "hybrid_tiny",
     "monovifi_hybrid": "hybrid_rn50_vitb14",
     "monovifi_hybrid_tiny": "hybrid_tiny",
+    "monovifi_r18": "monodepth2_r18",
+    "monovifi_tiny": "monodepth2_tiny",
 }
 
 
@@ -117,13 +126,35 @@ UNSTAGED_HYBRID_PRESETS = {
 
 
 def test_a_hybrid_preset_starts_from_stage_1_unless_it_is_meant_not_to():
-    unstaged = {
-        p
-        for p in FINE_PRESETS
-        if _init_from(p) is None and "hybrid" in load_config(p).model.depth_net
-    }
+    unstaged = set()
+    for preset in FINE_PRESETS:
+        config = load_config(preset)
+        # a Mono-ViFI preset may start from a fine run instead (tested below)
+        if config.model.init_from is None and config.vifi.start_from is None:
+            unstaged |= {preset} if "hybrid" in config.model.depth_net else set()
     assert unstaged == UNSTAGED_HYBRID_PRESETS
     assert len(STAGED_PRESETS) >= 10
+
+
+MONO_VIFI_PRESETS = [
+    p for p in FINE_PRESETS if uses_neighbour_frames(load_config(p).model.depth_net)
+]
+
+
+@pytest.mark.parametrize("preset", MONO_VIFI_PRESETS)
+def test_mono_vifi_presets_name_the_presets_of_their_interpolators_and_start_runs(preset):
+    """``runs/<preset>/...`` as the demo runs them: interpolators trained at the depth net's
+    size, and a start run of the single-frame net the Mono-ViFI net holds."""
+    config = load_config(preset)
+    vifi = config.vifi
+    for path in filter(None, (vifi.vfi_from, vifi.test_vfi_from)):
+        vfi = load_config(vfi_run_name(path), kind=VFIConfig)
+        assert (vfi.data.height, vfi.data.width) == (config.data.height, config.data.width)
+    if vifi.start_from:
+        start = load_config(Path(vifi.start_from).name)
+        assert start.model.depth_net == _SINGLE_FRAME[config.model.depth_net]
+        assert start.model.depth_args == config.model.depth_args
+        assert (start.data.height, start.data.width) == (config.data.height, config.data.width)
 
 
 @pytest.mark.parametrize("preset", STAGED_PRESETS)

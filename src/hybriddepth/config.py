@@ -272,7 +272,18 @@ class VFIConfig(_Run):
 def coarse_run_name(init_from: str | None) -> str | None:
     """The coarse run a fine config starts from, when ``model.init_from`` is the conventional
     ``runs/<name>/stage1.safetensors`` (``<name>`` then also names the coarse preset)."""
-    match = re.fullmatch(r"runs/(\w+)/stage1\.safetensors", init_from or "")
+    return _conventional_run(init_from, "stage1.safetensors")
+
+
+def vfi_run_name(vfi_from: str | None) -> str | None:
+    """The interpolator's run a Mono-ViFI config takes, when ``vifi.vfi_from`` (or
+    ``test_vfi_from``) is the conventional ``runs/<name>/vfi_net.safetensors`` (``<name>`` then
+    also names the train-vfi preset)."""
+    return _conventional_run(vfi_from, "vfi_net.safetensors")
+
+
+def _conventional_run(path: str | None, file: str) -> str | None:
+    match = re.fullmatch(rf"runs/(\w+)/{re.escape(file)}", path or "")
     return match[1] if match else None
 
 

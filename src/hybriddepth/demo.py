@@ -3,7 +3,10 @@
 ``hybrid-depth demo --out OUT`` trains Monodepth2-R18, the tiny Hybrid-depth net coarse to fine
 (stage 1 on the world's TuSimple lanes, then stage 2) and the same net without stage 1 ("w/o co");
 ``--full`` adds the ManyDepth rows (the reference R18 and the tiny hybrid net, each evaluated
-with the previous frame and as its single-frame teacher). It writes:
+with the previous frame and as its single-frame teacher) and the Mono-ViFI rows (the same two
+encoders, started from the demo's Monodepth2 and hybrid runs, with an IFRNet-S trained first on
+the world's triplets; each evaluated with frames -1 and +1 and by its single-frame path). It
+writes:
 
 - ``OUT/world/``: the procedural world (KITTI raw/odometry + TuSimple layouts);
 - ``OUT/gt_depths.npz``: Eigen-style LiDAR ground truth of the held-out test drive;
@@ -11,8 +14,9 @@ with the previous frame and as its single-frame teacher). It writes:
   coarse one included;
 - ``OUT/metrics.json``: ``{"models": {label: {abs_rel, ..., a3, ratio_median, per_class:
   {road | car | building | ...: {abs_rel, ..., a3, pixels}}, ...}}, "coarse":
-  {preset: held-out ordinal metrics before and after stage 1}}``, each trained network and, for
-  reference, the same network as its fine stage starts;
+  {preset: held-out ordinal metrics before and after stage 1}, "interpolators": {preset:
+  held-out PSNRs before and after}}``, each trained network and, for reference, the same network
+  as its fine stage starts;
 - ``OUT/predictions.png``: input, predicted disparity and true depth for a few test frames;
 - ``OUT/training_curves.png`` and ``OUT/preview.png`` (the world's frame, depth, LiDAR and lanes).
 """
@@ -28,7 +32,16 @@ from pathlib import Path
 import numpy as np
 
 from hybriddepth.checkpoint import DEPTH_FILE
-from hybriddepth.config import CoarseConfig, RunConfig, coarse_run_name, load_config, under
+from hybriddepth.config import (
+    CoarseConfig,
+    RunConfig,
+    VFIConfig,
+    coarse_run_name,
+    config_to_dict,
+    load_config,
+    under,
+    vfi_run_name,
+)
 from hybriddepth.data import kitti, tusimple
 from hybriddepth.data.io import read_rgb, read_uint16_png
 from hybriddepth.data.synthetic import CLASS_NAMES, generate_world, read_labels, resolve_config
@@ -41,16 +54,23 @@ from hybriddepth.eval import (
     predict_disparities,
 )
 from hybriddepth.files import out_folder
-from hybriddepth.models import create_pose_net, is_multi_frame
+from hybriddepth.models import create_pose_net, is_multi_frame, uses_neighbour_frames
 from hybriddepth.train.coarse import train_coarse
-from hybriddepth.train.run import export_networks, train
+from hybriddepth.train.run import copy_test_interpolator, export_networks, train
 from hybriddepth.train.task import build_depth_net
+from hybriddepth.train.vfi import train_vfi
 from hybriddepth.viz import plot_predictions, plot_training_curves, save_world_preview
 
 # The Monodepth2 baseline, the hybrid net coarse to fine, the hybrid net without stage 1.
 DEMO_PRESETS = ("demo", "demo_hybrid", "demo_hybrid_wo_co")
-# --full: ManyDepth, the reference and with the hybrid encoder (coarse to fine).
-FULL_PRESETS = (*DEMO_PRESETS, "demo_manydepth", "demo_manydepth_hybrid")
+# --full: ManyDepth and Mono-ViFI, the reference and with the hybrid encoder (coarse to fine).
+FULL_PRESETS = (
+    *DEMO_PRESETS,
+    "demo_manydepth",
+    "demo_manydepth_hybrid",
+    "demo_monovifi",
+    "demo_monovifi_hybrid",
+)
 METRIC_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 
 
@@ -135,15 +155,34 @@ def demo_config(out: Path, world: Path, preset: str, overrides: list[str]) -> Ru
 def demo_coarse_config(out: Path, world: Path, preset: str, overrides: list[str]) -> CoarseConfig:
     """A coarse preset on the world's TuSimple labels, its run directory under ``out``; of the
     demo's overrides, only ``trainer.*`` ones apply (the others are fine-stage keys)."""
+    paths = [f"data.root={world / 'tusimple'}"]
+    return _stage_config(out, preset, paths, overrides, CoarseConfig)
+
+
+def demo_vfi_config(out: Path, world: Path, preset: str, overrides: list[str]) -> VFIConfig:
+    """An interpolator preset on the world's triplets, its run directory under ``out``; of the
+    demo's overrides, only ``trainer.*`` ones apply."""
+    paths = [
+        f"data.data_path={world / 'kitti'}",
+        f"data.train_split={world / 'splits/synthetic/train_files.txt'}",
+        f"data.val_split={world / 'splits/synthetic/val_files.txt'}",
+    ]
+    return _stage_config(out, preset, paths, overrides, VFIConfig)
+
+
+def _stage_config(out: Path, preset: str, paths: list[str], overrides: list[str], kind: type):
     trainer = [o for o in overrides if o.startswith("trainer.")]
-    config = load_config(preset, [f"data.root={world / 'tusimple'}", *trainer], CoarseConfig)
+    config = load_config(preset, [*paths, *trainer], kind)
     config.run_dir = str(out / "runs" / config.name)
     return config
 
 
 def row_label(config: RunConfig) -> str:
-    """A results row's name: the depth net, and for Hybrid-depth whether stage 1 came first."""
+    """A results row's name: the depth net, and for Hybrid-depth whether stage 1 came first (for
+    Mono-ViFI, the run it starts from)."""
     name = config.model.depth_net
+    if uses_neighbour_frames(name) and config.vifi.start_from:
+        return f"{name} (from {Path(config.vifi.start_from).name})"
     if "hybrid" not in name:
         return name
     return f"{name} ({'coarse-to-fine' if config.model.init_from else 'w/o co'})"
@@ -183,7 +222,7 @@ def run_demo(
     labels = lidar_labels(world / "kitti", entries)
     _write_preview(out, world, entries)
 
-    rows, runs, coarse = {}, {}, {}
+    rows, runs, coarse, interpolators = {}, {}, {}, {}
     for preset in train_presets or DEMO_PRESETS:
         config = demo_config(out, world, preset, list(overrides))
         config.seed = seed
@@ -193,9 +232,18 @@ def run_demo(
             if stage1 not in coarse:
                 coarse_config = demo_coarse_config(out, world, stage1, list(overrides))
                 coarse[stage1] = _run_coarse(coarse_config, seed)
-        teacher = config.model.teacher_from
-        if teacher and teacher.startswith("runs/"):  # a run of this demo (trained before it)
-            config.model.teacher_from = str(out / teacher)
+        for key in ("vfi_from", "test_vfi_from"):  # runs/<preset>/vfi_net.safetensors: run it
+            name = vfi_run_name(getattr(config.vifi, key))
+            if name:
+                setattr(config.vifi, key, str(out / getattr(config.vifi, key)))
+                if name not in interpolators:
+                    vfi_config = demo_vfi_config(out, world, name, list(overrides))
+                    interpolators[name] = _run_vfi(vfi_config, seed)
+        # a run of this demo, trained before it
+        for section, key in (("model", "teacher_from"), ("vifi", "start_from")):
+            path = getattr(getattr(config, section), key)
+            if path and path.startswith("runs/"):
+                setattr(getattr(config, section), key, str(out / path))
         label = row_label(config)
         print(
             f"[3/5] training {preset}: {label} ({config.optim.epochs} epochs at "
@@ -207,19 +255,26 @@ def run_demo(
         runs[label] = run_dir
 
         multi_frame = is_multi_frame(config.model.depth_net)
+        neighbours = uses_neighbour_frames(config.model.depth_net)
         # A multi-frame net is not post-processed (as in the reference), nor then its teacher.
-        print(
-            f"[4/5] evaluating {label} on the held-out test drive (Eigen protocol, "
-            f"{'with the previous frame' if multi_frame else 'post-processed'})"
-        )
+        how = "post-processed"
+        if multi_frame or neighbours:
+            how = "with frames -1 and +1" if neighbours else "with the previous frame"
+        print(f"[4/5] evaluating {label} on the held-out test drive (Eigen protocol, {how})")
         evaluations = {
-            label: (run_dir, "eigen", "previous"),
-            f"{label} (untrained)": (untrained, "eigen", "previous"),
+            label: (run_dir, "eigen", None),
+            f"{label} ({'as it starts' if neighbours else 'untrained'})": (
+                untrained,
+                "eigen",
+                None,
+            ),
         }
         if multi_frame:
             evaluations[f"{label} (its single-frame teacher)"] = (run_dir, "eigen", "teacher")
+        if neighbours:
+            evaluations[f"{label} (its single-frame path)"] = (run_dir, "eigen", "single_frame")
         if config.data.stereo:  # trained on a known baseline: metric depth, no median scaling
-            evaluations[f"{label} (metric, stereo x5.4)"] = (run_dir, "eigen_stereo", "previous")
+            evaluations[f"{label} (metric, stereo x5.4)"] = (run_dir, "eigen_stereo", None)
         for name, (network, protocol, mode) in evaluations.items():
             row = evaluate_checkpoint(
                 network,
@@ -227,7 +282,7 @@ def run_demo(
                 split,
                 gt_path,
                 protocol=protocol,
-                post_process=not multi_frame,
+                post_process=not (multi_frame or neighbours),
                 mode=mode,
                 labels=labels,
                 classes=CLASS_NAMES,
@@ -282,7 +337,9 @@ def run_demo(
             "lidar_vs_render": agreement,
         },
         "coarse": coarse,
-        "run_dirs": [str(out / "runs" / name) for name in coarse] + [str(r) for r in runs.values()],
+        "interpolators": interpolators,
+        "run_dirs": [str(out / "runs" / name) for name in (*coarse, *interpolators)]
+        + [str(r) for r in runs.values()],
         "seconds": round(time.perf_counter() - start, 1),
     }
     (out / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -304,6 +361,18 @@ def _run_coarse(config: CoarseConfig, seed: int) -> dict:
     return json.loads((run_dir / "metrics.json").read_text())
 
 
+def _run_vfi(config: VFIConfig, seed: int) -> dict:
+    """Trains an interpolator for the demo; returns its held-out PSNRs before and after."""
+    config.seed = seed
+    print(
+        f"[3/5] the interpolator ({config.name}): {config.model.vfi_net} learns the world's "
+        f"triplets ({config.optim.epochs} epochs at {config.data.width}x{config.data.height}) "
+        f"in {config.run_dir}"
+    )
+    run_dir = train_vfi(config)
+    return json.loads((run_dir / "metrics.json").read_text())
+
+
 def _plot_predictions(
     path: Path, networks: dict[str, Path], data_path: Path, entries: list[kitti.SplitEntry]
 ) -> Path:
@@ -320,11 +389,19 @@ def _plot_predictions(
 
 
 def _save_initial_network(config: RunConfig, directory: Path) -> None:
-    """The depth net as training starts (same seed), kept to show what training changed."""
+    """The depth net as training starts (same seed), kept to show what training changed; a
+    Mono-ViFI net as its ``vifi.start_from`` starts it, with its run's interpolator."""
     import lightning as L
 
     L.seed_everything(config.seed, verbose=False)
     model = config.model
+    if uses_neighbour_frames(model.depth_net):
+        from hybriddepth.train.monovifi import MonoViFiTask
+
+        task = MonoViFiTask(config_to_dict(config))
+        export_networks(directory, config, task.depth_net, task.pose_net)
+        copy_test_interpolator(config, directory)
+        return
     depth_net = build_depth_net(model)
     pose_net = None
     if is_multi_frame(model.depth_net):  # evaluated with its (untrained) pose net

@@ -7,8 +7,10 @@ import re
 import pytest
 import torch
 import yaml
+from safetensors.torch import load_file
 
 from hybriddepth import __version__
+from hybriddepth.checkpoint import DEPTH_FILE
 from hybriddepth.cli import main
 from hybriddepth.config import load_config
 from hybriddepth.data.kitti import export_ground_truth
@@ -202,10 +204,15 @@ def test_demo_reduced(tmp_path):
         "base: hybrid_tiny\nname: hybrid_c2f\n"
         "model: {init_from: runs/coarse_tiny/stage1.safetensors}\n"
     )
+    mono_vifi = tmp_path / "monovifi_from_tiny.yaml"  # its interpolator trained first
+    mono_vifi.write_text(
+        "base: monovifi_tiny\nname: monovifi_from_tiny\n"
+        "vifi: {vfi_from: runs/vfi_tiny/vfi_net.safetensors, start_from: runs/tiny}\n"
+    )
     summary = run_demo(
         tmp_path / "demo",
         "tiny",
-        ["tiny", str(coarse_to_fine)],
+        ["tiny", str(coarse_to_fine), str(mono_vifi)],
         drives=3,
         frames=4,
         overrides=["trainer.max_steps=2"],
@@ -217,7 +224,14 @@ def test_demo_reduced(tmp_path):
         "monodepth2_tiny (untrained)",
         "hybrid_tiny (coarse-to-fine)",
         "hybrid_tiny (coarse-to-fine) (untrained)",
+        "monovifi_tiny (from tiny)",
+        "monovifi_tiny (from tiny) (as it starts)",
+        "monovifi_tiny (from tiny) (its single-frame path)",
     }
+    start = metrics["models"]["monovifi_tiny (from tiny) (as it starts)"]
+    assert start["protocol"] == "eigen" and not start["post_process"]
+    vfi = metrics["interpolators"]["vfi_tiny"]
+    assert set(vfi) == {"untrained", "trained"} and vfi["trained"]["psnr"] > 10
     assert {"abs_rel", "a1", "a3", "ratio_median"} <= set(metrics["models"]["monodepth2_tiny"])
     per_class = metrics["models"]["monodepth2_tiny"]["per_class"]
     assert {"road", "building"} <= set(per_class) <= set(CLASS_NAMES) - {"sky"}
@@ -226,6 +240,17 @@ def test_demo_reduced(tmp_path):
     assert set(coarse) == {"untrained", "trained"}
     assert 0 <= coarse["trained"]["ordinal_accuracy"] <= 1
     assert (tmp_path / "demo/runs/coarse_tiny/stage1.safetensors").is_file()
+    for run in ("vfi_tiny", "monovifi_from_tiny", "monovifi_from_tiny/untrained"):
+        assert (tmp_path / "demo/runs" / run / "vfi_net.safetensors").is_file(), run
+    # the Mono-ViFI row as it starts: the tiny run's net as its single-frame path and both decoders
+    runs = tmp_path / "demo/runs"
+    started, tiny = (
+        load_file(str(runs / r / DEPTH_FILE)) for r in ("monovifi_from_tiny/untrained", "tiny")
+    )
+    for key, value in tiny.items():
+        torch.testing.assert_close(started[key], value, rtol=0, atol=0)
+        if key.startswith("decoder."):
+            torch.testing.assert_close(started[key.replace("decoder.", "decoder_mf.", 1)], value)
     for name in ("predictions.png", "training_curves.png", "preview.png", "gt_depths.npz"):
         assert (tmp_path / "demo" / name).stat().st_size > 1000, name
     assert summary["models"] == metrics["models"]

@@ -327,7 +327,7 @@ def train(config: RunConfig, resume: bool = False) -> Path:
     datamodule = KittiDataModule(config.data, task.loaded_ids, task.optional_frames)
     record_run(config, task, last)
     if uses_neighbour_frames(config.model.depth_net) and trainer.is_global_zero:
-        _copy_test_interpolator(config)
+        copy_test_interpolator(config, config.directory)
     fit(trainer, task, datamodule, last)
     return config.directory
 
@@ -343,16 +343,17 @@ def task_class(depth_net: str) -> type[L.LightningModule]:
     return SelfSupervisedDepthTask
 
 
-def _copy_test_interpolator(config: RunConfig) -> None:
-    """A Mono-ViFI run's ``vfi_net.safetensors``: the interpolator its evaluation and inference
-    run (``vifi.test_vfi_from``, else the frozen one of training), frozen, so copied once."""
+def copy_test_interpolator(config: RunConfig, directory: Path) -> None:
+    """A Mono-ViFI run's ``vfi_net.safetensors`` in ``directory``: the interpolator its
+    evaluation and inference run (``vifi.test_vfi_from``, else the frozen one of training),
+    frozen, so copied once."""
     from hybriddepth.train.monovifi import load_interpolator
 
     vifi = config.vifi
     key = "vifi.test_vfi_from" if vifi.test_vfi_from else "vifi.vfi_from"
     load_interpolator(vifi.test_vfi_from or vifi.vfi_from, key)  # checked before it lands
     source = resolve_network_file(vifi.test_vfi_from or vifi.vfi_from, kind="vfi")
-    target = config.directory / VFI_FILE
+    target = directory / VFI_FILE
     atomic_write(target, lambda tmp: shutil.copyfile(source, tmp))
 
 
