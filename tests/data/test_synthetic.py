@@ -350,3 +350,80 @@ def test_bad_world_config_is_refused(capsys):
         resolve_config("huge")
     assert main(["synth", "--preset", "huge", "--out", "x"]) == 2
     assert "world preset='huge'" in capsys.readouterr().err
+
+
+def _one_box(scene: S.Scene, lo, hi, yaw: float, material=S.CAR) -> S.Scene:
+    from dataclasses import replace
+
+    boxes = S.Boxes(
+        np.array([lo], float),
+        np.array([hi], float),
+        np.array([material]),
+        np.array([[0.6, 0.1, 0.1]]),
+        np.zeros((1, 3)),
+        np.array([yaw]),
+    )
+    return replace(scene, boxes=boxes)
+
+
+@pytest.mark.parametrize("yaw", [0.3, -1.1, np.pi / 2])
+def test_a_turned_box_is_hit_where_a_march_along_the_ray_first_enters_it(yaw):
+    """Independent of the slab test: points stepped along each ray, inside when their offset
+    from the centre, turned back by the yaw, lies within the half sizes."""
+    lo, hi = np.array([[-0.9, -0.8, 8.0]]), np.array([[0.9, 0.7, 12.5]])
+    u, v = np.meshgrid(np.linspace(-0.5, 0.5, 21), np.linspace(-0.05, 0.05, 5))
+    directions = np.stack([u, v, np.ones_like(u)], -1)
+    t, hit, normal = render.cast(
+        np.zeros(3), directions, lo, hi, 50.0, [(0, 5, 0, 21)], np.array([yaw])
+    )
+    steps = np.arange(0.0, 20.0, 1e-4)
+    centre, half = (lo[0] + hi[0]) / 2, (hi[0] - lo[0]) / 2
+    c, s = np.cos(yaw), np.sin(yaw)
+    for r, col in np.ndindex(t.shape):
+        p = steps[:, None] * directions[r, col] - centre
+        local = np.stack([c * p[:, 0] - s * p[:, 2], p[:, 1], s * p[:, 0] + c * p[:, 2]], -1)
+        inside = (np.abs(local) <= half).all(-1)
+        if not inside.any():
+            assert hit[r, col] != 0, (r, col)
+            continue
+        assert hit[r, col] == 0
+        assert t[r, col] == pytest.approx(steps[inside.argmax()], abs=2e-4)
+        n = normal[r, col]  # a unit normal pointing out of the face
+        point = t[r, col] * directions[r, col]
+        assert np.linalg.norm(n) == pytest.approx(1.0)
+        for sign, expected in ((1, False), (-1, True)):
+            q = point + sign * 1e-3 * n - centre
+            q = np.array([c * q[0] - s * q[2], q[1], s * q[0] + c * q[2]])
+            assert (np.abs(q) <= half).all() == expected
+    assert (hit == 0).sum() > 20
+
+
+def test_a_turned_car_looks_as_the_car_from_a_camera_turned_with_it():
+    """Turning the car, the camera and the sun by one yaw about the car's centre leaves the car's
+    pixels as they were: its textures and shading live in its own frame."""
+    from dataclasses import replace
+
+    base = S.make_scene(np.random.default_rng(2), 3)
+    lo, hi = (-0.9, base.camera_height - 1.5, 9.0), (0.9, base.camera_height - 0.05, 13.4)
+    yaw = 0.7
+    straight = _one_box(base, lo, hi, 0.0)
+    turned = _one_box(base, lo, hi, yaw)
+    turned = replace(turned, sun=S.rotation_y(yaw) @ base.sun)
+    K = np.array([[150.0, 0, 160.0], [0, 150.0, 40.0], [0, 0, 1]])
+    pose = np.eye(4)
+    pose[:3, 3] = (2.5, 0.0, 3.0)
+    pose[:3, :3] = S.rotation_y(0.2)
+    centre = (np.array(lo) + np.array(hi)) / 2
+    spin = np.eye(4)
+    spin[:3, :3] = S.rotation_y(yaw)
+    spin[:3, 3] = centre - S.rotation_y(yaw) @ centre
+    views = [
+        render.render_view(scene, 0, p, K, 96, 320)
+        for scene, p in ((straight, pose), (turned, spin @ pose))
+    ]
+    (image_a, depth_a, labels_a), (image_b, depth_b, labels_b) = views
+    car = labels_a == S.CAR
+    assert car.sum() > 500
+    np.testing.assert_array_equal(car, labels_b == S.CAR)
+    np.testing.assert_allclose(depth_b[car], depth_a[car], rtol=1e-9)
+    np.testing.assert_allclose(image_b[car], image_a[car], atol=1e-9)

@@ -20,10 +20,31 @@ _EPS = 1e-6
 Block = tuple[int, int, int, int]  # rows [r0, r1), columns [c0, c1)
 
 
-def _box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """(M, 3) x 2 -> (M, 8, 3) corners."""
+def box_corners(lo: np.ndarray, hi: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """(M, 3) x 2 and (M,) yaws -> (M, 8, 3) corners in the road frame (``scene.Boxes``)."""
     sel = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)], bool)
-    return np.where(sel[None], hi[:, None], lo[:, None])
+    corners = np.where(sel[None], hi[:, None], lo[:, None])
+    centre = (lo + hi)[:, None] / 2
+    turned = np.einsum("mij,mkj->mki", _rotations(yaw), corners - centre) + centre
+    return np.where((yaw != 0.0)[:, None, None], turned, corners)
+
+
+def _rotations(yaw: np.ndarray) -> np.ndarray:
+    """(M,) yaws -> (M, 3, 3) box frame -> road frame rotations (``scene.rotation_y``)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    zero, one = np.zeros_like(yaw), np.ones_like(yaw)
+    return np.stack([c, zero, s, zero, one, zero, -s, zero, c], -1).reshape(-1, 3, 3)
+
+
+def to_box_frames(
+    points: np.ndarray, vectors: np.ndarray, lo: np.ndarray, hi: np.ndarray, yaw: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Road-frame points (N, 3) and directions (N, 3), each on its box (rows of ``lo``, ``hi``,
+    ``yaw``), in that box's frame (where its corners are ``lo`` and ``hi``)."""
+    rotation = _rotations(yaw)  # local = R^T (p - c) + c
+    centre = (lo + hi) / 2
+    local = np.einsum("nji,nj->ni", rotation, points - centre) + centre
+    return local, np.einsum("nji,nj->ni", rotation, vectors)
 
 
 def cast(
@@ -33,14 +54,17 @@ def cast(
     hi: np.ndarray,
     ground_y: float,
     blocks: list[Block | None],
+    yaw: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nearest hit of each ray with the ground plane Y = ``ground_y`` and the boxes.
 
     Args:
         origin: (3,) ray origin.
         directions: (R, C, 3) ray directions (any length; distances are in units of it).
-        lo, hi: (M, 3) box corners.
+        lo, hi: (M, 3) box corners, each in its box's frame (``scene.Boxes``).
         blocks: per box, the grid block its silhouette can cover, or None to skip the box.
+        yaw: (M,) the boxes' yaws; None: all axis-aligned. A turned box is tested in its own
+            frame, where the ray is turned back (distances along it are unchanged).
 
     Returns:
         t (R, C) ray parameter of the hit (inf where nothing is hit), hit id (R, C) (box index,
@@ -53,13 +77,19 @@ def cast(
     axis = np.full(t.shape, 1)
     safe = np.where(np.abs(directions) < 1e-12, 1e-12, directions)
     inv = 1.0 / safe
+    turned = np.zeros(len(lo), bool) if yaw is None else yaw != 0.0
     for m, block in enumerate(blocks):
         if block is None:
             continue
         r0, r1, c0, c1 = block
-        inv_b = inv[r0:r1, c0:c1]
-        t1 = (lo[m] - origin) * inv_b
-        t2 = (hi[m] - origin) * inv_b
+        start, inv_b = origin, inv[r0:r1, c0:c1]
+        if turned[m]:
+            rotation, centre = _rotations(yaw[m : m + 1])[0], (lo[m] + hi[m]) / 2
+            start = (origin - centre) @ rotation + centre
+            local = directions[r0:r1, c0:c1] @ rotation
+            inv_b = 1.0 / np.where(np.abs(local) < 1e-12, 1e-12, local)
+        t1 = (lo[m] - start) * inv_b
+        t2 = (hi[m] - start) * inv_b
         near_axes = np.minimum(t1, t2)
         t_near = near_axes.max(-1)
         t_far = np.maximum(t1, t2).min(-1)
@@ -73,6 +103,15 @@ def cast(
     rows, cols = np.indices(t.shape)
     sign = -np.sign(np.take_along_axis(directions, axis[..., None], -1)[..., 0])
     normal[rows, cols, axis] = np.where(hit == GROUND, -1.0, sign)
+    for m in np.flatnonzero(turned):  # the face's normal in the box's frame, turned back
+        on = hit == m
+        if on.any():
+            rotation = _rotations(yaw[m : m + 1])[0]
+            face = axis[on]
+            local = np.zeros((len(face), 3))
+            along = np.take_along_axis(directions[on] @ rotation, face[:, None], -1)[:, 0]
+            local[np.arange(len(face)), face] = -np.sign(along)
+            normal[on] = local @ rotation.T
     return t, hit, normal
 
 
@@ -138,6 +177,13 @@ def surface_albedo(
         out[ground] = textures.road(points[ground], footprint[ground], scene)
     material = np.where(hit >= 0, boxes.material[np.maximum(hit, 0)], S.ROAD)
     local = points - boxes.velocity[np.maximum(hit, 0)] * frame * (hit >= 0)[:, None]
+    turned = (hit >= 0) & (boxes.yaw[np.maximum(hit, 0)] != 0.0)
+    if turned.any():  # textures live in a box's own frame
+        normals = normals.copy()
+        on = hit[turned]
+        local[turned], normals[turned] = to_box_frames(
+            local[turned], normals[turned], boxes.lo[on], boxes.hi[on], boxes.yaw[on]
+        )
     seed, ground_y = scene.noise_seed, scene.camera_height
     shaders: dict[int, Callable[[np.ndarray], np.ndarray]] = {
         S.SIDEWALK: lambda m: textures.sidewalk(local[m], normals[m], footprint[m], seed),
@@ -186,8 +232,9 @@ def render_view(
     directions = rays_cam @ pose[:3, :3].T  # camera z component stays 1, so t is z-depth
     origin = pose[:3, 3]
     lo, hi = scene.boxes.at(frame)
-    blocks = camera_blocks(_box_corners(lo, hi), pose, K, height, width, max_depth)
-    t, hit, normal = cast(origin, directions, lo, hi, scene.camera_height, blocks)
+    yaw = scene.boxes.yaw
+    blocks = camera_blocks(box_corners(lo, hi, yaw), pose, K, height, width, max_depth)
+    t, hit, normal = cast(origin, directions, lo, hi, scene.camera_height, blocks, yaw)
     t = np.where(t > max_depth, np.inf, t)
     hit = np.where(np.isfinite(t), hit, NO_HIT)
 
@@ -244,8 +291,9 @@ def scan_lidar(
     directions = beams @ pose[:3, :3].T
     origin = pose[:3, 3]
     lo, hi = scene.boxes.at(frame)
-    blocks = lidar_blocks(_box_corners(lo, hi), pose, len(elevations_deg), n_azimuth, max_range)
-    t, hit, normal = cast(origin, directions, lo, hi, scene.camera_height, blocks)
+    yaw = scene.boxes.yaw
+    blocks = lidar_blocks(box_corners(lo, hi, yaw), pose, len(elevations_deg), n_azimuth, max_range)
+    t, hit, normal = cast(origin, directions, lo, hi, scene.camera_height, blocks, yaw)
     keep = (hit != NO_HIT) & (t > 0.9) & (t < max_range)
     points_road = origin + t[keep, None] * directions[keep]
     albedo = surface_albedo(scene, frame, points_road, normal[keep], hit[keep], t[keep] * 0.003)

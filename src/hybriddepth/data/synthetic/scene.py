@@ -2,7 +2,8 @@
 
 Coordinates are in the *road frame*: X right, Y down, Z forward along the road, metres; the road
 surface is the plane Y = ``camera_height`` and rectified camera 0 travels at Y = 0. Everything
-solid is an axis-aligned box, which keeps ray casting exact and vectorised.
+solid is a box, axis-aligned or turned about the vertical (a car at a yaw), which keeps ray
+casting exact and vectorised.
 """
 
 from __future__ import annotations
@@ -27,13 +28,19 @@ FRAME_DT = 0.1  # s, KITTI's 10 Hz
 
 @dataclass(frozen=True)
 class Boxes:
-    """Axis-aligned boxes; a box moves by ``velocity`` metres per frame (zero for static ones)."""
+    """Boxes; a box moves by ``velocity`` metres per frame (zero for static ones).
 
-    lo: np.ndarray  # (M, 3) min corner at frame 0
+    ``lo``/``hi`` are a box's corners in its own frame, which is the road frame turned by ``yaw``
+    about the vertical through the box's centre ((lo + hi) / 2): the box's Z axis (its length,
+    for a car) points along (sin yaw, 0, cos yaw), as the ego's heading does (``rotation_y``).
+    """
+
+    lo: np.ndarray  # (M, 3) min corner at frame 0, in the box's frame
     hi: np.ndarray  # (M, 3) max corner at frame 0
     material: np.ndarray  # (M,) int material id
     albedo: np.ndarray  # (M, 3) float base colour in [0, 1]
-    velocity: np.ndarray  # (M, 3) m/frame
+    velocity: np.ndarray  # (M, 3) m/frame, road frame
+    yaw: np.ndarray  # (M,) radians about the vertical, positive towards +X; 0: axis-aligned
 
     def at(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
         """Corners (lo, hi), each (M, 3), at ``frame``."""
@@ -99,17 +106,18 @@ class _BoxList:
     def __init__(self) -> None:
         self.rows: list[tuple] = []
 
-    def add(self, lo, hi, material, albedo, velocity=(0.0, 0.0, 0.0)) -> None:
-        self.rows.append((lo, hi, material, albedo, velocity))
+    def add(self, lo, hi, material, albedo, velocity=(0.0, 0.0, 0.0), yaw=0.0) -> None:
+        self.rows.append((lo, hi, material, albedo, velocity, yaw))
 
     def build(self) -> Boxes:
-        lo, hi, material, albedo, velocity = zip(*self.rows, strict=True)
+        lo, hi, material, albedo, velocity, yaw = zip(*self.rows, strict=True)
         return Boxes(
             np.asarray(lo, np.float64),
             np.asarray(hi, np.float64),
             np.asarray(material, np.int64),
             np.asarray(albedo, np.float64),
             np.asarray(velocity, np.float64),
+            np.asarray(yaw, np.float64),
         )
 
 
