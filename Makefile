@@ -14,7 +14,8 @@ venv: $(STAMP)
 $(STAMP): pyproject.toml requirements/constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -c requirements/constraints.txt -e '.[dev]'
+	$(BIN)/python -m pip install --quiet -c requirements/constraints.txt -e '.[dev,bev]'
+	$(BIN)/python -m pip install --quiet --no-deps -c requirements/constraints.txt nuscenes-devkit
 	touch $(STAMP)
 
 demo: $(STAMP)

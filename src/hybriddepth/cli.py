@@ -31,6 +31,26 @@ def _cmd_synth(args: argparse.Namespace) -> None:
     )
 
 
+def _cmd_synth_nuscenes(args: argparse.Namespace) -> None:
+    from hybriddepth.data.synthetic.nuscenes import generate_nuscenes, resolve_config
+
+    config = resolve_config(
+        args.preset,
+        seed=args.seed,
+        scenes=args.scenes,
+        keyframes=args.keyframes,
+        val_scenes=args.val_scenes,
+    )
+    manifest = generate_nuscenes(args.out, config, workers=args.workers)
+    boxes = ", ".join(f"{n} {name}" for name, n in manifest["annotations"].items())
+    print(
+        f"wrote {config.scenes} scenes x {config.keyframes} samples (6 cameras at "
+        f"{config.width}x{config.height}, a 32-beam LiDAR; {boxes}) to {args.out}; the devkit "
+        f"loads it as NuScenes(version='{manifest['version']}', dataroot='{args.out}'), splits "
+        + ", ".join(f"{k} ({len(v)} scenes)" for k, v in manifest["splits"].items())
+    )
+
+
 def _cmd_export_gt(args: argparse.Namespace) -> None:
     from hybriddepth.data.kitti import export_ground_truth
 
@@ -274,6 +294,27 @@ def build_parser() -> argparse.ArgumentParser:
     )
     synth.set_defaults(func=_cmd_synth)
 
+    synth_nuscenes = sub.add_parser(
+        "synth-nuscenes",
+        help="generate the procedural world in the nuScenes layout (6 cameras, LiDAR, 3D boxes)",
+    )
+    synth_nuscenes.add_argument(
+        "--preset", default="tiny", help="world size: tiny | small | nuscenes"
+    )
+    synth_nuscenes.add_argument("--out", required=True, help="folder to write the dataset into")
+    synth_nuscenes.add_argument("--seed", type=int, default=0, help="the world's random seed")
+    synth_nuscenes.add_argument("--scenes", type=int, help="scenes (default: the preset's)")
+    synth_nuscenes.add_argument(
+        "--keyframes", type=int, help="samples (2 Hz keyframes) per scene (default: the preset's)"
+    )
+    synth_nuscenes.add_argument(
+        "--val-scenes", type=int, help="scenes of the validation split (default: the preset's)"
+    )
+    synth_nuscenes.add_argument(
+        "--workers", type=int, default=1, help="render scenes in this many processes"
+    )
+    synth_nuscenes.set_defaults(func=_cmd_synth_nuscenes)
+
     export = sub.add_parser("export-gt", help="export ground-truth depth of a split to one .npz")
     export.add_argument(
         "--data-path", required=True, help="KITTI raw root (holding the <date> folders)"
@@ -469,7 +510,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument(
         "--full",
         action="store_true",
-        help="also the ManyDepth rows: demo_manydepth and demo_manydepth_hybrid (longer)",
+        help="also the ManyDepth and Mono-ViFI rows: demo_manydepth, demo_manydepth_hybrid, "
+        "demo_monovifi and demo_monovifi_hybrid (the interpolator demo_vfi first; longer)",
     )
     demo.add_argument("--seed", type=int, default=0, help="the world's and the training's seed")
     demo.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="training config overrides")

@@ -200,12 +200,22 @@ def surface_albedo(
             seed,
         ),
         S.POLE: lambda m: textures.pole(local[m], footprint[m], boxes.albedo[hit[m]], seed),
+        S.PEDESTRIAN: lambda m: textures.person(
+            local[m], footprint[m], boxes.albedo[hit[m]], boxes.lo[hit[m]], boxes.hi[hit[m]], seed
+        ),
     }
     for material_id, shade in shaders.items():
         mask = (hit >= 0) & (material == material_id)
         if mask.any():
             out[mask] = shade(mask)
     return out
+
+
+def _camera_rays(pose: np.ndarray, K: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(H, W, 3) road-frame ray of each pixel; its camera z component is 1, so t is z-depth."""
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    rays_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    return rays_cam @ pose[:3, :3].T
 
 
 def render_view(
@@ -216,20 +226,21 @@ def render_view(
     height: int,
     width: int,
     max_depth: float = 400.0,
-) -> tuple[np.ndarray, np.ndarray]:
+    hits: bool = False,
+) -> tuple[np.ndarray, ...]:
     """Renders one pinhole view.
 
     Args:
         pose: 4x4 camera -> road frame (x right, y down, z forward camera axes).
         K: 3x3 intrinsics in pixels; pixel (row v, column u) has its centre at (u, v).
+        hits: also return what each pixel sees.
 
     Returns:
         image (H, W, 3) float in [0, 1]; depth (H, W) camera z in metres, inf where sky;
-        labels (H, W) uint8 class ids (``scene.CLASS_NAMES``).
+        labels (H, W) uint8 class ids (``scene.CLASS_NAMES``); with ``hits``, the (H, W) box
+        index each pixel sees (``GROUND``, ``NO_HIT`` where it sees none).
     """
-    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    rays_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
-    directions = rays_cam @ pose[:3, :3].T  # camera z component stays 1, so t is z-depth
+    directions = _camera_rays(pose, K, height, width)
     origin = pose[:3, 3]
     lo, hi = scene.boxes.at(frame)
     yaw = scene.boxes.yaw
@@ -256,7 +267,27 @@ def render_view(
     across[solid] = points[:, 0]
     ground = hit == GROUND
     labels[ground] = np.where(S.off_road(scene, across[ground]), S.TERRAIN, S.ROAD)
-    return np.clip(image, 0.0, 1.0), np.where(solid, t, np.inf), labels.astype(np.uint8)
+    view = np.clip(image, 0.0, 1.0), np.where(solid, t, np.inf), labels.astype(np.uint8)
+    return (*view, hit) if hits else view
+
+
+def silhouettes(
+    scene: S.Scene, frame: int, pose: np.ndarray, K: np.ndarray, height: int, width: int, boxes
+) -> np.ndarray:
+    """Pixels each of ``boxes`` (indices) would cover in the view alone, nothing in front of it."""
+    lo, hi = scene.boxes.at(frame)
+    yaw = scene.boxes.yaw
+    blocks = camera_blocks(box_corners(lo, hi, yaw), pose, K, height, width, np.inf)
+    directions = _camera_rays(pose, K, height, width)
+    counts = np.zeros(len(boxes), np.int64)
+    for i, m in enumerate(boxes):
+        if blocks[m] is None:
+            continue
+        r0, r1, c0, c1 = blocks[m]
+        alone = (lo[m : m + 1], hi[m : m + 1], np.inf, [(0, r1 - r0, 0, c1 - c0)], yaw[m : m + 1])
+        _, hit, _ = cast(pose[:3, 3], directions[r0:r1, c0:c1], *alone)
+        counts[i] = (hit == 0).sum()
+    return counts
 
 
 def lidar_directions(elevations_deg: np.ndarray, n_azimuth: int) -> np.ndarray:

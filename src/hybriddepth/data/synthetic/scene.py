@@ -14,9 +14,10 @@ import numpy as np
 
 # Material ids shared by the renderer and the LiDAR, and the classes of the rendered label maps:
 # ROAD is the ground plane between the kerbs, TERRAIN the ground beyond them (grass), BUILDING
-# the blocks along the road (their facades, mostly).
-SKY, ROAD, SIDEWALK, BUILDING, CAR, POLE, TERRAIN = range(7)
-CLASS_NAMES = ("sky", "road", "sidewalk", "building", "car", "pole", "terrain")
+# the blocks along the road (their facades, mostly). PEDESTRIAN boxes (people standing or walking
+# on the sidewalks) are placed in the nuScenes-format world only.
+SKY, ROAD, SIDEWALK, BUILDING, CAR, POLE, TERRAIN, PEDESTRIAN = range(8)
+CLASS_NAMES = ("sky", "road", "sidewalk", "building", "car", "pole", "terrain", "pedestrian")
 
 LANE_WIDTH = 3.5  # m
 PARKING_WIDTH = 2.2  # m, asphalt strip between the edge line and the kerb
@@ -148,8 +149,20 @@ def _car_color(rng: np.random.Generator) -> np.ndarray:
     return np.clip(np.asarray(base) + rng.normal(0, 0.04, 3), 0.03, 0.95)
 
 
-def make_scene(rng: np.random.Generator, n_frames: int, moving_objects: int = 0) -> Scene:
-    """Draws one drive: road cross-section, roadside objects along the whole path, ego trajectory."""
+def make_scene(
+    rng: np.random.Generator,
+    n_frames: int,
+    moving_objects: int = 0,
+    turned: bool = False,
+    pedestrians: int = 0,
+) -> Scene:
+    """Draws one drive: road cross-section, roadside objects along the whole path, ego trajectory.
+
+    ``turned`` (the nuScenes-format world) parks cars at a yaw of up to 0.25 rad either way of
+    the road, some facing back, fills some gaps between buildings with cars at any yaw, and
+    heads the moving cars along their motion (0 or pi, +-0.06 rad); ``pedestrians`` people
+    stand or walk on the sidewalks. Without them the draws, and so the KITTI world, are as
+    they always were."""
     camera_height = rng.uniform(1.60, 1.70)
     ground = camera_height
     n_lanes = int(rng.integers(2, 4))
@@ -172,15 +185,33 @@ def make_scene(rng: np.random.Generator, n_frames: int, moving_objects: int = 0)
             SIDEWALK,
             (0.62, 0.60, 0.56),
         )
-        _add_buildings(rng, boxes, side, road_half + sidewalk_width, ground, z_start, z_end)
-        _add_parked_cars(rng, boxes, side, lanes_half, ground, z_start, z_end)
+        frontage = road_half + sidewalk_width
+        _add_buildings(rng, boxes, side, frontage, ground, z_start, z_end, turned)
+        _add_parked_cars(rng, boxes, side, lanes_half, ground, z_start, z_end, turned)
         _add_poles(rng, boxes, side, road_half, ground, z_start, z_end)
     for _ in range(moving_objects):
         lane = int(rng.choice([i for i in range(n_lanes) if i != ego_lane]))
         x = -lanes_half + (lane + 0.5) * LANE_WIDTH
         z = positions[0, 2] + rng.uniform(8.0, 40.0)
         speed = rng.uniform(0.3, 1.5) * rng.choice([-1.0, 1.0])  # m/frame
-        _add_car(boxes, rng, x, z, ground, velocity=(0.0, 0.0, speed))
+        if not turned:
+            _add_car(boxes, rng, x, z, ground, velocity=(0.0, 0.0, speed))
+            continue
+        yaw = (0.0 if speed > 0 else np.pi) + rng.uniform(-0.06, 0.06)
+        velocity = abs(speed) * np.array([np.sin(yaw), 0.0, np.cos(yaw)])
+        _add_car(boxes, rng, x, z, ground, velocity=tuple(velocity), yaw=yaw)
+    for _ in range(pedestrians):
+        side = rng.choice([-1.0, 1.0])
+        x = side * (road_half + rng.uniform(0.5, sidewalk_width - 0.5))
+        z = positions[0, 2] + rng.uniform(-20.0, positions[-1, 2] - positions[0, 2] + 40.0)
+        walking = rng.random() < 0.6
+        yaw = (
+            rng.choice([0.0, np.pi]) + rng.uniform(-0.2, 0.2)
+            if walking
+            else rng.uniform(-np.pi, np.pi)
+        )
+        speed = rng.uniform(0.08, 0.16) if walking else 0.0  # m/frame: 0.8-1.6 m/s
+        _add_pedestrian(boxes, rng, x, z, ground - KERB_HEIGHT, yaw, speed)
 
     sun = np.array([rng.uniform(-0.6, 0.6), 1.0, rng.uniform(-0.2, 0.8)])
     return Scene(
@@ -198,13 +229,24 @@ def make_scene(rng: np.random.Generator, n_frames: int, moving_objects: int = 0)
 
 
 def _add_buildings(
-    rng, boxes: _BoxList, side: int, frontage: float, ground: float, z0: float, z1: float
+    rng,
+    boxes: _BoxList,
+    side: int,
+    frontage: float,
+    ground: float,
+    z0: float,
+    z1: float,
+    turned: bool = False,
 ) -> None:
     z = z0
     while z < z1:
         length = rng.uniform(8.0, 25.0)
         if rng.random() < 0.15:  # a gap between buildings shows what lies behind
-            z += rng.uniform(4.0, 12.0)
+            gap = rng.uniform(4.0, 12.0)
+            if turned and gap > 6.0:  # a car park: a car at any yaw
+                x = side * (frontage + rng.uniform(3.0, 6.0))
+                _add_car(boxes, rng, x, z + gap / 2 - 2.2, ground, yaw=rng.uniform(-np.pi, np.pi))
+            z += gap
             continue
         near = frontage + rng.uniform(0.0, 6.0)
         depth, height = rng.uniform(8.0, 15.0), rng.uniform(6.0, 22.0)
@@ -219,7 +261,7 @@ def _add_buildings(
 
 
 def _add_car(
-    boxes: _BoxList, rng, x: float, z: float, ground: float, velocity=(0.0, 0.0, 0.0)
+    boxes: _BoxList, rng, x: float, z: float, ground: float, velocity=(0.0, 0.0, 0.0), yaw=0.0
 ) -> None:
     width, length, height = rng.uniform(1.6, 1.9), rng.uniform(3.8, 4.8), rng.uniform(1.4, 1.7)
     boxes.add(
@@ -228,17 +270,45 @@ def _add_car(
         CAR,
         _car_color(rng),
         velocity,
+        yaw,
+    )
+
+
+def _add_pedestrian(
+    boxes: _BoxList, rng, x: float, z: float, ground: float, yaw: float, speed: float
+) -> None:
+    """A person: a 0.5-0.65 m wide, 1.55-1.9 m tall box in clothes' colours, walking at
+    ``speed`` m/frame along its yaw."""
+    width, height = rng.uniform(0.5, 0.65), rng.uniform(1.55, 1.9)
+    depth = width * 0.7
+    clothes = np.clip(rng.uniform(0.05, 0.8, 3), 0.0, 1.0)
+    velocity = speed * np.array([np.sin(yaw), 0.0, np.cos(yaw)])
+    boxes.add(
+        (x - width / 2, ground - height, z - depth / 2),
+        (x + width / 2, ground, z + depth / 2),
+        PEDESTRIAN,
+        clothes,
+        tuple(velocity),
+        yaw,
     )
 
 
 def _add_parked_cars(
-    rng, boxes: _BoxList, side: int, lanes_half: float, ground: float, z0: float, z1: float
+    rng,
+    boxes: _BoxList,
+    side: int,
+    lanes_half: float,
+    ground: float,
+    z0: float,
+    z1: float,
+    turned: bool = False,
 ) -> None:
     x = side * (lanes_half + PARKING_WIDTH / 2 + rng.uniform(-0.1, 0.1))
     z = z0 + rng.uniform(0.0, 10.0)
     while z < z1:
         if rng.random() < 0.55:
-            _add_car(boxes, rng, x, z, ground)
+            yaw = rng.choice([0.0, np.pi]) + rng.uniform(-0.25, 0.25) if turned else 0.0
+            _add_car(boxes, rng, x, z, ground, yaw=yaw)
         z += rng.uniform(5.5, 14.0)
 
 

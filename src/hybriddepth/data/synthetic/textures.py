@@ -236,6 +236,25 @@ def pole(points: np.ndarray, footprint: np.ndarray, albedo: np.ndarray, seed: in
     return albedo * (1.0 + 0.5 * fbm(points, footprint, seed + 41, _FINE[1:]))[:, None]
 
 
+def person(
+    points: np.ndarray,
+    footprint: np.ndarray,
+    albedo: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    seed: int,
+) -> np.ndarray:
+    """A person on a box: head, a shirt of ``albedo``, darker trousers, woven-cloth noise;
+    ``lo``/``hi`` (N, 3) are the box corners in the person's frame."""
+    height = (points[:, 1] - lo[:, 1]) / np.maximum(hi[:, 1] - lo[:, 1], 1e-6)  # 0 at the top
+    blur = footprint / np.maximum(hi[:, 1] - lo[:, 1], 1e-6)
+    head = _band(height, -1.0, 0.13, blur)[:, None]
+    legs = _band(height, 0.55, 2.0, blur)[:, None]
+    cloth = albedo * (1.0 - 0.55 * legs)
+    color = head * np.array([0.78, 0.58, 0.46]) + (1.0 - head) * cloth
+    return color * (1.0 + 0.3 * fbm(points, footprint, seed + 53, _FINE[1:]))[:, None]
+
+
 def sky(directions: np.ndarray, seed: int) -> np.ndarray:
     """Sky at infinity: a function of the unit view direction only (consistent under translation)."""
     up = np.clip(-directions[:, 1], -1.0, 1.0)

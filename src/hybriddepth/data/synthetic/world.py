@@ -23,6 +23,7 @@ import json
 import os
 import shutil
 import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -282,6 +283,31 @@ def _write_splits(out: Path, drives: list[dict], stereo: bool) -> dict[str, int]
     return {role: len(role_lines) for role, role_lines in lines.items()}
 
 
+def run_drives(
+    function: Callable[..., dict],
+    jobs: list[tuple],
+    workers: int,
+    desc: str,
+    progress: bool,
+    unit: str = "drive",
+) -> list[dict]:
+    """``function(*job)`` of every job, in ``workers`` processes (each job has its own random
+    stream, so the results do not depend on how many), in order, with a progress bar."""
+    bar = tqdm(total=len(jobs), desc=desc, unit=unit, disable=not progress)
+    results = []
+    if workers > 1:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            for future in [pool.submit(function, *job) for job in jobs]:
+                results.append(future.result())
+                bar.update()
+    else:
+        for job in jobs:
+            results.append(function(*job))
+            bar.update()
+    bar.close()
+    return results
+
+
 def generate_world(
     out: str | Path, config: WorldConfig, workers: int = 1, progress: bool = True
 ) -> dict:
@@ -299,22 +325,8 @@ def generate_world(
     calib.write_raw_calibration(rig, date_dir)
 
     start = time.perf_counter()
-    bar = tqdm(total=config.drives, desc="rendering drives", unit="drive", disable=not progress)
-    if workers > 1:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = [
-                pool.submit(_generate_drive, config, rig, i, out) for i in range(config.drives)
-            ]
-            drives = []
-            for future in futures:
-                drives.append(future.result())
-                bar.update()
-    else:
-        drives = []
-        for i in range(config.drives):
-            drives.append(_generate_drive(config, rig, i, out))
-            bar.update()
-    bar.close()
+    jobs = [(config, rig, i, out) for i in range(config.drives)]
+    drives = run_drives(_generate_drive, jobs, workers, "rendering drives", progress)
     seconds = time.perf_counter() - start
 
     labels: dict[str, list] = {"train": [], "val": [], "test": []}
