@@ -231,14 +231,20 @@ def run_demo(
             config.model.init_from = str(out / config.model.init_from)
             if stage1 not in coarse:
                 coarse_config = demo_coarse_config(out, world, stage1, list(overrides))
-                coarse[stage1] = _run_coarse(coarse_config, seed)
+                net = coarse_config.model.depth_net
+                what = (
+                    f"stage 1 ({stage1}): {net} ranks lane patches of the world's TuSimple labels"
+                )
+                coarse[stage1] = _run_stage(coarse_config, seed, train_coarse, what)
         for key in ("vfi_from", "test_vfi_from"):  # runs/<preset>/vfi_net.safetensors: run it
             name = vfi_run_name(getattr(config.vifi, key))
             if name:
                 setattr(config.vifi, key, str(out / getattr(config.vifi, key)))
                 if name not in interpolators:
                     vfi_config = demo_vfi_config(out, world, name, list(overrides))
-                    interpolators[name] = _run_vfi(vfi_config, seed)
+                    net = vfi_config.model.vfi_net
+                    what = f"the interpolator ({name}): {net} learns the world's triplets"
+                    interpolators[name] = _run_stage(vfi_config, seed, train_vfi, what)
         # a run of this demo, trained before it
         for section, key in (("model", "teacher_from"), ("vifi", "start_from")):
             path = getattr(getattr(config, section), key)
@@ -349,27 +355,15 @@ def run_demo(
     return summary
 
 
-def _run_coarse(config: CoarseConfig, seed: int) -> dict:
-    """Runs a coarse stage for the demo; returns its held-out metrics before and after."""
+def _run_stage(config: CoarseConfig | VFIConfig, seed: int, train_stage, what: str) -> dict:
+    """Runs a stage the demo's rows start from (``what`` it does, for the log); returns its
+    held-out metrics before and after."""
     config.seed = seed
     print(
-        f"[3/5] stage 1 ({config.name}): {config.model.depth_net} ranks lane patches of the "
-        f"world's TuSimple labels ({config.optim.epochs} epochs at {config.data.width}x"
+        f"[3/5] {what} ({config.optim.epochs} epochs at {config.data.width}x"
         f"{config.data.height}) in {config.run_dir}"
     )
-    run_dir = train_coarse(config)
-    return json.loads((run_dir / "metrics.json").read_text())
-
-
-def _run_vfi(config: VFIConfig, seed: int) -> dict:
-    """Trains an interpolator for the demo; returns its held-out PSNRs before and after."""
-    config.seed = seed
-    print(
-        f"[3/5] the interpolator ({config.name}): {config.model.vfi_net} learns the world's "
-        f"triplets ({config.optim.epochs} epochs at {config.data.width}x{config.data.height}) "
-        f"in {config.run_dir}"
-    )
-    run_dir = train_vfi(config)
+    run_dir = train_stage(config)
     return json.loads((run_dir / "metrics.json").read_text())
 
 
