@@ -1,0 +1,279 @@
+"""CenterPoint's head as BEVDet-R50 configures it: per task a class heatmap and the box
+regression (offset 2, height 1, log size 3, sin/cos yaw 2, velocity 2) at every BEV cell; targets
+with Gaussian peaks, the Gaussian focal loss and a weighted L1; decoding by top-k and rotated
+("scale") NMS in the bird's-eye view.
+
+Boxes are rows (x, y, z, w, l, h, yaw, vx, vy) in the ego frame: centre (m), width across and
+length along the heading, height, yaw of the heading from +x towards +y, velocity (m/s).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor, nn
+
+from hybriddepth.bev.lss import BEVGrid
+
+BOX_DIMS = 9  # x, y, z, w, l, h, yaw, vx, vy
+HEADS = {"reg": 2, "height": 1, "dim": 3, "rot": 2, "vel": 2}  # the regression maps, in order
+# BEVDet's code weights: velocity at 0.2, the rest 1
+CODE_WEIGHTS = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
+
+
+@dataclass(frozen=True)
+class HeadConfig:
+    """The head's settings (BEVDet-R50's ``pts_bbox_head``; tasks group the classes)."""
+
+    tasks: tuple[tuple[str, ...], ...] = (("car",), ("pedestrian",))
+    min_overlap: float = 0.1  # of the Gaussian's radius
+    min_radius: int = 2
+    max_objects: int = 500  # per sample
+    loss_bbox_weight: float = 0.25
+    score_threshold: float = 0.1
+    top_k: int = 500  # candidates decoded per task
+    post_max: int = 83  # boxes kept per task after NMS
+    nms_threshold: float = 0.2  # BEV IoU
+    nms_rescale: dict[str, float] = field(default_factory=lambda: {"pedestrian": 4.5})
+    post_center_range: tuple[float, ...] = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)
+
+    @property
+    def classes(self) -> list[str]:
+        return [c for task in self.tasks for c in task]
+
+
+def gaussian_radius(length: float, width: float, min_overlap: float) -> float:
+    """CornerNet's radius: the smallest of the three corner-shift cases keeping IoU >=
+    ``min_overlap`` for a box of ``length`` x ``width`` cells."""
+    b1 = length + width
+    c1 = width * length * (1 - min_overlap) / (1 + min_overlap)
+    r1 = (b1 + math.sqrt(b1**2 - 4 * c1)) / 2
+    b2 = 2 * (length + width)
+    c2 = (1 - min_overlap) * width * length
+    r2 = (b2 + math.sqrt(b2**2 - 16 * c2)) / 2
+    a3 = 4 * min_overlap
+    b3 = -2 * min_overlap * (length + width)
+    c3 = (min_overlap - 1) * width * length
+    r3 = (b3 + math.sqrt(b3**2 - 4 * a3 * c3)) / 2
+    return min(r1, r2, r3)
+
+
+def draw_gaussian(heatmap: Tensor, centre: tuple[int, int], radius: int) -> None:
+    """Max of ``heatmap`` (H, W) and a Gaussian of sigma (2 radius + 1) / 6 peaking at 1 at the
+    integer cell ``centre`` (x, y), within radius, in place."""
+    diameter = 2 * radius + 1
+    sigma = diameter / 6
+    offsets = torch.arange(-radius, radius + 1, dtype=heatmap.dtype, device=heatmap.device)
+    gaussian = torch.exp(-(offsets[None] ** 2 + offsets[:, None] ** 2) / (2 * sigma**2))
+    gaussian[gaussian < torch.finfo(gaussian.dtype).eps * gaussian.max()] = 0
+    x, y = centre
+    height, width = heatmap.shape
+    left, right = min(x, radius), min(width - x, radius + 1)
+    top, bottom = min(y, radius), min(height - y, radius + 1)
+    window = heatmap[y - top : y + bottom, x - left : x + right]
+    patch = gaussian[radius - top : radius + bottom, radius - left : radius + right]
+    torch.maximum(window, patch, out=window)
+
+
+class SeparateHead(nn.Module):
+    """One task's maps: each a 3x3 conv + BN + ReLU then a 3x3 conv to its channels."""
+
+    def __init__(self, channels: int, num_classes: int, head_channels: int = 64):
+        super().__init__()
+        outputs = {**HEADS, "heatmap": num_classes}
+        self.heads = nn.ModuleDict(
+            {
+                name: nn.Sequential(
+                    nn.Conv2d(channels, head_channels, 3, padding=1, bias=False),
+                    nn.BatchNorm2d(head_channels),
+                    nn.ReLU(inplace=True),
+                    nn.Conv2d(head_channels, out, 3, padding=1),
+                )
+                for name, out in outputs.items()
+            }
+        )
+        self.heads["heatmap"][-1].bias.data.fill_(-2.19)  # CenterPoint's prior of 0.1
+
+    def forward(self, x: Tensor) -> dict[str, Tensor]:
+        return {name: head(x) for name, head in self.heads.items()}
+
+
+class CenterHead(nn.Module):
+    """The shared 3x3 conv (to 64) and a ``SeparateHead`` per task."""
+
+    def __init__(self, in_channels: int, config: HeadConfig, shared_channels: int = 64):
+        super().__init__()
+        self.config = config
+        self.shared = nn.Sequential(
+            nn.Conv2d(in_channels, shared_channels, 3, padding=1, bias=False),
+            nn.BatchNorm2d(shared_channels),
+            nn.ReLU(inplace=True),
+        )
+        self.tasks = nn.ModuleList(
+            SeparateHead(shared_channels, len(task)) for task in config.tasks
+        )
+
+    def forward(self, bev: Tensor) -> list[dict[str, Tensor]]:
+        x = self.shared(bev)
+        return [task(x) for task in self.tasks]
+
+
+@dataclass
+class Targets:
+    """One task's targets for a batch: heatmaps (B, K, H, W), box codes (B, M, 10), flat cell
+    indices (B, M) and which of the M slots hold a box (B, M)."""
+
+    heatmap: Tensor
+    boxes: Tensor
+    index: Tensor
+    mask: Tensor
+
+
+def encode_targets(
+    boxes: Sequence[Tensor], labels: Sequence[Sequence[str]], grid: BEVGrid, config: HeadConfig
+) -> list[Targets]:
+    """Per task, the targets of a batch's boxes ((n, 9) each) and class names (see module)."""
+    nx, ny, _ = grid.size
+    out = []
+    for task in config.tasks:
+        heatmaps = torch.zeros(len(boxes), len(task), ny, nx)
+        codes = torch.zeros(len(boxes), config.max_objects, 10)
+        index = torch.zeros(len(boxes), config.max_objects, dtype=torch.long)
+        mask = torch.zeros(len(boxes), config.max_objects, dtype=torch.bool)
+        for b, (sample, names) in enumerate(zip(boxes, labels, strict=True)):
+            slot = 0
+            for box, name in zip(sample.tolist(), names, strict=True):
+                if name not in task or slot == config.max_objects:
+                    continue
+                x, y, z, w, length, h, yaw, vx, vy = box
+                cx, cy = (x - grid.x[0]) / grid.x[2], (y - grid.y[0]) / grid.y[2]
+                ix, iy = math.floor(cx), math.floor(cy)
+                if not (0 <= ix < nx and 0 <= iy < ny) or w <= 0 or length <= 0:
+                    continue
+                radius = gaussian_radius(length / grid.y[2], w / grid.x[2], config.min_overlap)
+                draw_gaussian(
+                    heatmaps[b, task.index(name)], (ix, iy), max(config.min_radius, int(radius))
+                )
+                sizes = [math.log(w), math.log(length), math.log(h)]
+                code = [cx - ix, cy - iy, z, *sizes, math.sin(yaw), math.cos(yaw), vx, vy]
+                codes[b, slot] = torch.tensor(code)
+                index[b, slot], mask[b, slot] = iy * nx + ix, True
+                slot += 1
+        out.append(Targets(heatmaps, codes, index, mask))
+    return out
+
+
+def gaussian_focal_loss(
+    logits: Tensor, target: Tensor, alpha: float = 2.0, gamma: float = 4.0
+) -> Tensor:
+    """CenterNet's focal loss summed over cells: positives where ``target`` is 1, negatives
+    down-weighted by (1 - target)^gamma near the peaks."""
+    pred = logits.sigmoid().clamp(1e-4, 1 - 1e-4)
+    positive = target.eq(1).float()
+    pos_loss = -torch.log(pred) * (1 - pred).pow(alpha) * positive
+    neg_loss = -torch.log(1 - pred) * pred.pow(alpha) * (1 - target).pow(gamma) * (1 - positive)
+    return pos_loss.sum() + neg_loss.sum()
+
+
+def _codes(maps: dict[str, Tensor]) -> Tensor:
+    """(B, 10, H, W) regression maps in the box code's order."""
+    return torch.cat([maps[name] for name in HEADS], 1)
+
+
+def head_loss(
+    outputs: list[dict[str, Tensor]], targets: list[Targets], config: HeadConfig
+) -> dict[str, Tensor]:
+    """Per task the heatmap focal loss and the weighted L1 of the boxes, each normalised by the
+    task's box count (at least 1), as CenterPoint."""
+    losses = {}
+    weights = torch.tensor(CODE_WEIGHTS)
+    for t, (maps, target) in enumerate(zip(outputs, targets, strict=True)):
+        count = target.mask.sum().clamp(min=1).float()
+        losses[f"task{t}.heatmap"] = (
+            gaussian_focal_loss(maps["heatmap"], target.heatmap.to(maps["heatmap"])) / count
+        )
+        codes = _codes(maps).flatten(2).transpose(1, 2)  # (B, H*W, 10)
+        predicted = codes.gather(1, target.index.to(codes.device)[..., None].expand(-1, -1, 10))
+        mask = target.mask.to(codes.device)[..., None].float()
+        error = (predicted - target.boxes.to(codes)).abs() * weights.to(codes) * mask
+        losses[f"task{t}.bbox"] = config.loss_bbox_weight * error.sum() / (count + 1e-4)
+    return losses
+
+
+def decode(outputs: list[dict[str, Tensor]], grid: BEVGrid, config: HeadConfig) -> list[dict]:
+    """Per sample, the boxes (n, 9), scores (n,) and class names after top-k, the score and
+    range filters and rotated NMS per class (sizes rescaled by ``nms_rescale`` for the IoU)."""
+    batch = outputs[0]["heatmap"].shape[0]
+    found: list[dict] = [{"boxes": [], "scores": [], "labels": []} for _ in range(batch)]
+    low, high = torch.tensor(config.post_center_range).view(2, 3)
+    for task, maps in zip(config.tasks, outputs, strict=True):
+        heat = maps["heatmap"].sigmoid()
+        _, classes, height, width = heat.shape
+        codes = _codes(maps)
+        scores, flat = heat.flatten(1).topk(min(config.top_k, heat[0].numel()))
+        cls, cell = flat // (height * width), flat % (height * width)
+        ys, xs = (cell // width).float(), (cell % width).float()
+        for b in range(batch):
+            c = codes[b].flatten(1)[:, cell[b]].T  # (k, 10)
+            x = (xs[b] + c[:, 0]) * grid.x[2] + grid.x[0]
+            y = (ys[b] + c[:, 1]) * grid.y[2] + grid.y[0]
+            yaw = torch.atan2(c[:, 6], c[:, 7])
+            boxes = torch.stack([x, y, c[:, 2], *c[:, 3:6].exp().T, yaw, c[:, 8], c[:, 9]], 1)
+            keep = (
+                (scores[b] > config.score_threshold)
+                & (boxes[:, :3] >= low).all(1)
+                & (boxes[:, :3] <= high).all(1)
+            )
+            for k in range(classes):
+                chosen = keep & (cls[b] == k)
+                name = task[k]
+                kept = rotated_nms(
+                    boxes[chosen],
+                    scores[b][chosen],
+                    config.nms_threshold,
+                    config.nms_rescale.get(name, 1.0),
+                )
+                kept = kept[: config.post_max]
+                found[b]["boxes"].append(boxes[chosen][kept])
+                found[b]["scores"].append(scores[b][chosen][kept])
+                found[b]["labels"] += [name] * len(kept)
+    return [
+        {
+            "boxes": torch.cat(f["boxes"]) if f["boxes"] else torch.zeros(0, BOX_DIMS),
+            "scores": torch.cat(f["scores"]) if f["scores"] else torch.zeros(0),
+            "labels": f["labels"],
+        }
+        for f in found
+    ]
+
+
+def bev_polygons(boxes: Tensor, scale: float = 1.0):
+    """Shapely polygons of boxes' footprints (x, y, w, l, yaw), sizes times ``scale``."""
+    from shapely.geometry import Polygon
+
+    polygons = []
+    for x, y, _, w, length, _, yaw, *_ in boxes.tolist():
+        c, s = math.cos(yaw), math.sin(yaw)
+        half_l, half_w = length * scale / 2, w * scale / 2
+        corners = [(sl * half_l, sw * half_w) for sl, sw in ((1, 1), (-1, 1), (-1, -1), (1, -1))]
+        polygons.append(Polygon([(x + c * a - s * b, y + s * a + c * b) for a, b in corners]))
+    return polygons
+
+
+def rotated_nms(boxes: Tensor, scores: Tensor, threshold: float, scale: float = 1.0) -> Tensor:
+    """Indices kept by greedy NMS on the BEV IoU of the footprints (highest score first)."""
+    order = scores.argsort(descending=True).tolist()
+    polygons = bev_polygons(boxes, scale)
+    kept: list[int] = []
+    for i in order:
+        overlaps = (
+            polygons[i].intersection(polygons[j]).area
+            / max(polygons[i].union(polygons[j]).area, 1e-9)
+            for j in kept
+        )
+        if all(iou <= threshold for iou in overlaps):
+            kept.append(i)
+    return torch.tensor(kept, dtype=torch.long)
