@@ -1,4 +1,5 @@
-"""Build networks by name: one factory each for depth, pose and frame-interpolation (VFI) nets.
+"""Build networks by name: one factory each for depth, pose, frame-interpolation (VFI) and BEV
+detection nets.
 
 A registered builder is a plain function returning an ``nn.Module``; its keyword arguments (or
 the ``option_names`` it declares) are the network's configuration, so presets and checkpoints can store ``(name, kwargs)`` and rebuild
@@ -15,7 +16,12 @@ from torch import nn
 
 from hybriddepth.errors import ConfigError
 
-_REGISTRIES: dict[str, dict[str, Callable[..., nn.Module]]] = {"depth": {}, "pose": {}, "vfi": {}}
+_REGISTRIES: dict[str, dict[str, Callable[..., nn.Module]]] = {
+    "depth": {},
+    "pose": {},
+    "vfi": {},
+    "bev": {},
+}
 
 
 def _register(kind: str) -> Callable[[Callable[..., nn.Module]], Callable[..., nn.Module]]:
@@ -32,6 +38,7 @@ def _register(kind: str) -> Callable[[Callable[..., nn.Module]], Callable[..., n
 register_depth_net = _register("depth")
 register_pose_net = _register("pose")
 register_vfi_net = _register("vfi")
+register_bev_net = _register("bev")
 _MULTI_FRAME: set[str] = set()
 
 
@@ -126,6 +133,12 @@ def create_vfi_net(name: str, **kwargs: Any) -> nn.Module:
     """A registered frame interpolator: two [0, 1] frames and a time -> the frame between
     (``hybriddepth.models.ifrnet``)."""
     return _create("vfi", name, kwargs)
+
+
+def create_bev_net(name: str, **kwargs: Any) -> nn.Module:
+    """A registered BEV detector: six cameras and their geometry -> CenterPoint maps
+    (``hybriddepth.bev.model``)."""
+    return _create("bev", name, kwargs)
 
 
 def list_nets(kind: str) -> list[str]:
