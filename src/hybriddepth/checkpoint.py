@@ -36,7 +36,8 @@ DEPTH_FILE, POSE_FILE = "depth_net.safetensors", "pose_net.safetensors"
 TEACHER_FILE = "teacher_net.safetensors"  # a multi-frame run's single-frame teacher
 VFI_FILE = "vfi_net.safetensors"  # a frame interpolator (hybrid-depth train-vfi)
 STAGE1_FILE = "stage1.safetensors"  # beside it, stage1.json says what it holds
-KINDS = ("depth", "pose", "vfi")
+BEV_FILE = "bev_net.safetensors"  # a BEV detector (hybrid-depth bev-train)
+KINDS = ("depth", "pose", "vfi", "bev")
 SCALES = ("metric", "relative")  # metric: stereo-trained, depth x5.4 in metres (Monodepth2's S)
 STAGES = ("coarse", "fine")  # coarse: a stage-1 file (towers only); fine: a trained net
 
@@ -311,7 +312,7 @@ def load_network_into(net: nn.Module, path: str | Path, kind: str, name: str) ->
     return card
 
 
-_RUN_FILES = {"depth": DEPTH_FILE, "pose": POSE_FILE, "vfi": VFI_FILE}
+_RUN_FILES = {"depth": DEPTH_FILE, "pose": POSE_FILE, "vfi": VFI_FILE, "bev": BEV_FILE}
 
 
 def resolve_network_file(checkpoint: str | Path, kind: str = "depth") -> Path:

@@ -86,6 +86,25 @@ def _cmd_train_vfi(args: argparse.Namespace) -> None:
     print(f"run directory: {run_dir}; its interpolator: {run_dir / 'vfi_net.safetensors'}")
 
 
+def _cmd_bev_train(args: argparse.Namespace) -> None:
+    from hybriddepth.config import BEVConfig, load_config
+    from hybriddepth.train.bev import train_bev
+
+    run_dir = train_bev(load_config(args.config, args.overrides, BEVConfig), resume=args.resume)
+    print(f"run directory: {run_dir}; its detector: {run_dir / 'bev_net.safetensors'}")
+
+
+def _cmd_bev_eval(args: argparse.Namespace) -> None:
+    from hybriddepth.bev.devkit import format_summary
+    from hybriddepth.train.bev import evaluate_bev
+
+    summary = evaluate_bev(
+        args.checkpoint, args.dataroot, args.version, args.split, args.out, args.batch_size
+    )
+    print(format_summary(summary))
+    print(f"wrote {args.out}/results.json and {args.out}/metrics_summary.json")
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> None:
     from hybriddepth.eval import evaluate_checkpoint, format_metrics_table
 
@@ -315,6 +334,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     synth_nuscenes.set_defaults(func=_cmd_synth_nuscenes)
 
+    bev_eval = sub.add_parser(
+        "bev-eval",
+        help="detect on a nuScenes-layout split and score with the devkit's DetectionEval",
+    )
+    bev_eval.add_argument(
+        "--checkpoint", required=True, help="a bev-train run directory or its bev_net.safetensors"
+    )
+    bev_eval.add_argument("--dataroot", required=True, help="the folder holding <version>/")
+    bev_eval.add_argument(
+        "--version", default="v1.0-trainval", help="the tables' folder (v1.0-synthetic: ours)"
+    )
+    bev_eval.add_argument("--split", default="val", help="a devkit split or one of splits.json")
+    bev_eval.add_argument("--out", required=True, help="folder for results.json and the metrics")
+    bev_eval.add_argument("--batch-size", type=int, default=2, help="samples per forward pass")
+    bev_eval.set_defaults(func=_cmd_bev_eval)
+
     export = sub.add_parser("export-gt", help="export ground-truth depth of a split to one .npz")
     export.add_argument(
         "--data-path", required=True, help="KITTI raw root (holding the <date> folders)"
@@ -348,6 +383,12 @@ def build_parser() -> argparse.ArgumentParser:
             _cmd_train_vfi,
             "train a frame interpolator (Mono-ViFI's IFRNet) on a video's triplets",
             "vfi_ifrnet_l",
+        ),
+        (
+            "bev-train",
+            _cmd_bev_train,
+            "train a BEV detector (BEVDet) on nuScenes-layout data",
+            "bevdet_r50",
         ),
     ):
         run = sub.add_parser(name, help=what)

@@ -269,6 +269,44 @@ class VFIConfig(_Run):
     trainer: TrainerConfig = field(default_factory=lambda: TrainerConfig(gradient_clip_val=5.0))
 
 
+@dataclass
+class BEVDataConfig:
+    dataroot: str = "data/nuscenes"  # the folder holding <version>/ (the devkit's dataroot)
+    version: str = "v1.0-trainval"  # the tables' folder (v1.0-synthetic for synth-nuscenes)
+    train_split: str = "train"  # a devkit split or one of <version>/splits.json
+    val_split: str = "val"  # held out, scored by the devkit's DetectionEval; "" skips it
+    image_size: list[int] = field(default_factory=lambda: [256, 704])  # (H, W) of the inputs
+    classes: list[str] = field(default_factory=lambda: ["car", "pedestrian"])  # detected
+    augment: bool = True  # BEVDet's image and BEV augmentation when training
+    batch_size: int = 8  # per device
+    num_workers: int = 4
+
+
+@dataclass
+class BEVModelConfig:
+    bev_net: str = "bevdet_r50"  # a registered BEVDet (hybriddepth.bev.model)
+    bev_args: dict[str, Any] = field(default_factory=dict)  # its options (image_size and
+    # classes come from data.*)
+
+
+@dataclass
+class BEVConfig(_Run):
+    """BEV detection (``hybrid-depth bev-train``): BEVDet on nuScenes-layout data."""
+
+    stage: str = "bev"
+    name: str = "bevdet_r50"
+    run_dir: str | None = None
+    seed: int = 0
+    data: BEVDataConfig = field(default_factory=BEVDataConfig)
+    model: BEVModelConfig = field(default_factory=BEVModelConfig)
+    optim: OptimConfig = field(
+        default_factory=lambda: OptimConfig(
+            optimizer="adamw", lr=2e-4, weight_decay=1e-7, epochs=24, lr_step_epochs=24
+        )
+    )
+    trainer: TrainerConfig = field(default_factory=lambda: TrainerConfig(gradient_clip_val=5.0))
+
+
 def coarse_run_name(init_from: str | None) -> str | None:
     """The coarse run a fine config starts from, when ``model.init_from`` is the conventional
     ``runs/<name>/stage1.safetensors`` (``<name>`` then also names the coarse preset)."""
@@ -291,6 +329,7 @@ _STAGE_COMMANDS = {
     "fine": "hybrid-depth train",
     "coarse": "hybrid-depth coarse",
     "vfi": "hybrid-depth train-vfi",
+    "bev": "hybrid-depth bev-train",
 }
 
 
@@ -303,7 +342,8 @@ def list_presets() -> list[str]:
 
 
 def preset_stage(name_or_path: str) -> str:
-    """The stage a preset configures: "fine" (``hybrid-depth train``), "coarse" or "vfi"."""
+    """The stage a preset configures: "fine" (``hybrid-depth train``), "coarse", "vfi" or
+    "bev"."""
     return _read_yaml(_preset_path(name_or_path)).get("stage", "fine")
 
 
@@ -396,7 +436,13 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-_NET_OPTIONS = {"depth_args": "depth_net", "pose_args": "pose_net", "teacher_args": "teacher_net"}
+_NET_OPTIONS = {
+    "depth_args": "depth_net",
+    "pose_args": "pose_net",
+    "teacher_args": "teacher_net",
+    "vfi_args": "vfi_net",
+    "bev_args": "bev_net",
+}
 
 
 def parse_override(text: str) -> dict[str, Any]:

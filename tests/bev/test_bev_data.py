@@ -141,16 +141,18 @@ def test_a_sample_holds_the_six_cameras_in_bevdets_order_and_batches(val_set):
     torch.testing.assert_close(batch["geometry"]["bev_augmentation"][0], torch.eye(3))
 
 
-def test_draws_change_with_the_epoch_and_repeat_with_it(nuscenes_world):
+def test_the_draws_come_from_torchs_generator(nuscenes_world):
     train = NuScenesBEVDataset(
         nuscenes_world, N.VERSION, "synthetic_train", (64, 176), ("car",), Augmentation()
     )
-    first = train[0]
+    torch.manual_seed(3)
+    first, second = train[0], train[0]
+    torch.manual_seed(3)
     again = train[0]
     torch.testing.assert_close(first["images"], again["images"])
-    train.set_epoch(1)
+    torch.testing.assert_close(first["boxes"], again["boxes"])
     assert not torch.equal(
-        first["geometry"]["bev_augmentation"], train[0]["geometry"]["bev_augmentation"]
+        first["geometry"]["bev_augmentation"], second["geometry"]["bev_augmentation"]
     )
 
 

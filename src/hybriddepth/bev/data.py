@@ -140,13 +140,12 @@ class NuScenesBEVDataset(torch.utils.data.Dataset):
         image_size: tuple[int, int],
         classes: tuple[str, ...],
         augmentation: Augmentation | None = None,
-        seed: int = 0,
     ):
         from nuscenes.eval.detection.utils import category_to_detection_name
         from nuscenes.utils.splits import get_scenes_of_split
 
         self.root, self.image_size, self.classes = Path(dataroot), tuple(image_size), classes
-        self.augmentation, self.seed, self.epoch = augmentation, seed, 0
+        self.augmentation = augmentation
         nusc = load_nuscenes(dataroot, version)
         try:
             scenes = set(get_scenes_of_split(split, nusc))
@@ -201,13 +200,11 @@ class NuScenesBEVDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.samples)
 
-    def set_epoch(self, epoch: int) -> None:
-        """Draws of epoch ``epoch`` (each sample's from ``(seed, epoch, index)``)."""
-        self.epoch = epoch
-
     def __getitem__(self, index: int) -> dict[str, Any]:
         sample = self.samples[index]
-        rng = random.Random(f"{self.seed}/{self.epoch}/{index}")
+        # the draws come from torch's generator, which each loader worker has seeded its own
+        # way every epoch, and which a resumed run restores
+        rng = random.Random(int(torch.randint(0, 2**62, ())) if self.augmentation else 0)
         images, Ks, mounts, rotations, translations = [], [], [], [], []
         for camera in sample["cameras"]:
             try:

@@ -86,12 +86,27 @@ def evaluate_detections(
     results = Path(results)
     if not results.is_file():
         raise DataError(f"{results} not found: write the results first (hybrid-depth bev-eval)")
+    if not any(json.loads(results.read_text())["results"].values()):
+        return _nothing_detected(detection_config(classes).class_names)
     quiet = contextlib.nullcontext() if verbose else contextlib.redirect_stdout(io.StringIO())
     with quiet:
         evaluation = evaluate.DetectionEval(
             nusc, detection_config(classes), str(results), split, str(out_dir), verbose=verbose
         )
         return evaluation.main(plot_examples=0, render_curves=False)
+
+
+def _nothing_detected(classes) -> dict[str, Any]:
+    """The summary of results without a single box, which the devkit cannot score: what it
+    gives a class without a true positive (AP 0, every TP error 1), so mAP and NDS 0."""
+    errors = dict.fromkeys(TP_NAMES, 1.0)
+    return {
+        "mean_ap": 0.0,
+        "nd_score": 0.0,
+        "tp_errors": dict(errors),
+        "mean_dist_aps": dict.fromkeys(classes, 0.0),
+        "label_tp_errors": {c: dict(errors) for c in classes},
+    }
 
 
 def format_summary(summary: dict[str, Any]) -> str:

@@ -71,6 +71,8 @@ def uses_neighbour_frames(name: str) -> bool:
 
 
 def _create(kind: str, name: str, kwargs: dict[str, Any]) -> nn.Module:
+    if kind == "bev":
+        import hybriddepth.bev.model  # noqa: F401  (registers the BEV nets)
     registry = _REGISTRIES[kind]
     if name not in registry:
         raise ConfigError(f"unknown {kind} net {name!r}; registered: {', '.join(sorted(registry))}")
@@ -106,7 +108,12 @@ def option_names(builder: Callable[..., nn.Module]) -> frozenset[str]:
 
 # Builder options that fetch or read published weights, and their value for "no weights": a net
 # rebuilt from one of our own files takes its weights from the file, never from these.
-WEIGHT_OPTIONS = {"pretrained": False, "clip_weights": None, "dino_weights": None}
+WEIGHT_OPTIONS = {
+    "pretrained": False,
+    "clip_weights": None,
+    "dino_weights": None,
+    "init_from": None,
+}
 
 
 def without_weights(kwargs: dict[str, Any]) -> dict[str, Any]:

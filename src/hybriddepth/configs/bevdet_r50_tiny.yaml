@@ -1,0 +1,25 @@
+# Tests and the demo: the tiny BEVDet (ResNet-18, 32 channels, a 64x64 grid of 1.6 m) on the
+# tiny nuScenes-format world (hybrid-depth synth-nuscenes), 64x176 inputs, its two classes.
+base: bevdet_r50
+name: bevdet_r50_tiny
+data:
+  dataroot: world_nuscenes
+  version: v1.0-synthetic
+  train_split: synthetic_train
+  val_split: synthetic_val
+  image_size: [64, 176]
+  classes: [car, pedestrian]
+  batch_size: 2
+  num_workers: 0
+model:
+  bev_net: bevdet_r50_tiny
+  bev_args: {}
+optim:
+  lr: 2.0e-3
+  epochs: 10
+  lr_step_epochs: 10
+trainer:
+  accelerator: cpu
+  devices: 1
+  log_every_n_steps: 1
+  progress_bar: false

@@ -1,0 +1,269 @@
+"""BEV detection training and evaluation (``hybrid-depth bev-train`` / ``bev-eval``).
+
+A run trains a registered BEVDet (``hybriddepth.bev.model``) on a nuScenes-layout dataset with
+the CenterPoint losses, validates by decoding the held-out split into the devkit's results JSON
+and scoring it with the devkit's ``DetectionEval`` (``val/mAP``, ``val/NDS`` and the five TP
+errors, over ``data.classes``), and writes ``bev_net.safetensors`` at every epoch end. Its
+``metrics.json`` holds the held-out metrics before and after training.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from lightning.pytorch.callbacks import Callback
+from pyquaternion import Quaternion
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from hybriddepth.bev.centerhead import decode, encode_targets, head_loss
+from hybriddepth.bev.data import Augmentation, NuScenesBEVDataset, collate
+from hybriddepth.bev.devkit import (
+    CAMERA_ONLY,
+    TP_NAMES,
+    evaluate_detections,
+    load_nuscenes,
+    write_results,
+)
+from hybriddepth.bev.model import create_bev_net
+from hybriddepth.checkpoint import (
+    BEV_FILE,
+    NetworkCard,
+    load_network,
+    resolve_network_file,
+    save_network,
+)
+from hybriddepth.config import BEVConfig, BEVDataConfig, config_from_dict, config_to_dict
+from hybriddepth.errors import ConfigError
+from hybriddepth.train.data import make_loader
+from hybriddepth.train.run import fit_measured, make_trainer, record_run, start_run
+from hybriddepth.train.task import build_optimizers, check_optim, log_losses, schedule_steps
+
+METRICS = {"mean_ap": "mAP", "nd_score": "NDS"}
+# the devkit's default attribute of each class for a box without one
+ATTRIBUTES = {
+    "car": ("vehicle.moving", "vehicle.parked"),
+    "pedestrian": ("pedestrian.moving", "pedestrian.standing"),
+}
+MOVING = 0.2  # m/s: above it a box takes the moving attribute, as BEVDet's formatting
+
+
+class BEVDataModule(L.LightningDataModule):
+    def __init__(self, data: BEVDataConfig):
+        super().__init__()
+        self.data = data
+
+    def setup(self, stage: str | None = None) -> None:
+        d = self.data
+        common = dict(image_size=tuple(d.image_size), classes=tuple(d.classes))
+        augmentation = Augmentation() if d.augment else None
+        self.train_set = NuScenesBEVDataset(
+            d.dataroot, d.version, d.train_split, **common, augmentation=augmentation
+        )
+        self.val_set = (
+            NuScenesBEVDataset(d.dataroot, d.version, d.val_split, **common)
+            if d.val_split
+            else None
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return make_loader(self.train_set, self.data, train=True, collate_fn=collate)
+
+    def val_dataloader(self) -> DataLoader | list:
+        if self.val_set is None:
+            return []
+        return make_loader(self.val_set, self.data, train=False, collate_fn=collate)
+
+
+def boxes_to_results(found: dict, token: str, ego_pose: dict) -> list[dict]:
+    """One sample's decoded boxes (ego frame) as the devkit's result records (global frame)."""
+    rotation = Quaternion(ego_pose["rotation"])
+    out = []
+    for box, score, label in zip(
+        found["boxes"].tolist(), found["scores"].tolist(), found["labels"], strict=True
+    ):
+        x, y, z, w, length, h, yaw, vx, vy = box
+        centre = rotation.rotate([x, y, z]) + np.asarray(ego_pose["translation"])
+        orientation = rotation * Quaternion(axis=[0, 0, 1], angle=yaw)
+        velocity = rotation.rotate([vx, vy, 0.0])[:2]
+        moving, still = ATTRIBUTES.get(label, ("", ""))
+        out.append(
+            {
+                "sample_token": token,
+                "translation": [float(v) for v in centre],
+                "size": [w, length, h],
+                "rotation": [float(v) for v in orientation.elements],
+                "velocity": [float(v) for v in velocity],
+                "detection_name": label,
+                "detection_score": score,
+                "attribute_name": moving if math.hypot(vx, vy) > MOVING else still,
+            }
+        )
+    return out
+
+
+class BEVTask(L.LightningModule):
+    """Trains a BEVDet with the CenterPoint losses; validation scores it with the devkit."""
+
+    def __init__(self, config: dict[str, Any]):
+        super().__init__()
+        self.save_hyperparameters({"config": config})  # plain data: weights_only checkpoints
+        self.config: BEVConfig = config_from_dict(config, BEVConfig)
+        check_optim(self.config.optim)
+        self.net = build_bev_net(self.config)
+        self.val_metrics: dict[str, float] = {}
+        self._results: dict[str, list[dict]] = {}
+        self._nusc = None
+
+    def _losses(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+        net = self.net
+        outputs = net(batch["images"], batch["geometry"])
+        targets = encode_targets(batch["boxes"], batch["labels"], net.config.grid, net.config.head)
+        losses = head_loss(outputs, targets, net.config.head)
+        return {"loss": torch.stack(list(losses.values())).sum(), **losses}, outputs
+
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
+        losses, _ = self._losses(batch)
+        log_losses(self, "train", losses, tuple(losses), len(batch["token"]))
+        return losses["loss"]
+
+    def on_validation_epoch_start(self) -> None:
+        self._results = {}
+
+    def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        losses, outputs = self._losses(batch)
+        log_losses(self, "val", losses, tuple(losses), len(batch["token"]))
+        self._results.update(detections(self.nusc, outputs, batch["token"], self.net))
+
+    @property
+    def nusc(self):
+        if self._nusc is None:
+            self._nusc = load_nuscenes(self.config.data.dataroot, self.config.data.version)
+        return self._nusc
+
+    def on_validation_epoch_end(self) -> None:
+        if self.trainer.sanity_checking or not self._results:
+            return
+        with tempfile.TemporaryDirectory() as tmp:
+            path = write_results(Path(tmp) / "results.json", self._results, CAMERA_ONLY)
+            summary = evaluate_detections(
+                self.nusc,
+                path,
+                self.config.data.val_split,
+                Path(tmp) / "eval",
+                self.config.data.classes,
+            )
+        self.val_metrics = summary_metrics(summary)
+        for key, value in self.val_metrics.items():
+            self.log(f"val/{key}", value)
+
+    def configure_optimizers(self):
+        return build_optimizers(
+            self.net.parameters(), self.config.optim, total_steps=schedule_steps(self)
+        )
+
+
+def summary_metrics(summary: dict[str, Any]) -> dict[str, float]:
+    """mAP, NDS and the five TP errors of a devkit metrics summary."""
+    out = {name: float(summary[key]) for key, name in METRICS.items()}
+    out |= {TP_NAMES[k]: float(v) for k, v in summary["tp_errors"].items()}
+    return out
+
+
+def detections(nusc, outputs, tokens, net) -> dict[str, list[dict]]:
+    """The devkit's result records of a batch's head outputs."""
+    found = decode(
+        [{k: v.detach().float().cpu() for k, v in o.items()} for o in outputs],
+        net.config.grid,
+        net.config.head,
+    )
+    results = {}
+    for token, boxes in zip(tokens, found, strict=True):
+        sample = nusc.get("sample", token)
+        lidar = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+        results[token] = boxes_to_results(
+            boxes, token, nusc.get("ego_pose", lidar["ego_pose_token"])
+        )
+    return results
+
+
+def build_bev_net(config: BEVConfig) -> torch.nn.Module:
+    """The configured BEVDet at the data's image size and classes."""
+    model = config.model
+    for key in ("image_size", "classes"):
+        if key in model.bev_args:
+            raise ConfigError(
+                f"model.bev_args.{key}: set data.{key} instead (the net follows the data)"
+            )
+    return create_bev_net(model.bev_net, **bev_options(config))
+
+
+def bev_options(config: BEVConfig) -> dict[str, Any]:
+    data = config.data
+    return {
+        **config.model.bev_args,
+        "image_size": list(data.image_size),
+        "classes": list(data.classes),
+    }
+
+
+class ExportBEVNet(Callback):
+    """Writes ``bev_net.safetensors`` into the run directory at every epoch end."""
+
+    def __init__(self, directory: Path):
+        self.directory = directory
+
+    def on_train_epoch_end(self, trainer: L.Trainer, task: BEVTask) -> None:
+        if trainer.is_global_zero:
+            config = task.config
+            height, width = config.data.image_size
+            where = dict(seed=config.seed, epoch=trainer.current_epoch, step=trainer.global_step)
+            options = bev_options(config)
+            card = NetworkCard("bev", config.model.bev_net, options, height, width, **where)
+            save_network(self.directory / BEV_FILE, task.net, card)
+
+
+def train_bev(config: BEVConfig, resume: bool = False) -> Path:
+    """Trains as ``config`` says; returns the run directory (see the module)."""
+    last = start_run(config, resume)
+    task = BEVTask(config_to_dict(config))
+    datamodule = BEVDataModule(config.data)
+    trainer = make_trainer(config, [ExportBEVNet(config.directory)])
+    record_run(config, task, last)
+    fit_measured(trainer, task, datamodule, last, bool(config.data.val_split))
+    return config.directory
+
+
+def evaluate_bev(
+    checkpoint: str | Path,
+    dataroot: str | Path,
+    version: str,
+    split: str,
+    out: str | Path,
+    batch_size: int = 2,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """A trained BEVDet on ``split``: ``out/results.json`` (the devkit's format) and
+    ``out/metrics_summary.json``; returns the devkit's summary."""
+    net, card = load_network(resolve_network_file(checkpoint, "bev"), kind="bev")
+    classes = tuple(card.options["classes"])
+    data = NuScenesBEVDataset(dataroot, version, split, (card.height, card.width), classes)
+    nusc = load_nuscenes(dataroot, version)
+    results = {}
+    loader = DataLoader(data, batch_size=batch_size, collate_fn=collate)
+    with torch.no_grad():
+        for batch in tqdm(loader, desc="detecting", unit="batch", disable=not progress):
+            outputs = net(batch["images"], batch["geometry"])
+            results.update(detections(nusc, outputs, batch["token"], net))
+    out = Path(out)
+    path = write_results(out / "results.json", results, CAMERA_ONLY)
+    summary = evaluate_detections(nusc, path, split, out, classes)
+    (out / "metrics.json").write_text(json.dumps(summary_metrics(summary), indent=2) + "\n")
+    return summary

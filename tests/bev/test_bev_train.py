@@ -1,0 +1,95 @@
+"""bev-train and bev-eval end to end on the tiny nuScenes-format world."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+
+from hybriddepth.cli import main
+from hybriddepth.config import BEVConfig, load_config
+from hybriddepth.data.synthetic import nuscenes as N
+from hybriddepth.errors import ConfigError
+
+
+@pytest.fixture(scope="module")
+def run(nuscenes_world, tmp_path_factory):
+    from hybriddepth.train.bev import train_bev
+
+    out = tmp_path_factory.mktemp("bev")
+    config = load_config(
+        "bevdet_r50_tiny",
+        [f"data.dataroot={nuscenes_world}", f"run_dir={out / 'run'}", "optim.epochs=8"],
+        BEVConfig,
+    )
+    return train_bev(config)
+
+
+@pytest.mark.e2e
+@pytest.mark.xdist_group("bev_run")  # one worker trains the run both tests read
+def test_a_tiny_run_lowers_its_loss_and_beats_the_untrained_nds_held_out(run):
+    """Measured (seed 0, one thread, ~70 s): the loss 9.3 -> 5.2 (first and last 4 of 32
+    steps); held-out NDS 0 (no box above the score threshold) -> 0.145, mAP 0.001, mASE 0.24 (8
+    epochs of 4 steps: it learns sizes, attributes and roughly where, not yet to rank boxes).
+    After 5 epochs no box was above the threshold yet, after 6 NDS was 0.153."""
+    with open(run / "csv/version_0/metrics.csv") as f:
+        losses = [float(r["train/loss"]) for r in csv.DictReader(f) if r.get("train/loss")]
+    assert len(losses) == 32 and sum(losses[-4:]) < 0.7 * sum(losses[:4]), losses
+    metrics = json.loads((run / "metrics.json").read_text())
+    before, after = metrics["untrained"], metrics["trained"]
+    assert set(after) == {"mAP", "NDS", "mATE", "mASE", "mAOE", "mAVE", "mAAE"}
+    assert after["NDS"] > before["NDS"] + 0.05, metrics
+    assert after["mASE"] < 0.6  # the sizes are learnt
+
+
+@pytest.mark.e2e
+@pytest.mark.xdist_group("bev_run")
+def test_bev_eval_writes_the_devkit_s_files_and_scores_the_run_as_its_validation(
+    run, nuscenes_world, tmp_path, capsys
+):
+    out = tmp_path / "eval"
+    args = ["bev-eval", "--checkpoint", str(run), "--dataroot", str(nuscenes_world)]
+    args += ["--version", N.VERSION, "--split", "synthetic_val", "--out", str(out)]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "NDS:" in printed and "pedestrian" in printed
+    results = json.loads((out / "results.json").read_text())
+    assert results["meta"]["use_camera"] and len(results["results"]) == 4
+    trained = json.loads((run / "metrics.json").read_text())["trained"]
+    found = json.loads((out / "metrics.json").read_text())
+    assert found == pytest.approx(trained)
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (
+            ["model.bev_args={image_size: [32, 88]}"],
+            "model.bev_args.image_size: set data.image_size",
+        ),
+        (["model.bev_net=bevdet_r51"], "unknown bev net 'bevdet_r51'"),
+        (["data.classes=[car, lorry]"], "classes \\['lorry'\\] are not nuScenes detection classes"),
+        (["data.val_split=nope"], "split 'nope'"),
+    ],
+)
+def test_bad_bev_settings_stop_naming_the_key(nuscenes_world, tmp_path, overrides, message):
+    from hybriddepth.train.bev import train_bev
+
+    base = [f"data.dataroot={nuscenes_world}", f"run_dir={tmp_path / 'run'}", "trainer.max_steps=1"]
+    with pytest.raises(ConfigError, match=message):
+        train_bev(load_config("bevdet_r50_tiny", [*base, *overrides], BEVConfig))
+
+
+def test_results_without_a_box_score_zero_as_the_devkit_scores_a_class_without_hits(nusc, tmp_path):
+    from hybriddepth.bev.devkit import CAMERA_ONLY, evaluate_detections, write_results
+
+    tokens = [
+        s["token"]
+        for s in nusc.sample
+        if nusc.get("scene", s["scene_token"])["name"] == "scene-0003"
+    ]
+    path = write_results(tmp_path / "r.json", {t: [] for t in tokens}, CAMERA_ONLY)
+    summary = evaluate_detections(nusc, path, "synthetic_val", tmp_path / "e", ["car"])
+    assert (summary["mean_ap"], summary["nd_score"]) == (0.0, 0.0)
+    assert set(summary["tp_errors"].values()) == {1.0}
