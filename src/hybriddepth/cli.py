@@ -224,10 +224,15 @@ def _cmd_serve(args: argparse.Namespace) -> None:
 
 
 def _cmd_demo(args: argparse.Namespace) -> None:
-    from hybriddepth.demo import FULL_PRESETS, run_demo
+    from hybriddepth.demo import FULL_PRESETS, run_bev_demo, run_demo
 
     if args.full and args.config:
         raise ConfigError("--full picks the presets itself: give --full or --config")
+    if args.bev:
+        if args.full or args.config:
+            raise ConfigError("--bev runs the BEV presets: give it without --full and --config")
+        run_bev_demo(args.out, args.seed, overrides=args.overrides)
+        return
     run_demo(
         args.out,
         args.world_preset,
@@ -553,6 +558,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also the ManyDepth and Mono-ViFI rows: demo_manydepth, demo_manydepth_hybrid, "
         "demo_monovifi and demo_monovifi_hybrid (the interpolator demo_vfi first; longer)",
+    )
+    demo.add_argument(
+        "--bev",
+        action="store_true",
+        help="instead: BEVDet without and with the Hybrid-depth encoder on the world in "
+        "nuScenes' layout, scored by the nuscenes-devkit",
     )
     demo.add_argument("--seed", type=int, default=0, help="the world's and the training's seed")
     demo.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="training config overrides")

@@ -19,6 +19,9 @@ writes:
   as its fine stage starts;
 - ``OUT/predictions.png``: input, predicted disparity and true depth for a few test frames;
 - ``OUT/training_curves.png`` and ``OUT/preview.png`` (the world's frame, depth, LiDAR and lanes).
+
+``--bev`` instead trains the tiny BEVDet without and with the Hybrid-depth encoder on the world in
+nuScenes' layout and prints the devkit's metrics of both (``run_bev_demo``).
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ import numpy as np
 
 from hybriddepth.checkpoint import DEPTH_FILE
 from hybriddepth.config import (
+    BEVConfig,
     CoarseConfig,
     RunConfig,
     VFIConfig,
@@ -401,3 +405,46 @@ def _save_initial_network(config: RunConfig, directory: Path) -> None:
     if is_multi_frame(model.depth_net):  # evaluated with its (untrained) pose net
         pose_net = create_pose_net(model.pose_net, **model.pose_args)
     export_networks(directory, config, depth_net, pose_net)
+
+
+# --bev: BEVDet without and with the Hybrid-depth encoder, on the world in nuScenes' layout.
+BEV_PRESETS = ("bevdet_r50_tiny", "bevdet_hybrid_tiny")
+
+
+def run_bev_demo(
+    out: str | Path,
+    seed: int = 0,
+    scenes: int = 6,
+    keyframes: int = 6,
+    overrides: Sequence[str] = (),
+) -> dict:
+    """Generates the nuScenes-format world, trains each of ``BEV_PRESETS`` on it, scores both
+    on the held-out scene with the devkit and prints its table; ``out/bev_metrics.json`` holds
+    ``{"models": {preset: {"untrained": ..., "trained": ...}}, "world": manifest}``."""
+    from hybriddepth.data.synthetic.nuscenes import generate_nuscenes
+    from hybriddepth.data.synthetic.nuscenes import resolve_config as nuscenes_config
+    from hybriddepth.train.bev import train_bev
+
+    start = time.perf_counter()
+    out = out_folder(out)
+    world = out / "world_nuscenes"
+    config = nuscenes_config("tiny", seed=seed, scenes=scenes, keyframes=keyframes)
+    print(f"[1/3] generating the nuScenes-format world ({scenes} scenes x {keyframes} samples)")
+    manifest = generate_nuscenes(world, config, workers=min(scenes, os.cpu_count() or 1))
+    models = {}
+    for preset in BEV_PRESETS:
+        run = load_config(preset, under([f"data.dataroot={world}"], list(overrides)), BEVConfig)
+        run.run_dir, run.seed = str(out / "runs" / run.name), seed
+        print(f"[2/3] training {preset} ({run.optim.epochs} epochs) in {run.run_dir}")
+        run_dir = train_bev(run)
+        models[preset] = json.loads((run_dir / "metrics.json").read_text())
+    print("[3/3] the held-out scene, scored by the nuscenes-devkit (DetectionEval)")
+    names = ("mAP", "mATE", "mASE", "mAOE", "mAVE", "mAAE", "NDS")
+    print(f"{'model':28}" + "".join(f"{n:>8}" for n in names))
+    for preset, metrics in models.items():
+        for when in ("untrained", "trained"):
+            row = metrics[when]
+            print(f"{preset + ' (' + when + ')':28}" + "".join(f"{row[n]:8.3f}" for n in names))
+    summary = {"models": models, "world": manifest, "seconds": round(time.perf_counter() - start)}
+    (out / "bev_metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary

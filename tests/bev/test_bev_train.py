@@ -93,3 +93,20 @@ def test_results_without_a_box_score_zero_as_the_devkit_scores_a_class_without_h
     summary = evaluate_detections(nusc, path, "synthetic_val", tmp_path / "e", ["car"])
     assert (summary["mean_ap"], summary["nd_score"]) == (0.0, 0.0)
     assert set(summary["tp_errors"].values()) == {1.0}
+
+
+@pytest.mark.e2e
+def test_the_bev_demo_trains_both_encoders_and_prints_the_devkit_s_metrics(tmp_path, capsys):
+    from hybriddepth.demo import BEV_PRESETS, run_bev_demo
+
+    summary = run_bev_demo(
+        tmp_path / "demo", scenes=3, keyframes=2, overrides=["trainer.max_steps=1"]
+    )
+    saved = json.loads((tmp_path / "demo/bev_metrics.json").read_text())
+    assert set(saved["models"]) == set(BEV_PRESETS) == {"bevdet_r50_tiny", "bevdet_hybrid_tiny"}
+    assert saved["models"] == summary["models"]
+    for metrics in saved["models"].values():
+        assert set(metrics) == {"untrained", "trained"} and "NDS" in metrics["trained"]
+    printed = capsys.readouterr().out
+    assert "bevdet_hybrid_tiny (trained)" in printed and "NDS" in printed
+    assert (tmp_path / "demo/runs/bevdet_hybrid_tiny/bev_net.safetensors").is_file()

@@ -37,7 +37,9 @@ class BEVGrid:
 
 
 def create_frustum(
-    depth_bins: tuple[float, float, float], image_size: tuple[int, int], feature_size: tuple[int, int]
+    depth_bins: tuple[float, float, float],
+    image_size: tuple[int, int],
+    feature_size: tuple[int, int],
 ) -> Tensor:
     """(D, fH, fW, 3) points (u, v, d): every feature cell's pixel centre in the (augmented)
     input image, ``linspace(0, W - 1, fW)`` as BEVDet, at each depth ``arange(*depth_bins)``."""
