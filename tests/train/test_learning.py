@@ -18,18 +18,30 @@ few steps the net does not yet exploit the matching); its teacher 0.223, having 
 stereo run's 0.229. At 1e-3 the multi-frame a1 ends 0.45-0.51. Training this short is chaotic:
 thread counts and float rounding move these numbers by a few hundredths, hence the margins of the
 assertions.
+
+Mono-ViFI w/ Hybrid-depth (tiny) starts from the tiny hybrid's run (``vifi.start_from``: its
+single-frame path and both decoders; the pose net and the fusion untrained) with an interpolator
+trained for one epoch, and trains two epochs monocular, at 5e-5. Monocular training on this world
+drifts away from a stereo start: plain Monodepth2 M fine-tuning of an M+S hybrid run (abs rel
+0.228) ends at 0.593 (1e-4) or 0.417 (2e-5) after the same 54 steps, the side facades pushed far.
+Mono-ViFI's single-frame path ends at 0.34-0.35 and its fused path, from its untrained fusion,
+learns to the same place: measured (four runs, one thread, ~2 min) fused abs rel 0.42-0.46 ->
+0.34-0.36 (x0.73-0.85), a1 +0.06 to +0.12; without the consistency terms the paths end 0.12
+apart (fused 0.77, single 0.65).
 """
 
 from pathlib import Path
 
 import pytest
 
-from hybriddepth.config import load_config
+from hybriddepth.config import VFIConfig, config_to_dict, load_config
 from hybriddepth.data.kitti import export_ground_truth
 from hybriddepth.data.synthetic import generate_world, resolve_config
 from hybriddepth.eval import evaluate_checkpoint
 from hybriddepth.models import create_depth_net, create_pose_net
-from hybriddepth.train.run import export_networks, train
+from hybriddepth.train.monovifi import MonoViFiTask
+from hybriddepth.train.run import copy_test_interpolator, export_networks, train
+from hybriddepth.train.vfi import train_vfi
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +56,7 @@ def world(tmp_path_factory) -> dict:
     return {"root": root, "world": world, "split": split, "gt": gt}
 
 
-def _config(world: dict, preset: str, run: Path, *overrides: str):
+def _config(world: dict, preset: str, run: Path, *overrides: str, stereo: bool = True):
     w = world["world"]
     return load_config(
         preset,
@@ -53,7 +65,7 @@ def _config(world: dict, preset: str, run: Path, *overrides: str):
             f"data.train_split={w / 'splits/synthetic/train_files.txt'}",
             f"run_dir={run}",
             "data.val_split=",  # evaluated once at the end, on the test drive
-            "data.stereo=true",
+            f"data.stereo={str(stereo).lower()}",
             "data.batch_size=4",
             "optim.lr_step_epochs=100",
             *overrides,
@@ -107,11 +119,11 @@ def test_tiny_monodepth2_learns_depth_on_the_tiny_world(world, stereo_run):
     _check_learnt(before, run, world)
 
 
-@pytest.mark.slow
-def test_tiny_hybrid_learns_depth_on_the_tiny_world(world):
+@pytest.fixture(scope="module")
+def hybrid_run(world) -> tuple[dict, Path]:
     # With random towers the hybrid's prompt embeddings are nearly parallel, so the paper's
     # ALIGN-replace learns slowly; the authors' ALIGN-concat is what learns within a minute.
-    before, run = _learn(
+    return _learn(
         world,
         "hybrid_tiny",
         "hybrid_tiny",
@@ -119,6 +131,11 @@ def test_tiny_hybrid_learns_depth_on_the_tiny_world(world):
         "optim.epochs=5",
         "model.depth_args={align: concat}",
     )
+
+
+@pytest.mark.slow
+def test_tiny_hybrid_learns_depth_on_the_tiny_world(world, hybrid_run):
+    before, run = hybrid_run
     _check_learnt(before, run, world)
 
 
@@ -146,3 +163,52 @@ def test_manydepth_hybrid_learns_from_its_teacher_on_the_tiny_world(world, stere
     assert after["previous"]["abs_rel"] <= 0.7 * before["abs_rel"]
     assert after["previous"]["a1"] > before["a1"] + 0.2
     assert after["teacher"]["abs_rel"] < 0.25  # the teacher kept what it had learnt
+
+
+@pytest.mark.slow
+def test_mono_vifi_hybrid_learns_its_fused_depth_from_a_single_frame_run(world, hybrid_run):
+    _, start = hybrid_run
+    w = world["world"]
+    vfi = train_vfi(
+        load_config(
+            "vfi_tiny",
+            [
+                f"data.data_path={w / 'kitti'}",
+                f"data.train_split={w / 'splits/synthetic/train_files.txt'}",
+                "data.val_split=",
+                f"run_dir={world['root'] / 'vfi'}",
+            ],
+            VFIConfig,
+        )
+    )
+    config = _config(
+        world,
+        "monovifi_hybrid_tiny",
+        world["root"] / "monovifi_hybrid",
+        f"vifi.vfi_from={vfi}",
+        f"vifi.start_from={start}",
+        "optim.epochs=2",
+        "optim.lr=5e-5",
+        stereo=False,  # Mono-ViFI trains on frames -1, 0, +1 only
+    )
+    initial = world["root"] / "monovifi_hybrid_initial"  # the started net, its fusion untrained
+    task = MonoViFiTask(config_to_dict(config))
+    export_networks(initial, config, task.depth_net, task.pose_net)
+    copy_test_interpolator(config, initial)
+    modes = ("neighbours", "single_frame")
+    before = {mode: _metrics(world, initial, mode) for mode in modes}
+    run = train(config)
+    after = {mode: _metrics(world, run, mode) for mode in modes}
+    print(
+        ", ".join(
+            f"{mode} abs_rel {before[mode]['abs_rel']:.3f} -> {after[mode]['abs_rel']:.3f}, "
+            f"a1 {before[mode]['a1']:.3f} -> {after[mode]['a1']:.3f}"
+            for mode in modes
+        )
+    )
+    fused, was = after["neighbours"], before["neighbours"]
+    assert fused["abs_rel"] <= 0.9 * was["abs_rel"]
+    assert fused["a1"] > was["a1"] + 0.03
+    # both paths drift to where monocular training takes them here (see the module), together:
+    # without the consistency terms they end 0.12 apart
+    assert abs(fused["abs_rel"] - after["single_frame"]["abs_rel"]) < 0.05

@@ -1,7 +1,8 @@
 # `hybrid-depth demo --full`: the interpolator of the Mono-ViFI rows, IFRNet-S (the one Mono-ViFI
 # runs at test time) trained from scratch on the world's triplets at the demo's 320x96, crops
-# scaled from Mono-ViFI's 160x576 of 640x192. No Vimeo90K weights here: the short run starts at
-# vfi_tiny's 1e-3. One interpolator trains and evaluates. Paths are set by `hybrid-depth demo`.
+# scaled from Mono-ViFI's 160x576 of 640x192. No Vimeo90K weights here: from scratch, 3e-4 to
+# 1e-5 (at 1e-3 it diverged: 15.1 dB held out, against 20.0 for the mean of frames -1 and +1).
+# One interpolator trains and evaluates. Paths are set by `hybrid-depth demo`.
 base: vfi_ifrnet_s
 name: demo_vfi
 data:
@@ -14,9 +15,9 @@ data:
   batch_size: 4
   num_workers: 2
 optim:
-  lr: 1.0e-3
-  cosine_min_lr: 1.0e-4
-  epochs: 4
+  lr: 3.0e-4
+  cosine_min_lr: 1.0e-5
+  epochs: 6
 trainer:
   accelerator: cpu
   devices: 1
