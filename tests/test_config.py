@@ -9,6 +9,7 @@ import pytest
 import yaml
 
 from hybriddepth.config import (
+    BEVConfig,
     CoarseConfig,
     RunConfig,
     VFIConfig,
@@ -45,12 +46,39 @@ def test_the_documented_presets_ship():
 COARSE_PRESETS = [p for p in list_presets() if preset_stage(p) == "coarse"]
 VFI_PRESETS = [p for p in list_presets() if preset_stage(p) == "vfi"]
 FINE_PRESETS = [p for p in list_presets() if preset_stage(p) == "fine"]
+BEV_PRESETS = [p for p in list_presets() if preset_stage(p) == "bev"]
 
 
 def test_every_preset_is_of_one_stage_and_the_coarse_ones_say_so_in_their_name():
-    assert sorted(COARSE_PRESETS + VFI_PRESETS + FINE_PRESETS) == list_presets()
+    assert sorted(COARSE_PRESETS + VFI_PRESETS + FINE_PRESETS + BEV_PRESETS) == list_presets()
     assert COARSE_PRESETS == [p for p in list_presets() if "coarse" in p]
     assert VFI_PRESETS == ["demo_vfi", "vfi_ifrnet_l", "vfi_ifrnet_s", "vfi_tiny"]
+    assert BEV_PRESETS == [p for p in list_presets() if p.startswith("bevdet_")]
+
+
+@pytest.mark.parametrize("preset", BEV_PRESETS)
+def test_every_bev_preset_loads_and_names_a_registered_detector(preset):
+    from hybriddepth.models import list_nets
+
+    config = load_config(preset, kind=BEVConfig)
+    assert config.name == preset and config.stage == "bev"
+    assert config.model.bev_net in list_nets("bev") and config.model.bev_net in preset
+
+
+def test_the_bevdet_r50_preset_trains_as_bevdets_config_says():
+    """configs/bevdet/bevdet-r50.py: AdamW 2e-4, weight decay 1e-7, gradient norm 5, 24 epochs,
+    batch 8 per GPU, 256x704 inputs, nuScenes' ten classes."""
+    config = load_config("bevdet_r50", kind=BEVConfig)
+    optim, data = config.optim, config.data
+    assert (optim.optimizer, optim.lr, optim.weight_decay, optim.epochs) == (
+        "adamw",
+        2e-4,
+        1e-7,
+        24,
+    )
+    assert config.trainer.gradient_clip_val == 5.0 and data.batch_size == 8
+    assert data.image_size == [256, 704] and len(data.classes) == 10
+    assert config.model.bev_args == {"pretrained": True}
 
 
 @pytest.mark.parametrize("preset", FINE_PRESETS)

@@ -70,10 +70,14 @@ def uses_neighbour_frames(name: str) -> bool:
     return name in _NEIGHBOUR_FRAME
 
 
+def _registry(kind: str) -> dict[str, Callable[..., nn.Module]]:
+    if kind == "bev":  # registered where they live, which imports the depth nets
+        import hybriddepth.bev.model  # noqa: F401
+    return _REGISTRIES[kind]
+
+
 def _create(kind: str, name: str, kwargs: dict[str, Any]) -> nn.Module:
-    if kind == "bev":
-        import hybriddepth.bev.model  # noqa: F401  (registers the BEV nets)
-    registry = _REGISTRIES[kind]
+    registry = _registry(kind)
     if name not in registry:
         raise ConfigError(f"unknown {kind} net {name!r}; registered: {', '.join(sorted(registry))}")
     builder = registry[name]
@@ -150,7 +154,7 @@ def create_bev_net(name: str, **kwargs: Any) -> nn.Module:
 
 def list_nets(kind: str) -> list[str]:
     """The registered nets of ``kind``."""
-    return sorted(_REGISTRIES[kind])
+    return sorted(_registry(kind))
 
 
 def list_depth_nets() -> list[str]:
