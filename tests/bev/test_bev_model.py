@@ -56,3 +56,32 @@ def test_a_tiny_bevdet_learns_a_batch(batch):
         optimizer.step()
         losses.append(loss.item())
     assert sum(losses[-2:]) < 0.7 * sum(losses[:2]), losses
+
+
+def test_the_hybrid_encoder_starts_from_a_stage_1_file_or_a_trained_stage_2_run(
+    tmp_path, write_depth_net
+):
+    from hybriddepth.checkpoint import CheckpointError, save_stage1
+    from hybriddepth.models import create_depth_net
+
+    torch.manual_seed(1)
+    coarse = create_depth_net("hybrid_tiny")
+    stage1 = save_stage1(tmp_path / "coarse/stage1.safetensors", coarse.stage1_modules(), {})
+    run = tmp_path / "fine"
+    run.mkdir()
+    fine = write_depth_net(run / "depth_net.safetensors", "hybrid_tiny")
+    for source, expected, parts in (
+        (stage1, coarse, ("encoder.",)),
+        (stage1.parent, coarse, ("encoder.",)),
+        (run, fine, ("encoder.", "prompts.tokens")),
+    ):
+        net = create_bev_net("bevdet_hybrid_tiny", init_from=str(source)).image_encoder.net
+        theirs = expected.state_dict()
+        for key, value in net.state_dict().items():
+            if key.startswith(parts):
+                torch.testing.assert_close(value, theirs[key], rtol=0, atol=0)
+    other = tmp_path / "other"
+    other.mkdir()
+    write_depth_net(other / "depth_net.safetensors", "monodepth2_tiny")
+    with pytest.raises(CheckpointError, match="monodepth2_tiny"):
+        create_bev_net("bevdet_hybrid_tiny", init_from=str(other))

@@ -196,3 +196,20 @@ def test_a_missing_version_folder_or_results_file_is_named(nusc, tmp_path):
         load_nuscenes(tmp_path, N.VERSION)
     with pytest.raises(DataError, match=r"results.json not found"):
         evaluate_detections(nusc, tmp_path / "results.json", "synthetic_val", tmp_path / "e")
+
+
+def test_results_shifted_by_0_6_m_score_what_the_devkit_s_definitions_say(nusc, tmp_path):
+    """Every box moved 0.6 m along x: matched at the 1, 2 and 4 m thresholds but not at 0.5, so
+    AP = 3/4 of a perfect one; the translation error 0.6; sizes, yaws, attributes exact."""
+    results = _ground_truth_as_results(nusc, "synthetic_val")
+    for boxes in results.values():
+        for box in boxes:
+            box["translation"] = [box["translation"][0] + 0.6, *box["translation"][1:]]
+    path = write_results(tmp_path / "shifted.json", results, CAMERA_ONLY)
+    summary = evaluate_detections(nusc, path, "synthetic_val", tmp_path / "eval", CLASSES)
+    for name in CLASSES:
+        assert summary["mean_dist_aps"][name] == pytest.approx(0.75, abs=0.03)
+        errors = summary["label_tp_errors"][name]
+        assert errors["trans_err"] == pytest.approx(0.6, abs=1e-6)
+        assert errors["scale_err"] == pytest.approx(0.0, abs=1e-6)
+        assert errors["orient_err"] == pytest.approx(0.0, abs=1e-6)
