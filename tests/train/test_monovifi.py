@@ -305,11 +305,11 @@ def test_a_run_stopped_after_an_epoch_resumes_as_if_it_had_never_stopped(
     world_paths, vfi_file, tmp_path
 ):
     """The affine views draw from Python's generator, the colour augmentation from torch's: a
-    resume restores both. The stop: the run as it stood after epoch 0 (its ``last.ckpt`` is
-    that epoch's checkpoint, the later ones never written)."""
+    resume restores both. The stop: a copy of the run as it stood after epoch 0 (its
+    ``last.ckpt`` that epoch's checkpoint, the later ones never written)."""
     overrides = ["optim.epochs=2", "data.val_split="]
     whole = train(_config(world_paths, vfi_file, tmp_path / "whole", *overrides))
-    stopped = train(_config(world_paths, vfi_file, tmp_path / "stopped", *overrides))
+    stopped = shutil.copytree(whole, tmp_path / "stopped/run")
     checkpoints = stopped / "checkpoints"
     (checkpoints / "epoch01.ckpt").unlink()
     shutil.copyfile(checkpoints / "epoch00.ckpt", checkpoints / "last.ckpt")
