@@ -18,8 +18,8 @@ from hybriddepth.bev.data import (
     bev_affine,
     collate,
     image_affine,
+    resample,
     transform_boxes,
-    warp_image,
 )
 from hybriddepth.data.synthetic import nuscenes as N
 
@@ -29,8 +29,9 @@ from hybriddepth.data.synthetic import nuscenes as N
     [((99, 176), Augmentation(), s) for s in range(5)] + [((160, 400), None, 0)],
 )
 def test_the_warped_image_moves_each_pixel_where_the_affine_map_says(source, augmentation, seed):
-    """A dot (a 3x3 block where the image shrinks 0.44x, as nuScenes' to BEVDet's) lands,
-    by its centroid, where the map sends its centre: pixel centres stay integers."""
+    """A dot (a 3x3 block where the image shrinks 0.44x, as nuScenes' to BEVDet's, through
+    an antialiasing resize first) lands, by its centroid, where the map sends its centre: pixel
+    centres stay integers."""
     rng = random.Random(seed)
     A = image_affine(source, (64, 176), augmentation, rng)
     radius = 1 if augmentation is None else 0
@@ -45,10 +46,10 @@ def test_the_warped_image_moves_each_pixel_where_the_affine_map_says(source, aug
         dot[
             int(p[1]) - radius : int(p[1]) + radius + 1, int(p[0]) - radius : int(p[0]) + radius + 1
         ] = 255
-        warped = np.asarray(warp_image(Image.fromarray(dot), A, (64, 176)), np.float64)
+        warped = np.asarray(resample(Image.fromarray(dot), A, (64, 176)), np.float64)
         v, u = np.indices(warped.shape)
         centre = np.array([(u * warped).sum(), (v * warped).sum()]) / warped.sum()
-        np.testing.assert_allclose(centre, q[:2], atol=0.35)
+        np.testing.assert_allclose(centre, q[:2], atol=0.12)
 
 
 def test_at_test_time_the_image_is_resized_and_cropped_at_the_bottom_centred():

@@ -27,7 +27,7 @@ def test_each_tiny_bevdet_maps_six_cameras_to_its_bev_maps(name, batch):
     features = net.image_encoder(batch["images"].flatten(0, 1))
     assert features.shape == (12, net.config.feature_channels, 4, 11)  # stride 16
     outputs = net(batch["images"], batch["geometry"])
-    assert [tuple(o["heatmap"].shape) for o in outputs] == [(2, 1, 64, 64)] * 2
+    assert [tuple(o["heatmap"].shape) for o in outputs] == [(2, 2, 64, 64)]  # one task
     with pytest.raises(ConfigError, match="takes 64x176 images, got 96x176"):
         net(torch.rand(2, 6, 3, 96, 176), batch["geometry"])
 

@@ -110,3 +110,34 @@ def test_the_bev_demo_trains_both_encoders_and_prints_the_devkit_s_metrics(tmp_p
     printed = capsys.readouterr().out
     assert "bevdet_hybrid_tiny (trained)" in printed and "NDS" in printed
     assert (tmp_path / "demo/runs/bevdet_hybrid_tiny/bev_net.safetensors").is_file()
+
+
+@pytest.mark.parametrize(
+    "name, speed, attribute",
+    [
+        ("car", 3.0, "vehicle.moving"),
+        ("car", 0.1, "vehicle.parked"),
+        ("bus", 0.1, "vehicle.stopped"),
+        ("bus", 5.0, "vehicle.moving"),
+        ("bicycle", 2.0, "cycle.with_rider"),
+        ("motorcycle", 0.0, "cycle.without_rider"),
+        ("pedestrian", 1.2, "pedestrian.moving"),
+        ("pedestrian", 0.0, "pedestrian.standing"),
+        ("traffic_cone", 0.0, ""),
+        ("barrier", 1.0, ""),
+    ],
+)
+def test_a_detection_takes_bevdets_attribute_for_its_class_and_speed(name, speed, attribute):
+    from hybriddepth.train.bev import attribute_of
+
+    assert attribute_of(name, speed) == attribute
+
+
+def test_a_validation_of_part_of_the_split_is_not_scored(nuscenes_world, tmp_path):
+    from hybriddepth.train.bev import train_bev
+
+    overrides = [f"data.dataroot={nuscenes_world}", f"run_dir={tmp_path / 'run'}"]
+    overrides += ["trainer.max_steps=1", "trainer.limit_val_batches=1"]  # 2 of the 4 samples
+    with pytest.warns(UserWarning, match="validation covered 2 of the 4 samples"):
+        run = train_bev(load_config("bevdet_r50_tiny", overrides, BEVConfig))
+    assert json.loads((run / "metrics.json").read_text()) == {"untrained": {}, "trained": {}}

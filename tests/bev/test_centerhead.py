@@ -21,7 +21,7 @@ from hybriddepth.bev.centerhead import (
 from hybriddepth.bev.lss import BEVGrid
 
 GRID = BEVGrid(x=(-16.0, 16.0, 0.8), y=(-12.0, 12.0, 0.8), z=(-5.0, 3.0, 8.0))  # 40 x 30
-CONFIG = HeadConfig()
+CONFIG = HeadConfig(tasks=(("car",), ("pedestrian",)))
 BOXES = torch.tensor(
     [  # x, y, z, w, l, h, yaw, vx, vy
         [3.3, -2.1, 0.8, 1.8, 4.5, 1.6, 0.4, 5.0, 2.0],
@@ -148,3 +148,39 @@ def test_the_head_gives_each_task_its_maps_at_the_bev_size():
     assert {k: v.shape[1] for k, v in outputs[0].items()} == {
         "reg": 2, "height": 1, "dim": 3, "rot": 2, "vel": 2, "heatmap": 1
     }  # fmt: skip
+
+
+def test_the_heatmap_loss_is_over_the_peaks_and_the_box_loss_over_the_boxes():
+    """Two cars in one cell make one peak (mmdet3d's normaliser) but two boxes."""
+    twins = torch.tensor(
+        [[3.3, -2.1, 0.8, 1.8, 4.5, 1.6, 0.4, 0, 0], [3.4, -2.0, 0.8, 1.8, 4.5, 1.6, 0.4, 0, 0]]
+    )
+    targets = encode_targets([twins], [["car", "car"]], GRID, CONFIG)
+    assert targets[0].mask.sum() == 2 and targets[0].heatmap.eq(1).sum() == 1
+    outputs = _perfect_outputs(targets)
+    outputs[0]["heatmap"] = torch.zeros_like(outputs[0]["heatmap"])
+    losses = head_loss(outputs, targets, CONFIG)
+    expected = gaussian_focal_loss(outputs[0]["heatmap"], targets[0].heatmap).item()
+    assert losses["task0.heatmap"].item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_the_focal_loss_stays_finite_in_half_precision():
+    logits = torch.tensor([[12.0, -12.0]], dtype=torch.bfloat16)
+    loss = gaussian_focal_loss(logits, torch.tensor([[1.0, 0.0]]))
+    assert torch.isfinite(loss)
+
+
+def test_decoding_keeps_the_best_post_max_boxes_of_a_sample():
+    many = torch.zeros(30, 9)
+    many[:, 0] = torch.linspace(-14, 14, 30)  # 30 cars 0.97 m apart along x, none overlapping
+    many[:, 3:6] = torch.tensor([0.5, 0.5, 1.5])
+    targets = encode_targets([many], [["car"] * 30], GRID, CONFIG)
+    outputs = _perfect_outputs(targets)
+    outputs[0]["heatmap"] = torch.where(
+        targets[0].heatmap == 1, torch.linspace(1, 5, 40).expand(30, 40), -12.0
+    )
+    config = HeadConfig(tasks=CONFIG.tasks, post_max=7)
+    found = decode(outputs, GRID, config)[0]
+    assert len(found["labels"]) == 7
+    assert (found["scores"][:-1] >= found["scores"][1:]).all()  # best first
+    assert found["boxes"][:, 0].min() > 6.0  # the highest logits lie at the largest x

@@ -22,22 +22,38 @@ BOX_DIMS = 9  # x, y, z, w, l, h, yaw, vx, vy
 HEADS = {"reg": 2, "height": 1, "dim": 3, "rot": 2, "vel": 2}  # the regression maps, in order
 # BEVDet's code weights: velocity at 0.2, the rest 1
 CODE_WEIGHTS = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
+NUSCENES_CLASSES = (
+    "car",
+    "truck",
+    "construction_vehicle",
+    "bus",
+    "trailer",
+    "barrier",
+    "motorcycle",
+    "bicycle",
+    "pedestrian",
+    "traffic_cone",
+)
+# BEVDet-R50's scale-NMS: each class's footprints scaled by this for the IoU
+NMS_RESCALE = dict(
+    zip(NUSCENES_CLASSES, (1.0, 0.7, 0.7, 0.4, 0.55, 1.1, 1.0, 1.0, 1.5, 3.5), strict=True)
+)
 
 
 @dataclass(frozen=True)
 class HeadConfig:
     """The head's settings (BEVDet-R50's ``pts_bbox_head``; tasks group the classes)."""
 
-    tasks: tuple[tuple[str, ...], ...] = (("car",), ("pedestrian",))
+    tasks: tuple[tuple[str, ...], ...] = (NUSCENES_CLASSES,)  # BEVDet-R50's: one task of all
     min_overlap: float = 0.1  # of the Gaussian's radius
     min_radius: int = 2
     max_objects: int = 500  # per sample
     loss_bbox_weight: float = 0.25
     score_threshold: float = 0.1
     top_k: int = 500  # candidates decoded per task
-    post_max: int = 83  # boxes kept per task after NMS
+    post_max: int = 500  # boxes kept per sample after NMS (the devkit takes at most 500)
     nms_threshold: float = 0.2  # BEV IoU
-    nms_rescale: dict[str, float] = field(default_factory=lambda: {"pedestrian": 4.5})
+    nms_rescale: dict[str, float] = field(default_factory=lambda: dict(NMS_RESCALE))
     post_center_range: tuple[float, ...] = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)
 
     @property
@@ -171,7 +187,7 @@ def gaussian_focal_loss(
 ) -> Tensor:
     """CenterNet's focal loss summed over cells: positives where ``target`` is 1, negatives
     down-weighted by (1 - target)^gamma near the peaks."""
-    pred = logits.sigmoid().clamp(1e-4, 1 - 1e-4)
+    pred = logits.float().sigmoid().clamp(1e-4, 1 - 1e-4)  # in fp32: 1 - 1e-4 is 1 in half
     positive = target.eq(1).float()
     pos_loss = -torch.log(pred) * (1 - pred).pow(alpha) * positive
     neg_loss = -torch.log(1 - pred) * pred.pow(alpha) * (1 - target).pow(gamma) * (1 - positive)
@@ -186,16 +202,16 @@ def _codes(maps: dict[str, Tensor]) -> Tensor:
 def head_loss(
     outputs: list[dict[str, Tensor]], targets: list[Targets], config: HeadConfig
 ) -> dict[str, Tensor]:
-    """Per task the heatmap focal loss and the weighted L1 of the boxes, each normalised by the
-    task's box count (at least 1), as CenterPoint."""
+    """Per task the heatmap focal loss over its peak count (at least 1) and the weighted L1 of
+    the boxes over their count, as mmdet3d's CenterHead."""
     losses = {}
     weights = torch.tensor(CODE_WEIGHTS)
     for t, (maps, target) in enumerate(zip(outputs, targets, strict=True)):
-        count = target.mask.sum().clamp(min=1).float()
-        losses[f"task{t}.heatmap"] = (
-            gaussian_focal_loss(maps["heatmap"], target.heatmap.to(maps["heatmap"])) / count
-        )
-        codes = _codes(maps).flatten(2).transpose(1, 2)  # (B, H*W, 10)
+        peaks = target.heatmap.eq(1).sum().clamp(min=1).float()
+        count = target.mask.sum().float()
+        heatmap = target.heatmap.to(maps["heatmap"].device)
+        losses[f"task{t}.heatmap"] = gaussian_focal_loss(maps["heatmap"], heatmap) / peaks
+        codes = _codes(maps).float().flatten(2).transpose(1, 2)  # (B, H*W, 10)
         predicted = codes.gather(1, target.index.to(codes.device)[..., None].expand(-1, -1, 10))
         mask = target.mask.to(codes.device)[..., None].float()
         error = (predicted - target.boxes.to(codes)).abs() * weights.to(codes) * mask
@@ -205,10 +221,12 @@ def head_loss(
 
 def decode(outputs: list[dict[str, Tensor]], grid: BEVGrid, config: HeadConfig) -> list[dict]:
     """Per sample, the boxes (n, 9), scores (n,) and class names after top-k, the score and
-    range filters and rotated NMS per class (sizes rescaled by ``nms_rescale`` for the IoU)."""
+    range filters and rotated NMS per class (sizes rescaled by ``nms_rescale`` for the IoU),
+    the ``post_max`` best, best first."""
     batch = outputs[0]["heatmap"].shape[0]
     found: list[dict] = [{"boxes": [], "scores": [], "labels": []} for _ in range(batch)]
-    low, high = torch.tensor(config.post_center_range).view(2, 3)
+    device = outputs[0]["heatmap"].device
+    low, high = torch.tensor(config.post_center_range, device=device).view(2, 3)
     for task, maps in zip(config.tasks, outputs, strict=True):
         heat = maps["heatmap"].sigmoid()
         _, classes, height, width = heat.shape
@@ -230,24 +248,22 @@ def decode(outputs: list[dict[str, Tensor]], grid: BEVGrid, config: HeadConfig) 
             for k in range(classes):
                 chosen = keep & (cls[b] == k)
                 name = task[k]
-                kept = rotated_nms(
-                    boxes[chosen],
-                    scores[b][chosen],
-                    config.nms_threshold,
-                    config.nms_rescale.get(name, 1.0),
-                )
-                kept = kept[: config.post_max]
+                rescale = config.nms_rescale.get(name, 1.0)
+                kept = rotated_nms(boxes[chosen], scores[b][chosen], config.nms_threshold, rescale)
                 found[b]["boxes"].append(boxes[chosen][kept])
                 found[b]["scores"].append(scores[b][chosen][kept])
                 found[b]["labels"] += [name] * len(kept)
-    return [
-        {
-            "boxes": torch.cat(f["boxes"]) if f["boxes"] else torch.zeros(0, BOX_DIMS),
-            "scores": torch.cat(f["scores"]) if f["scores"] else torch.zeros(0),
-            "labels": f["labels"],
-        }
-        for f in found
-    ]
+    return [_best(f, config.post_max) for f in found]
+
+
+def _best(found: dict, limit: int) -> dict:
+    """One sample's boxes of every task and class, the ``limit`` best by score."""
+    if not found["boxes"]:
+        return {"boxes": torch.zeros(0, BOX_DIMS), "scores": torch.zeros(0), "labels": []}
+    boxes, scores = torch.cat(found["boxes"]), torch.cat(found["scores"])
+    order = scores.argsort(descending=True)[:limit]
+    labels = [found["labels"][i] for i in order.tolist()]
+    return {"boxes": boxes[order], "scores": scores[order], "labels": labels}
 
 
 def bev_polygons(boxes: Tensor, scale: float = 1.0):

@@ -91,6 +91,21 @@ def warp_image(image: Image.Image, A: np.ndarray, size: tuple[int, int]) -> Imag
     )
 
 
+def resample(image: Image.Image, A: np.ndarray, size: tuple[int, int]) -> Image.Image:
+    """``warp_image``, an image the map shrinks first resized by PIL's (antialiasing) resize to
+    about the map's scale, as BEVDet resizes, the rest of the map applied to that."""
+    scale = float(np.sqrt(abs(np.linalg.det(A[:2, :2]))))
+    if scale >= 1.0:
+        return warp_image(image, A, size)
+    width, height = image.size
+    small = (max(1, round(width * scale)), max(1, round(height * scale)))
+    # pixel centres at integers: x -> (x + 0.5) * small / size - 0.5
+    sx, sy = small[0] / width, small[1] / height
+    shrink = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+    resized = image.resize(small, Image.Resampling.BILINEAR)
+    return warp_image(resized, A @ np.linalg.inv(shrink), size)
+
+
 def bev_affine(augmentation: Augmentation | None, rng: random.Random) -> np.ndarray:
     """BEVDet's ``bda`` (3x3, on ego points): flips @ scale @ rotation; identity without."""
     if augmentation is None:
@@ -129,6 +144,14 @@ def _quaternion_matrix(q) -> np.ndarray:
     return Quaternion(q).rotation_matrix
 
 
+def _transform(record: dict) -> np.ndarray:
+    """4x4 of a devkit record with ``rotation`` (w, x, y, z) and ``translation``."""
+    pose = np.eye(4)
+    pose[:3, :3] = _quaternion_matrix(record["rotation"])
+    pose[:3, 3] = record["translation"]
+    return pose
+
+
 class NuScenesBEVDataset(torch.utils.data.Dataset):
     """The samples of ``split`` (a devkit split name or custom split) of a nuScenes-layout root."""
 
@@ -144,6 +167,11 @@ class NuScenesBEVDataset(torch.utils.data.Dataset):
         from nuscenes.eval.detection.utils import category_to_detection_name
         from nuscenes.utils.splits import get_scenes_of_split
 
+        if len(image_size) != 2 or any(s < 16 or s % 16 for s in image_size):
+            raise ConfigError(
+                f"data.image_size={list(image_size)}: give [H, W], multiples of 16 (the image "
+                "features' stride), e.g. [256, 704]"
+            )
         self.root, self.image_size, self.classes = Path(dataroot), tuple(image_size), classes
         self.augmentation = augmentation
         nusc = load_nuscenes(dataroot, version)
@@ -158,18 +186,19 @@ class NuScenesBEVDataset(torch.utils.data.Dataset):
             lidar = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
             ego = nusc.get("ego_pose", lidar["ego_pose_token"])
             to_ego = _quaternion_matrix(ego["rotation"]).T
+            global_to_ego = np.linalg.inv(_transform(ego))
             cameras = []
             for channel in CAMERAS:
                 record = nusc.get("sample_data", sample["data"][channel])
                 sensor = nusc.get("calibrated_sensor", record["calibrated_sensor_token"])
-                mount = np.eye(4)
-                mount[:3, :3] = _quaternion_matrix(sensor["rotation"])
-                mount[:3, 3] = sensor["translation"]
+                # the camera's mounting on the ego at its own instant, into the LiDAR's ego
+                # frame (BEVDet's sensor2keyego): the car moves between the two
+                camera_ego = _transform(nusc.get("ego_pose", record["ego_pose_token"]))
                 cameras.append(
                     {
                         "path": self.root / record["filename"],
                         "K": np.asarray(sensor["camera_intrinsic"], np.float64),
-                        "camera_to_ego": mount,
+                        "camera_to_ego": global_to_ego @ camera_ego @ _transform(sensor),
                     }
                 )
             boxes, labels = [], []
@@ -212,7 +241,7 @@ class NuScenesBEVDataset(torch.utils.data.Dataset):
             except (OSError, ValueError) as err:
                 raise DataError(f"{camera['path']}: cannot read the image ({err})") from err
             A = image_affine(image.size[::-1], self.image_size, self.augmentation, rng)
-            warped = np.asarray(warp_image(image, A, self.image_size), np.float32) / 255.0
+            warped = np.asarray(resample(image, A, self.image_size), np.float32) / 255.0
             images.append(torch.from_numpy(warped).permute(2, 0, 1))
             rotation = np.eye(3)
             rotation[:2, :2] = A[:2, :2]

@@ -42,8 +42,8 @@ def require_devkit():
 
 
 def detection_config(classes: Sequence[str] | None = None):
-    """The official detection config; with ``classes``, narrowed to them (their official
-    ranges; mAP and NDS then average over those classes only)."""
+    """The official detection config; with ``classes``, scored on them only (mAP, NDS and the
+    TP errors average over those classes; ranges and thresholds stay the official ones)."""
     _, config, _ = require_devkit()
     cfg = config.config_factory(OFFICIAL_CONFIG)
     if classes is not None:
@@ -53,8 +53,8 @@ def detection_config(classes: Sequence[str] | None = None):
                 f"classes {unknown} are not nuScenes detection classes: "
                 f"{', '.join(cfg.class_range)}"
             )
-        cfg.class_range = {c: cfg.class_range[c] for c in classes}
-        cfg.class_names = cfg.class_range.keys()
+        # the ranges stay whole: the devkit filters every class's ground truth by its range
+        cfg.class_names = [c for c in cfg.class_range if c in classes]
     return cfg
 
 

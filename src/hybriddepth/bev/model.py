@@ -234,7 +234,7 @@ class BEVDet(nn.Module):
 
 
 def _config(image_size, classes, tiny: bool) -> BEVDetConfig:
-    tasks = tuple((c,) for c in classes)
+    tasks = (tuple(classes),)  # one task of all the classes, as BEVDet-R50
     if not tiny:
         return BEVDetConfig(image_size=tuple(image_size), head=HeadConfig(tasks=tasks))
     return BEVDetConfig(

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -47,12 +48,35 @@ from hybriddepth.train.run import fit_measured, make_trainer, record_run, start_
 from hybriddepth.train.task import build_optimizers, check_optim, log_losses, schedule_steps
 
 METRICS = {"mean_ap": "mAP", "nd_score": "NDS"}
-# the devkit's default attribute of each class for a box without one
-ATTRIBUTES = {
-    "car": ("vehicle.moving", "vehicle.parked"),
-    "pedestrian": ("pedestrian.moving", "pedestrian.standing"),
+# A detected box's attribute, as BEVDet's (mmdet3d's) nuScenes formatting gives it: from its
+# speed where that decides, otherwise the class's default.
+MOVING = 0.2  # m/s
+DEFAULT_ATTRIBUTE = {
+    "car": "vehicle.parked",
+    "pedestrian": "pedestrian.moving",
+    "trailer": "vehicle.parked",
+    "truck": "vehicle.parked",
+    "bus": "vehicle.moving",
+    "motorcycle": "cycle.without_rider",
+    "construction_vehicle": "vehicle.parked",
+    "bicycle": "cycle.without_rider",
+    "barrier": "",
+    "traffic_cone": "",
 }
-MOVING = 0.2  # m/s: above it a box takes the moving attribute, as BEVDet's formatting
+
+
+def attribute_of(name: str, speed: float) -> str:
+    """BEVDet's attribute of a box of class ``name`` moving at ``speed`` m/s."""
+    if speed > MOVING:
+        if name in ("car", "construction_vehicle", "bus", "truck", "trailer"):
+            return "vehicle.moving"
+        if name in ("bicycle", "motorcycle"):
+            return "cycle.with_rider"
+    elif name == "pedestrian":
+        return "pedestrian.standing"
+    elif name == "bus":
+        return "vehicle.stopped"
+    return DEFAULT_ATTRIBUTE[name]
 
 
 class BEVDataModule(L.LightningDataModule):
@@ -93,7 +117,6 @@ def boxes_to_results(found: dict, token: str, ego_pose: dict) -> list[dict]:
         centre = rotation.rotate([x, y, z]) + np.asarray(ego_pose["translation"])
         orientation = rotation * Quaternion(axis=[0, 0, 1], angle=yaw)
         velocity = rotation.rotate([vx, vy, 0.0])[:2]
-        moving, still = ATTRIBUTES.get(label, ("", ""))
         out.append(
             {
                 "sample_token": token,
@@ -103,7 +126,7 @@ def boxes_to_results(found: dict, token: str, ego_pose: dict) -> list[dict]:
                 "velocity": [float(v) for v in velocity],
                 "detection_name": label,
                 "detection_score": score,
-                "attribute_name": moving if math.hypot(vx, vy) > MOVING else still,
+                "attribute_name": attribute_of(label, math.hypot(vx, vy)),
             }
         )
     return out
@@ -149,20 +172,39 @@ class BEVTask(L.LightningModule):
         return self._nusc
 
     def on_validation_epoch_end(self) -> None:
-        if self.trainer.sanity_checking or not self._results:
+        """Every rank's results gathered; rank 0 scores them (the whole split, or nothing:
+        the devkit scores whole splits) and shares the metrics."""
+        if self.trainer.sanity_checking:
             return
-        with tempfile.TemporaryDirectory() as tmp:
-            path = write_results(Path(tmp) / "results.json", self._results, CAMERA_ONLY)
-            summary = evaluate_detections(
-                self.nusc,
-                path,
-                self.config.data.val_split,
-                Path(tmp) / "eval",
-                self.config.data.classes,
-            )
-        self.val_metrics = summary_metrics(summary)
+        results, metrics = self._results, [{}]
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            parts = [None] * torch.distributed.get_world_size()
+            torch.distributed.all_gather_object(parts, results)
+            results = {k: v for part in parts for k, v in part.items()}
+        if self.trainer.is_global_zero:
+            metrics = [self._score(results)]
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            torch.distributed.broadcast_object_list(metrics, src=0)
+        self.val_metrics = metrics[0]
         for key, value in self.val_metrics.items():
             self.log(f"val/{key}", value)
+
+    def _score(self, results: dict[str, list[dict]]) -> dict[str, float]:
+        data = self.config.data
+        wanted = len(self.trainer.datamodule.val_set)
+        if len(results) != wanted:
+            warnings.warn(
+                f"validation covered {len(results)} of the {wanted} samples of {data.val_split} "
+                "(trainer.limit_val_batches?): not scored, the devkit scores whole splits",
+                stacklevel=1,
+            )
+            return {}
+        with tempfile.TemporaryDirectory() as tmp:
+            path = write_results(Path(tmp) / "results.json", results, CAMERA_ONLY)
+            summary = evaluate_detections(
+                self.nusc, path, data.val_split, Path(tmp) / "eval", data.classes
+            )
+        return summary_metrics(summary)
 
     def configure_optimizers(self):
         return build_optimizers(
