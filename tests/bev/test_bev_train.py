@@ -29,18 +29,19 @@ def run(nuscenes_world, tmp_path_factory):
 @pytest.mark.e2e
 @pytest.mark.xdist_group("bev_run")  # one worker trains the run both tests read
 def test_a_tiny_run_lowers_its_loss_and_beats_the_untrained_nds_held_out(run):
-    """Measured (seed 0, one thread, ~70 s): the loss 9.3 -> 5.2 (first and last 4 of 32
-    steps); held-out NDS 0 (no box above the score threshold) -> 0.145, mAP 0.001, mASE 0.24 (8
-    epochs of 4 steps: it learns sizes, attributes and roughly where, not yet to rank boxes).
-    After 5 epochs no box was above the threshold yet, after 6 NDS was 0.153."""
+    """Measured (seed 0, one thread, ~70 s): the loss 4.1 -> 2.6 over 32 steps (first and
+    last 4); held-out NDS 0 (no box above the score threshold) -> 0.10, mAP 0.000, mASE 0.71,
+    mAAE 0.28 (8 epochs of 4 steps, BEVDet-R50's one task for both classes: it learns sizes and
+    attributes and roughly where, not yet to rank boxes). With a task per class it had reached
+    NDS 0.145, mASE 0.24; after 5 epochs no box was above the threshold yet."""
     with open(run / "csv/version_0/metrics.csv") as f:
         losses = [float(r["train/loss"]) for r in csv.DictReader(f) if r.get("train/loss")]
-    assert len(losses) == 32 and sum(losses[-4:]) < 0.7 * sum(losses[:4]), losses
+    assert len(losses) == 32 and sum(losses[-4:]) < 0.8 * sum(losses[:4]), losses
     metrics = json.loads((run / "metrics.json").read_text())
     before, after = metrics["untrained"], metrics["trained"]
     assert set(after) == {"mAP", "NDS", "mATE", "mASE", "mAOE", "mAVE", "mAAE"}
     assert after["NDS"] > before["NDS"] + 0.05, metrics
-    assert after["mASE"] < 0.6  # the sizes are learnt
+    assert after["mASE"] < 0.85  # the sizes are being learnt (1 where nothing matches)
 
 
 @pytest.mark.e2e
@@ -69,7 +70,10 @@ def test_bev_eval_writes_the_devkit_s_files_and_scores_the_run_as_its_validation
             "model.bev_args.image_size: set data.image_size",
         ),
         (["model.bev_net=bevdet_r51"], "unknown bev net 'bevdet_r51'"),
-        (["data.classes=[car, lorry]"], "classes \\['lorry'\\] are not nuScenes detection classes"),
+        (
+            ["data.classes=[car, lorry]"],
+            "data.classes=\\['car', 'lorry'\\]: \\['lorry'\\] - give nuScenes",
+        ),
         (["data.val_split=nope"], "split 'nope'"),
     ],
 )

@@ -24,7 +24,7 @@ from pyquaternion import Quaternion
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from hybriddepth.bev.centerhead import decode, encode_targets, head_loss
+from hybriddepth.bev.centerhead import NUSCENES_CLASSES, decode, encode_targets, head_loss
 from hybriddepth.bev.data import Augmentation, NuScenesBEVDataset, collate
 from hybriddepth.bev.devkit import (
     CAMERA_ONLY,
@@ -239,6 +239,12 @@ def detections(nusc, outputs, tokens, net) -> dict[str, list[dict]]:
 def build_bev_net(config: BEVConfig) -> torch.nn.Module:
     """The configured BEVDet at the data's image size and classes."""
     model = config.model
+    unknown = sorted(set(config.data.classes) - set(NUSCENES_CLASSES))
+    if unknown or not config.data.classes:
+        raise ConfigError(
+            f"data.classes={list(config.data.classes)}: {unknown or 'none'} - give nuScenes "
+            f"detection classes: {', '.join(NUSCENES_CLASSES)}"
+        )
     for key in ("image_size", "classes"):
         if key in model.bev_args:
             raise ConfigError(
