@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 from pathlib import Path
 
 import torch
@@ -24,7 +23,7 @@ from hybriddepth.bev.centerhead import encode_targets, head_loss
 from hybriddepth.bev.lss import BEVGrid, bev_pool
 from hybriddepth.bev.model import create_bev_net
 from hybriddepth.data.synthetic import nuscenes as N
-from inference import median_seconds  # bench/, beside this script
+from inference import machine_name, median_seconds  # bench/, beside this script
 
 NETS = ("bevdet_r50_tiny", "bevdet_hybrid_tiny", "bevdet_r50", "bevdet_hybrid")
 OPTIONS = {"bevdet_r50": {"pretrained": False}}
@@ -90,8 +89,7 @@ def main() -> None:
     device = torch.device(args.device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     result = {
-        "machine": f"{platform.machine()}, {torch.get_num_threads()} threads"
-        + (f", {torch.cuda.get_device_name(device)}" if device.type == "cuda" else ""),
+        "machine": machine_name(device),
         "per": "sample (six cameras)",
         "nets": {n: measure(n, device, args.repeats, sync) for n in args.nets.split(",")},
         "bev_pool_ms": measure_bev_pool(device, args.repeats, sync),

@@ -44,6 +44,14 @@ def peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def machine_name(device) -> str:
+    """The machine a figure was measured on: architecture, torch's threads, the GPU if used."""
+    import torch
+
+    gpu = f", {torch.cuda.get_device_name(device)}" if device.type == "cuda" else ""
+    return f"{platform.machine()}, {torch.get_num_threads()} threads{gpu}"
+
+
 def median_seconds(fn, repeats: int, sync) -> float:
     fn()
     sync()

@@ -9,7 +9,6 @@ CPU and torch's peak allocation on CUDA.
 
 import argparse
 import json
-import platform
 import resource
 import tempfile
 import time
@@ -21,6 +20,7 @@ from torch.utils.data import default_collate
 from hybriddepth.config import config_to_dict, load_config
 from hybriddepth.data.kitti import KittiRawDataset, read_split_file
 from hybriddepth.data.synthetic import generate_world, resolve_config
+from inference import machine_name  # bench/, beside this script
 
 
 def world_batch(batch: int, height: int, width: int, frame_ids=(0, -1, 1)) -> dict:
@@ -119,8 +119,7 @@ def main() -> None:
     ]
     batch = world_batch(args.batch, args.height, args.width)
     result = {
-        "machine": f"{platform.machine()}, {torch.get_num_threads()} threads"
-        + (f", {torch.cuda.get_device_name(device)}" if device.type == "cuda" else ""),
+        "machine": machine_name(device),
         "net": args.net,
         "pose_net": args.pose_net,
         "size": [args.width, args.height],

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import tempfile
 from pathlib import Path
 
@@ -27,7 +26,7 @@ import torch
 from hybriddepth.checkpoint import VFI_FILE, NetworkCard, save_network
 from hybriddepth.losses import vfi_loss
 from hybriddepth.models import create_vfi_net
-from inference import median_seconds  # bench/, beside this script
+from inference import machine_name, median_seconds  # bench/, beside this script
 
 HEIGHT, WIDTH, CROP = 192, 640, (160, 576)
 
@@ -75,8 +74,7 @@ def main() -> None:
     device = torch.device(args.device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     result = {
-        "machine": f"{platform.machine()}, {torch.get_num_threads()} threads"
-        + (f", {torch.cuda.get_device_name(device)}" if device.type == "cuda" else ""),
+        "machine": machine_name(device),
         "size": f"{WIDTH}x{HEIGHT}",
         "batch": args.batch,
         "nets": {

@@ -244,6 +244,16 @@ def _cmd_demo(args: argparse.Namespace) -> None:
     )
 
 
+def _world_arguments(parser: argparse.ArgumentParser, presets: str, units: str) -> None:
+    """The options every world generator takes: its preset, folder, seed and processes."""
+    parser.add_argument("--preset", default="tiny", help=f"world size: {presets}")
+    parser.add_argument("--out", required=True, help="folder to write the world into")
+    parser.add_argument("--seed", type=int, default=0, help="the world's random seed")
+    parser.add_argument(
+        "--workers", type=int, default=1, help=f"render {units} in this many processes"
+    )
+
+
 class _Version(argparse.Action):
     """``--version``: the package version and the code revision it runs (git, when a checkout)."""
 
@@ -302,9 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
     synth = sub.add_parser(
         "synth", help="generate the procedural driving world (KITTI raw/odometry + TuSimple)"
     )
-    synth.add_argument("--preset", default="tiny", help="world size: tiny | small | kitti")
-    synth.add_argument("--out", required=True, help="folder to write the world into")
-    synth.add_argument("--seed", type=int, default=0, help="the world's random seed")
+    _world_arguments(synth, "tiny | small | kitti", "drives")
     synth.add_argument("--drives", type=int, help="number of drives (default: the preset's)")
     synth.add_argument("--frames", type=int, help="frames per drive (default: the preset's)")
     synth.add_argument(
@@ -313,29 +321,19 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument(
         "--moving-objects", type=int, help="moving cars per drive (default: the preset's)"
     )
-    synth.add_argument(
-        "--workers", type=int, default=1, help="render drives in this many processes"
-    )
     synth.set_defaults(func=_cmd_synth)
 
     synth_nuscenes = sub.add_parser(
         "synth-nuscenes",
         help="generate the procedural world in the nuScenes layout (6 cameras, LiDAR, 3D boxes)",
     )
-    synth_nuscenes.add_argument(
-        "--preset", default="tiny", help="world size: tiny | small | nuscenes"
-    )
-    synth_nuscenes.add_argument("--out", required=True, help="folder to write the dataset into")
-    synth_nuscenes.add_argument("--seed", type=int, default=0, help="the world's random seed")
+    _world_arguments(synth_nuscenes, "tiny | small | nuscenes", "scenes")
     synth_nuscenes.add_argument("--scenes", type=int, help="scenes (default: the preset's)")
     synth_nuscenes.add_argument(
         "--keyframes", type=int, help="samples (2 Hz keyframes) per scene (default: the preset's)"
     )
     synth_nuscenes.add_argument(
         "--val-scenes", type=int, help="scenes of the validation split (default: the preset's)"
-    )
-    synth_nuscenes.add_argument(
-        "--workers", type=int, default=1, help="render scenes in this many processes"
     )
     synth_nuscenes.set_defaults(func=_cmd_synth_nuscenes)
 
