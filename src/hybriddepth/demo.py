@@ -440,11 +440,11 @@ def run_bev_demo(
         models[preset] = json.loads((run_dir / "metrics.json").read_text())
     print("[3/3] the held-out scene, scored by the nuscenes-devkit (DetectionEval)")
     names = ("mAP", "mATE", "mASE", "mAOE", "mAVE", "mAAE", "NDS")
-    print(f"{'model':28}" + "".join(f"{n:>8}" for n in names))
+    print(f"{'model':34}" + "".join(f"{n:>8}" for n in names))
     for preset, metrics in models.items():
         for when in ("untrained", "trained"):
             row = metrics[when]
-            print(f"{preset + ' (' + when + ')':28}" + "".join(f"{row[n]:8.3f}" for n in names))
+            print(f"{preset + ' (' + when + ')':34}" + "".join(f"{row[n]:8.3f}" for n in names))
     summary = {"models": models, "world": manifest, "seconds": round(time.perf_counter() - start)}
     (out / "bev_metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
