@@ -41,8 +41,9 @@ def create_frustum(
     image_size: tuple[int, int],
     feature_size: tuple[int, int],
 ) -> Tensor:
-    """(D, fH, fW, 3) points (u, v, d): every feature cell's pixel centre in the (augmented)
-    input image, ``linspace(0, W - 1, fW)`` as BEVDet, at each depth ``arange(*depth_bins)``."""
+    """(D, fH, fW, 3) points (u, v, d): every feature cell placed in the (augmented) input image
+    as BEVDet places them, ``linspace(0, W - 1, fW)`` (not the cells' centres, which lie at
+    16 j + 7.5: up to 7.5 px apart at the edges), at each depth ``arange(*depth_bins)``."""
     (height, width), (f_h, f_w) = image_size, feature_size
     d = torch.arange(*depth_bins, dtype=torch.float32)
     u = torch.linspace(0, width - 1, f_w)
