@@ -254,7 +254,10 @@ def test_a_file_with_broken_metadata(tmp_path, metadata):
         ({"min_depth": 0}, r"field 'min_depth' is 0, expected a positive number"),
         ({"min_depth": 200}, r"depth range min_depth 200 .. max_depth 100.0 is not increasing"),
         ({"scale": "metres"}, r"field 'scale' is 'metres', expected one of \('metric'"),
-        ({"kind": "flow"}, r"field 'kind' is 'flow', expected one of \('depth', 'pose', 'vfi', 'bev'\)"),
+        (
+            {"kind": "flow"},
+            r"field 'kind' is 'flow', expected one of \('depth', 'pose', 'vfi', 'bev'\)",
+        ),
         ({"options": []}, r"field 'options' is \[\], expected an object"),
         ({"folded": "no"}, r"field 'folded' is 'no', expected true or false"),
         ({"matching_frames": 0}, r"field 'matching_frames' is 0, expected a positive integer"),

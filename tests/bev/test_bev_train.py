@@ -145,3 +145,25 @@ def test_a_validation_of_part_of_the_split_is_not_scored(nuscenes_world, tmp_pat
     with pytest.warns(UserWarning, match="validation covered 2 of the 4 samples"):
         run = train_bev(load_config("bevdet_r50_tiny", overrides, BEVConfig))
     assert json.loads((run / "metrics.json").read_text()) == {"untrained": {}, "trained": {}}
+
+
+@pytest.mark.e2e
+def test_under_ddp_validation_gathers_every_rank_s_detections_before_scoring(
+    nuscenes_world, tmp_path
+):
+    """Two gloo processes each detect half of the held-out scene's 4 samples; rank 0 scores the
+    whole split (alone it would see 2 of 4 and score nothing), as bev-eval scores the net."""
+    from hybriddepth.train.bev import evaluate_bev, train_bev
+
+    overrides = [f"data.dataroot={nuscenes_world}", f"run_dir={tmp_path / 'run'}"]
+    overrides += ["optim.epochs=1", "trainer.devices=2", "trainer.strategy=ddp_spawn"]
+    run = train_bev(load_config("bevdet_hybrid_tiny", overrides, BEVConfig))
+    # spawned, the validation before training and the training each log a version of their own
+    with open(run / "csv/version_1/metrics.csv") as f:
+        logged = [r for r in csv.DictReader(f) if r.get("val/NDS")]
+    assert logged, "no devkit metrics were logged after training"
+    found = evaluate_bev(
+        run, nuscenes_world, N.VERSION, "synthetic_val", tmp_path / "eval", progress=False
+    )
+    assert float(logged[-1]["val/NDS"]) == pytest.approx(found["nd_score"], abs=1e-6)
+    assert float(logged[-1]["val/mASE"]) == pytest.approx(found["tp_errors"]["scale_err"], abs=1e-6)

@@ -72,7 +72,7 @@ class ResNetFPN(nn.Module):
 
 class HybridImageEncoder(nn.Module):
     """A Hybrid-depth net's encoder and ALIGN (``aligned_levels``, the levels its decoder
-    reads) as a BEV image encoder: the images resized to the net's input multiple, every level
+    reads; the depth decoder itself dropped) as a BEV image encoder: the images resized to the net's input multiple, every level
     resampled (bilinear) to the image's stride-16 grid, concatenated, a 1x1 conv + BN + ReLU to
     ``out_channels`` and a 3x3 conv."""
 
@@ -80,13 +80,15 @@ class HybridImageEncoder(nn.Module):
         super().__init__()
         if not isinstance(net, HybridDepthNet):
             raise ConfigError(f"{type(net).__name__} is not a Hybrid-depth net")
+        self.multiple = net.input_multiple
+        del net.decoder  # its depth decoder has no part here (DDP wants every weight used)
         self.net = net
         self.project = _conv_bn_relu(4 * net.level_width, out_channels, 1)
         self.output = nn.Conv2d(out_channels, out_channels, 3, padding=1)
 
     def forward(self, images: Tensor) -> Tensor:
         height, width = images.shape[-2:]
-        multiple = self.net.input_multiple
+        multiple = self.multiple
         size = [max(multiple, round(s / multiple) * multiple) for s in (height, width)]
         if list(images.shape[-2:]) != size:
             images = F.interpolate(images, size=size, mode="bilinear", align_corners=False)
