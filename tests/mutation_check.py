@@ -1,5 +1,6 @@
 """Does the suite catch a broken core? Deliberate faults in the geometry, the losses, the metrics,
-the evaluation protocol and the cost volume, each run against the tests of its module.
+the evaluation protocol, the cost volume and the BEV lift, pooling, head and image warp, each run
+against the tests of its module.
 
     .venv/bin/python tests/mutation_check.py [--only NAME ...] [--json OUT]
 
@@ -41,8 +42,46 @@ METRICS = ("tests/eval/test_metrics.py", "tests/eval/test_protocol.py")
 MATCHING = ("tests/models/test_matching.py",)
 VFI = ("tests/models/test_ifrnet.py", "tests/models/test_vfi_fusion.py")
 AFFINE = ("tests/test_affine_views.py",)
+LSS = ("tests/bev/test_lss.py",)
+CENTERHEAD = ("tests/bev/test_centerhead.py",)
+BEV_DATA = ("tests/bev/test_bev_data.py",)
 
 MUTANTS = (
+    Mutant(
+        "bev_pool: x and y swapped in the voxel index",
+        "bev/lss.py",
+        "flat = ((sample * nz + iz) * ny + iy) * nx + ix",
+        "flat = ((sample * nz + iz) * nx + ix) * ny + iy",
+        LSS,
+    ),
+    Mutant(
+        "lift: the image augmentation's translation added",
+        "bev/lss.py",
+        "points = frustum - post_translation",
+        "points = frustum + post_translation",
+        LSS,
+    ),
+    Mutant(
+        "centerhead: sin and cos of the yaw swapped when decoding",
+        "bev/centerhead.py",
+        "yaw = torch.atan2(c[:, 6], c[:, 7])",
+        "yaw = torch.atan2(c[:, 7], c[:, 6])",
+        CENTERHEAD,
+    ),
+    Mutant(
+        "centerhead: the focal loss's negatives weighted by alpha",
+        "bev/centerhead.py",
+        "* (1 - target).pow(gamma) *",
+        "* (1 - target).pow(alpha) *",
+        CENTERHEAD,
+    ),
+    Mutant(
+        "bev data: PIL's pixel-corner coordinates taken as centres",
+        "bev/data.py",
+        "coefficients = (shift @ inverse @ np.linalg.inv(shift))[:2].ravel()",
+        "coefficients = inverse[:2].ravel()",
+        BEV_DATA,
+    ),
     Mutant(
         "affine view: the zoom about the pixel corner",
         "affine_views.py",
