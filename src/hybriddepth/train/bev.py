@@ -19,7 +19,6 @@ from typing import Any
 import lightning as L
 import numpy as np
 import torch
-from lightning.pytorch.callbacks import Callback
 from pyquaternion import Quaternion
 from torch.utils.data import DataLoader
 from tqdm import tqdm
@@ -44,7 +43,7 @@ from hybriddepth.checkpoint import (
 from hybriddepth.config import BEVConfig, BEVDataConfig, config_from_dict, config_to_dict
 from hybriddepth.errors import ConfigError
 from hybriddepth.train.data import make_loader
-from hybriddepth.train.run import fit_measured, make_trainer, record_run, start_run
+from hybriddepth.train.run import EpochExport, fit_measured, make_trainer, record_run, start_run
 from hybriddepth.train.task import build_optimizers, check_optim, log_losses, schedule_steps
 
 METRICS = {"mean_ap": "mAP", "nd_score": "NDS"}
@@ -262,20 +261,16 @@ def bev_options(config: BEVConfig) -> dict[str, Any]:
     }
 
 
-class ExportBEVNet(Callback):
-    """Writes ``bev_net.safetensors`` into the run directory at every epoch end."""
+class ExportBEVNet(EpochExport):
+    """``bev_net.safetensors``."""
 
-    def __init__(self, directory: Path):
-        self.directory = directory
-
-    def on_train_epoch_end(self, trainer: L.Trainer, task: BEVTask) -> None:
-        if trainer.is_global_zero:
-            config = task.config
-            height, width = config.data.image_size
-            where = dict(seed=config.seed, epoch=trainer.current_epoch, step=trainer.global_step)
-            options = bev_options(config)
-            card = NetworkCard("bev", config.model.bev_net, options, height, width, **where)
-            save_network(self.directory / BEV_FILE, task.net, card)
+    def export(self, trainer: L.Trainer, task: BEVTask) -> None:
+        config = task.config
+        height, width = config.data.image_size
+        where = dict(seed=config.seed, epoch=trainer.current_epoch, step=trainer.global_step)
+        options = bev_options(config)
+        card = NetworkCard("bev", config.model.bev_net, options, height, width, **where)
+        save_network(self.directory / BEV_FILE, task.net, card)
 
 
 def train_bev(config: BEVConfig, resume: bool = False) -> Path:

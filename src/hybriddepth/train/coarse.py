@@ -14,7 +14,6 @@ from typing import Any
 
 import lightning as L
 import torch
-from lightning.pytorch.callbacks import Callback
 from torch.utils.data import DataLoader
 
 from hybriddepth.checkpoint import STAGE1_FILE, save_stage1
@@ -36,6 +35,7 @@ from hybriddepth.models.coarse import (
 )
 from hybriddepth.train.data import make_loader
 from hybriddepth.train.run import (
+    EpochExport,
     finite_metrics,
     fit_measured,
     make_trainer,
@@ -244,24 +244,20 @@ def stage1_contents(config: CoarseConfig, **extra: Any) -> dict[str, Any]:
     }
 
 
-class ExportStage1(Callback):
-    """Writes ``stage1.safetensors`` (+ ``.json``) into the run directory at every epoch end."""
+class ExportStage1(EpochExport):
+    """``stage1.safetensors`` (+ ``.json``)."""
 
-    def __init__(self, directory: Path):
-        self.directory = directory
-
-    def on_train_epoch_end(self, trainer: L.Trainer, task: CoarseDepthTask) -> None:
-        if trainer.is_global_zero:
-            save_stage1(
-                self.directory / STAGE1_FILE,
-                {"encoder": task.model.encoder, "text": task.model.text},
-                stage1_contents(
-                    task.config,
-                    epoch=trainer.current_epoch,
-                    step=trainer.global_step,
-                    metrics=finite_metrics(task.val_metrics),
-                ),
-            )
+    def export(self, trainer: L.Trainer, task: CoarseDepthTask) -> None:
+        save_stage1(
+            self.directory / STAGE1_FILE,
+            {"encoder": task.model.encoder, "text": task.model.text},
+            stage1_contents(
+                task.config,
+                epoch=trainer.current_epoch,
+                step=trainer.global_step,
+                metrics=finite_metrics(task.val_metrics),
+            ),
+        )
 
 
 def train_coarse(config: CoarseConfig, resume: bool = False) -> Path:

@@ -117,24 +117,35 @@ def export_networks(
             save_network(directory / file, net, card)
 
 
-class ExportNetworks(Callback):
-    """Exports the networks into the run directory at every epoch end, for evaluation and
-    inference (the Lightning checkpoints are for resuming)."""
+class EpochExport(Callback):
+    """Writes a task's network files into ``directory`` at every epoch end, on rank 0, for
+    evaluation and inference (the Lightning checkpoints are for resuming): ``export`` says
+    which."""
 
     def __init__(self, directory: Path):
         self.directory = directory
 
-    def on_train_epoch_end(self, trainer: L.Trainer, task: SelfSupervisedDepthTask) -> None:
+    def on_train_epoch_end(self, trainer: L.Trainer, task: L.LightningModule) -> None:
         if trainer.is_global_zero:
-            export_networks(
-                self.directory,
-                task.config,
-                task.depth_net,
-                task.pose_net,
-                trainer.current_epoch,
-                trainer.global_step,
-                getattr(task, "teacher", None),
-            )
+            self.export(trainer, task)
+
+    def export(self, trainer: L.Trainer, task: L.LightningModule) -> None:
+        raise NotImplementedError
+
+
+class ExportNetworks(EpochExport):
+    """The depth net, its pose net and a multi-frame net's teacher (``export_networks``)."""
+
+    def export(self, trainer: L.Trainer, task: SelfSupervisedDepthTask) -> None:
+        export_networks(
+            self.directory,
+            task.config,
+            task.depth_net,
+            task.pose_net,
+            trainer.current_epoch,
+            trainer.global_step,
+            getattr(task, "teacher", None),
+        )
 
 
 def start_run(config: RunConfig | CoarseConfig, resume: bool) -> Path | None:

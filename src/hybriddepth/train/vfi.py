@@ -19,7 +19,6 @@ from typing import Any
 
 import lightning as L
 import torch
-from lightning.pytorch.callbacks import Callback
 from torch.utils.data import DataLoader
 
 from hybriddepth.checkpoint import (
@@ -35,7 +34,7 @@ from hybriddepth.errors import check_number
 from hybriddepth.losses import psnr, vfi_loss
 from hybriddepth.models import create_vfi_net
 from hybriddepth.train.data import make_loader
-from hybriddepth.train.run import fit_measured, make_trainer, record_run, start_run
+from hybriddepth.train.run import EpochExport, fit_measured, make_trainer, record_run, start_run
 from hybriddepth.train.task import build_optimizers, check_optim, log_losses, schedule_steps
 
 LOSS_KEYS = ("loss", "charbonnier", "census", "geometry")
@@ -141,22 +140,18 @@ def save_vfi_net(path: Path, config: VFIConfig, net: torch.nn.Module, **where: A
     return save_network(path, net, card)
 
 
-class ExportVFINet(Callback):
-    """Writes ``vfi_net.safetensors`` into the run directory at every epoch end."""
+class ExportVFINet(EpochExport):
+    """``vfi_net.safetensors``."""
 
-    def __init__(self, directory: Path):
-        self.directory = directory
-
-    def on_train_epoch_end(self, trainer: L.Trainer, task: VFITask) -> None:
-        if trainer.is_global_zero:
-            save_vfi_net(
-                self.directory / VFI_FILE,
-                task.config,
-                task.vfi_net,
-                seed=task.config.seed,
-                epoch=trainer.current_epoch,
-                step=trainer.global_step,
-            )
+    def export(self, trainer: L.Trainer, task: VFITask) -> None:
+        save_vfi_net(
+            self.directory / VFI_FILE,
+            task.config,
+            task.vfi_net,
+            seed=task.config.seed,
+            epoch=trainer.current_epoch,
+            step=trainer.global_step,
+        )
 
 
 def train_vfi(config: VFIConfig, resume: bool = False) -> Path:
