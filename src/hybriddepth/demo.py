@@ -60,7 +60,7 @@ from hybriddepth.eval import (
 from hybriddepth.files import out_folder
 from hybriddepth.models import create_pose_net, is_multi_frame, uses_neighbour_frames
 from hybriddepth.train.coarse import train_coarse
-from hybriddepth.train.run import copy_test_interpolator, export_networks, train
+from hybriddepth.train.run import copy_test_interpolator, export_networks, measured_cell, train
 from hybriddepth.train.task import build_depth_net
 from hybriddepth.train.vfi import train_vfi
 from hybriddepth.viz import plot_predictions, plot_training_curves, save_world_preview
@@ -443,8 +443,9 @@ def run_bev_demo(
     print(f"{'model':34}" + "".join(f"{n:>8}" for n in names))
     for preset, metrics in models.items():
         for when in ("untrained", "trained"):
-            row = metrics[when]
-            print(f"{preset + ' (' + when + ')':34}" + "".join(f"{row[n]:8.3f}" for n in names))
+            row = metrics[when]  # empty where unmeasured (a run stopped before its validation)
+            cells = (f"{measured_cell(row.get(n)):>8}" for n in names)
+            print(f"{preset + ' (' + when + ')':34}" + "".join(cells))
     summary = {"models": models, "world": manifest, "seconds": round(time.perf_counter() - start)}
     (out / "bev_metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary

@@ -12,6 +12,8 @@ from hybriddepth.config import BEVConfig, load_config
 from hybriddepth.data.synthetic import nuscenes as N
 from hybriddepth.errors import ConfigError
 
+METRICS = {"mAP", "NDS", "mATE", "mASE", "mAOE", "mAVE", "mAAE"}
+
 
 @pytest.fixture(scope="module")
 def run(nuscenes_world, tmp_path_factory):
@@ -39,7 +41,7 @@ def test_a_tiny_run_lowers_its_loss_and_beats_the_untrained_nds_held_out(run):
     assert len(losses) == 32 and sum(losses[-4:]) < 0.8 * sum(losses[:4]), losses
     metrics = json.loads((run / "metrics.json").read_text())
     before, after = metrics["untrained"], metrics["trained"]
-    assert set(after) == {"mAP", "NDS", "mATE", "mASE", "mAOE", "mAVE", "mAAE"}
+    assert set(after) == set(METRICS)
     assert after["NDS"] > before["NDS"] + 0.05, metrics
     assert after["mASE"] < 0.85  # the sizes are being learnt (1 where nothing matches)
 
@@ -103,9 +105,8 @@ def test_results_without_a_box_score_zero_as_the_devkit_scores_a_class_without_h
 def test_the_bev_demo_trains_both_encoders_and_prints_the_devkit_s_metrics(tmp_path, capsys):
     from hybriddepth.demo import BEV_PRESETS, run_bev_demo
 
-    summary = run_bev_demo(
-        tmp_path / "demo", scenes=3, keyframes=2, overrides=["trainer.max_steps=1"]
-    )
+    steps = ["optim.epochs=1", "trainer.limit_train_batches=1"]  # one step, then validation
+    summary = run_bev_demo(tmp_path / "demo", scenes=3, keyframes=2, overrides=steps)
     saved = json.loads((tmp_path / "demo/bev_metrics.json").read_text())
     assert set(saved["models"]) == set(BEV_PRESETS) == {"bevdet_r50_tiny", "bevdet_hybrid_tiny"}
     assert saved["models"] == summary["models"]
@@ -152,7 +153,8 @@ def test_under_ddp_validation_gathers_every_rank_s_detections_before_scoring(
     nuscenes_world, tmp_path
 ):
     """Two gloo processes each detect half of the held-out scene's 4 samples; rank 0 scores the
-    whole split (alone it would see 2 of 4 and score nothing), as bev-eval scores the net."""
+    whole split (alone it would see 2 of 4 and score nothing), as bev-eval scores the net; the
+    spawned processes' metrics reach ``metrics.json`` (the caller's task never sees them)."""
     from hybriddepth.train.bev import evaluate_bev, train_bev
 
     overrides = [f"data.dataroot={nuscenes_world}", f"run_dir={tmp_path / 'run'}"]
@@ -167,3 +169,6 @@ def test_under_ddp_validation_gathers_every_rank_s_detections_before_scoring(
     )
     assert float(logged[-1]["val/NDS"]) == pytest.approx(found["nd_score"], abs=1e-6)
     assert float(logged[-1]["val/mASE"]) == pytest.approx(found["tp_errors"]["scale_err"], abs=1e-6)
+    measured = json.loads((run / "metrics.json").read_text())
+    assert set(measured["untrained"]) == set(measured["trained"]) == set(METRICS)
+    assert measured["trained"]["NDS"] == pytest.approx(found["nd_score"], abs=1e-6)

@@ -134,3 +134,14 @@ def test_a_run_learns_its_triplets_and_beats_frame_copying_held_out(world, tmp_p
         f"held out: {psnr(interpolated, middle).mean():.2f} dB, copy {psnr(before, middle).mean():.2f}"
     )
     assert psnr(interpolated, middle).mean() > psnr(before, middle).mean() + 1.0
+
+
+def test_a_run_stopped_before_its_validation_records_no_trained_scores(world, tmp_path):
+    """``metrics.json`` says what was measured: the untrained net's scores, and none for a run
+    whose one step ended it before the epoch's validation (not the untrained scores again)."""
+    lines = world / "splits/synthetic/train_files.txt"
+    overrides = [f"data.data_path={world / 'kitti'}", f"data.train_split={lines}"]
+    overrides += [f"data.val_split={lines}", f"run_dir={tmp_path / 'run'}", "trainer.max_steps=1"]
+    config = load_config("vfi_tiny", overrides, VFIConfig)
+    metrics = json.loads((train_vfi(config) / "metrics.json").read_text())
+    assert set(metrics["untrained"]) == set(SCORES) and metrics["trained"] == {}

@@ -39,6 +39,7 @@ from hybriddepth.train.run import (
     finite_metrics,
     fit_measured,
     make_trainer,
+    measured_cell,
     record_run,
     start_run,
 )
@@ -245,7 +246,7 @@ def stage1_contents(config: CoarseConfig, **extra: Any) -> dict[str, Any]:
 
 
 class ExportStage1(EpochExport):
-    """``stage1.safetensors`` (+ ``.json``)."""
+    """``stage1.safetensors`` (+ ``.json``), and ``similarity.png`` of the epoch's validation."""
 
     def export(self, trainer: L.Trainer, task: CoarseDepthTask) -> None:
         save_stage1(
@@ -258,6 +259,13 @@ class ExportStage1(EpochExport):
                 metrics=finite_metrics(task.val_metrics),
             ),
         )
+        if task.val_similarity is not None:
+            plot_similarity_matrix(
+                self.directory / "similarity.png",
+                task.val_similarity.numpy(),
+                task.model.prompts,
+                f"{task.config.name}: mean cosine s[i, j] over held-out lanes",
+            )
 
 
 def train_coarse(config: CoarseConfig, resume: bool = False) -> Path:
@@ -269,13 +277,9 @@ def train_coarse(config: CoarseConfig, resume: bool = False) -> Path:
     trainer = make_trainer(config, [ExportStage1(run_dir)])
     record_run(config, task, last)
     before, after = fit_measured(trainer, task, datamodule, last, bool(config.data.val_labels))
-    if trainer.is_global_zero and after:
-        plot_similarity_matrix(
-            run_dir / "similarity.png",
-            task.val_similarity.numpy(),
-            task.model.prompts,
-            f"{config.name}: mean cosine s[i, j] over held-out lanes",
-        )
+    if trainer.is_global_zero and (before or after):
+        if not hasattr(datamodule, "val_set"):  # set up only where it ran (ddp_spawn: spawned)
+            datamodule.setup("validate")
         print(format_ordinal_metrics(before, after, datamodule))
     return run_dir
 
@@ -289,6 +293,7 @@ def format_ordinal_metrics(before: dict, after: dict, datamodule: LanePatchDataM
         f"{'':24}{'untrained':>11}{'trained':>11}",
     ]
     for key in METRICS:
-        was = f"{before[key]:.3f}" if before.get(key) is not None else "-"
-        lines.append(f"{key:24}{was:>11}{after[key]:>11.3f}")
+        lines.append(
+            f"{key:24}{measured_cell(before.get(key)):>11}{measured_cell(after.get(key)):>11}"
+        )
     return "\n".join(lines)

@@ -24,6 +24,7 @@ from lightning.pytorch.callbacks import (
     TQDMProgressBar,
 )
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+from lightning.pytorch.trainer.states import TrainerFn
 from lightning.pytorch.utilities import rank_zero_only
 from lightning.pytorch.utilities.exceptions import MisconfigurationException, SIGTERMException
 
@@ -393,23 +394,56 @@ def fit_measured(
     trainer: L.Trainer, task: L.LightningModule, datamodule, last: Path | None, validates: bool
 ) -> tuple[dict, dict]:
     """``fit``, with the task's held-out metrics (its ``val_metrics``) before and after training
-    written to the run's ``metrics.json`` as ``{"untrained": ..., "trained": ...}`` (None where
-    not finite: unmeasured); a resumed run keeps those measured at its start. ``validates``:
-    whether the run has held-out data. Returns ``(before, after)``."""
-    record = Path(trainer.default_root_dir) / "metrics.json"
-    before = {}
-    if last is not None and record.is_file():
-        before = json.loads(record.read_text())["untrained"]
-    elif validates and last is None:
+    in the run's ``metrics.json`` as ``{"untrained": ..., "trained": ...}`` (None where not
+    finite: unmeasured; see ``MetricsRecord``); a resumed run keeps those measured at its start.
+    ``validates``: whether the run has held-out data. Returns ``(before, after)`` as recorded."""
+    record = Path(trainer.default_root_dir) / METRICS_FILE
+    if trainer.is_global_zero and (last is None or not record.is_file()):
+        write_metrics_record(record, {"untrained": {}, "trained": {}})
+    trainer.callbacks.append(MetricsRecord(record))
+    if validates and last is None:
         trainer.validate(task, datamodule=datamodule, verbose=False)
-        before = task.val_metrics
     fit(trainer, task, datamodule, last)
-    after = task.val_metrics
-    if trainer.is_global_zero:
-        summary = {"untrained": finite_metrics(before), "trained": finite_metrics(after)}
-        text = json.dumps(summary, indent=2) + "\n"
-        atomic_write(record, lambda tmp: Path(tmp).write_text(text))
-    return before, after
+    measured = read_metrics_record(record)
+    return measured["untrained"], measured["trained"]
+
+
+METRICS_FILE = "metrics.json"
+
+
+class MetricsRecord(Callback):
+    """Writes the task's ``val_metrics`` into ``path`` at the end of each validation, on rank 0
+    and in the process that ran it (under ``ddp_spawn`` a spawned one, whose task the caller's
+    never sees): a validation before training as ``"untrained"``, one in training as
+    ``"trained"`` (the latest wins)."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def on_validation_end(self, trainer: L.Trainer, task: L.LightningModule) -> None:
+        if trainer.sanity_checking or not trainer.is_global_zero:
+            return
+        measured = read_metrics_record(self.path)
+        key = "trained" if trainer.state.fn == TrainerFn.FITTING else "untrained"
+        measured[key] = finite_metrics(task.val_metrics)
+        write_metrics_record(self.path, measured)
+
+
+def read_metrics_record(path: Path) -> dict[str, dict]:
+    """``metrics.json`` as ``MetricsRecord`` writes it (both keys empty where it is missing)."""
+    if not path.is_file():
+        return {"untrained": {}, "trained": {}}
+    return json.loads(path.read_text())
+
+
+def write_metrics_record(path: Path, measured: dict[str, dict]) -> None:
+    text = json.dumps(measured, indent=2) + "\n"
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+
+
+def measured_cell(value: float | None, spec: str = ".3f") -> str:
+    """A table cell for a metric: ``value`` formatted, or "-" where it was not measured."""
+    return "-" if value is None else format(value, spec)
 
 
 def finite_metrics(metrics: dict[str, float | None]) -> dict[str, float | None]:

@@ -34,7 +34,14 @@ from hybriddepth.errors import check_number
 from hybriddepth.losses import psnr, vfi_loss
 from hybriddepth.models import create_vfi_net
 from hybriddepth.train.data import make_loader
-from hybriddepth.train.run import EpochExport, fit_measured, make_trainer, record_run, start_run
+from hybriddepth.train.run import (
+    EpochExport,
+    fit_measured,
+    make_trainer,
+    measured_cell,
+    record_run,
+    start_run,
+)
 from hybriddepth.train.task import build_optimizers, check_optim, log_losses, schedule_steps
 
 LOSS_KEYS = ("loss", "charbonnier", "census", "geometry")
@@ -163,7 +170,7 @@ def train_vfi(config: VFIConfig, resume: bool = False) -> Path:
     trainer = make_trainer(config, [ExportVFINet(run_dir)])
     record_run(config, task, last)
     before, after = fit_measured(trainer, task, datamodule, last, bool(config.data.val_split))
-    if trainer.is_global_zero and after:
+    if trainer.is_global_zero and (before or after):
         print(format_scores(before, after))
     return run_dir
 
@@ -173,6 +180,6 @@ def format_scores(before: dict, after: dict) -> str:
     lines = [f"held-out PSNR (dB){'untrained':>12}{'trained':>10}"]
     names = {"psnr": "interpolated", "psnr_copy": "frame -1 copied", "psnr_blend": "-1, +1 mean"}
     for key, name in names.items():
-        was = f"{before[key]:.2f}" if before.get(key) is not None else "-"
-        lines.append(f"{name:18}{was:>12}{after[key]:>10.2f}")
+        was, now = (measured_cell(scores.get(key), ".2f") for scores in (before, after))
+        lines.append(f"{name:18}{was:>12}{now:>10}")
     return "\n".join(lines)
