@@ -13,9 +13,11 @@ from hybriddepth.bev.centerhead import (
     decode,
     draw_gaussian,
     encode_targets,
+    footprints,
     gaussian_focal_loss,
     gaussian_radius,
     head_loss,
+    quad_intersection_area,
     rotated_nms,
 )
 from hybriddepth.bev.lss import BEVGrid
@@ -139,6 +141,82 @@ def test_rotated_nms_drops_overlaps_above_the_threshold_only():
     assert rotated_nms(boxes, scores, 0.5).tolist() == [1, 2, 3]
     # scaled down to a tenth, the shifted box no longer overlaps the first one enough (0.14)
     assert rotated_nms(boxes, scores, 0.2, scale=0.1).tolist() == [1, 0, 3]
+
+
+def _polygons(boxes: torch.Tensor, scale: float = 1.0) -> list:
+    """Shapely's footprints, from the corners written out by hand."""
+    from shapely.geometry import Polygon
+
+    out = []
+    for x, y, _, w, length, _, yaw, *_ in boxes.double().tolist():
+        c, s = math.cos(yaw), math.sin(yaw)
+        half = [
+            (a * length * scale / 2, b * w * scale / 2)
+            for a, b in ((1, 1), (-1, 1), (-1, -1), (1, -1))
+        ]
+        out.append(Polygon([(x + c * a - s * b, y + s * a + c * b) for a, b in half]))
+    return out
+
+
+def _random_boxes(n: int, spread: float, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    boxes = torch.zeros(n, 9, dtype=torch.float64)
+    boxes[:, :2] = (torch.rand(n, 2, generator=g, dtype=torch.float64) - 0.5) * spread
+    boxes[:, 3:5] = torch.rand(n, 2, generator=g, dtype=torch.float64) * 4 + 0.05
+    boxes[:, 6] = (torch.rand(n, generator=g, dtype=torch.float64) - 0.5) * 4 * math.pi
+    return boxes
+
+
+# Pairs by layout: the same box, one inside the other, disjoint, edges touching, corners
+# touching, crossed, rotated copies, slivers, a corner through an edge.
+LAYOUTS = {
+    "same": ([0, 0, 0, 2, 4, 1, 0.3], [0, 0, 0, 2, 4, 1, 0.3]),
+    "inside": ([1, 1, 0, 4, 6, 1, 0.2], [1.2, 0.9, 0, 1, 2, 1, 1.1]),
+    "apart": ([0, 0, 0, 2, 4, 1, 0.0], [9, 0, 0, 2, 4, 1, 0.0]),
+    "edges touch": ([0, 0, 0, 2, 4, 1, 0.0], [4, 0, 0, 2, 4, 1, 0.0]),
+    "corners touch": ([0, 0, 0, 2, 4, 1, 0.0], [4, 2, 0, 2, 4, 1, 0.0]),
+    "crossed": ([0, 0, 0, 2, 4, 1, 0.0], [0, 0, 0, 2, 4, 1, math.pi / 2]),
+    "turned half": ([0, 0, 0, 2, 4, 1, 0.4], [0, 0, 0, 2, 4, 1, 0.4 + math.pi]),
+    "sliver": ([0, 0, 0, 0.01, 5, 1, 0.7], [0.5, 0.2, 0, 3, 3, 1, -0.2]),
+    "corner in an edge": ([0, 0, 0, 2, 2, 1, 0.0], [2.0, 0, 0, 2, 2, 1, math.pi / 4]),
+}
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_footprint_intersections_are_shapely_s_in_every_layout(layout):
+    a, b = (torch.tensor([[*v, 0, 0]], dtype=torch.float64) for v in LAYOUTS[layout])
+    (pa,), (pb,) = _polygons(a), _polygons(b)
+    found = quad_intersection_area(footprints(a), footprints(b))
+    assert found.item() == pytest.approx(pa.intersection(pb).area, abs=1e-9)
+
+
+@pytest.mark.parametrize("spread", [3.0, 12.0])
+def test_footprint_intersections_of_random_pairs_are_shapely_s(spread):
+    a, b = _random_boxes(400, spread, 1), _random_boxes(400, spread, 2)
+    found = quad_intersection_area(footprints(a), footprints(b))
+    expected = [p.intersection(q).area for p, q in zip(_polygons(a), _polygons(b), strict=True)]
+    assert (torch.tensor(expected) > 0).sum() > 20  # overlapping pairs among them
+    torch.testing.assert_close(
+        found, torch.tensor(expected, dtype=torch.float64), rtol=0, atol=1e-9
+    )
+
+
+@pytest.mark.parametrize("spread, scale", [(8.0, 1.0), (40.0, 1.0), (40.0, 1.5), (20.0, 0.4)])
+def test_rotated_nms_keeps_what_greedy_nms_on_shapely_s_iou_keeps(spread, scale):
+    boxes = _random_boxes(150, spread, 3).float()
+    scores = torch.rand(150, generator=torch.Generator().manual_seed(4))
+    polygons = _polygons(boxes, scale)
+    kept: list[int] = []
+    for i in scores.argsort(descending=True).tolist():
+        p = polygons[i]
+        if all(p.intersection(polygons[j]).area / p.union(polygons[j]).area <= 0.2 for j in kept):
+            kept.append(i)
+    assert 5 < len(kept) < 150
+    assert rotated_nms(boxes, scores, 0.2, scale).tolist() == kept
+
+
+def test_rotated_nms_of_no_boxes_keeps_none():
+    assert rotated_nms(torch.zeros(0, 9), torch.zeros(0), 0.2).tolist() == []
 
 
 def test_the_head_gives_each_task_its_maps_at_the_bev_size():

@@ -266,30 +266,83 @@ def _best(found: dict, limit: int) -> dict:
     return {"boxes": boxes[order], "scores": scores[order], "labels": labels}
 
 
-def bev_polygons(boxes: Tensor, scale: float = 1.0):
-    """Shapely polygons of boxes' footprints (x, y, w, l, yaw), sizes times ``scale``."""
-    from shapely.geometry import Polygon
+_NMS_CHUNK = 16384  # box pairs intersected at once (about 10 MB of float64 each)
 
-    polygons = []
-    for x, y, _, w, length, _, yaw, *_ in boxes.tolist():
-        c, s = math.cos(yaw), math.sin(yaw)
-        half_l, half_w = length * scale / 2, w * scale / 2
-        corners = [(sl * half_l, sw * half_w) for sl, sw in ((1, 1), (-1, 1), (-1, -1), (1, -1))]
-        polygons.append(Polygon([(x + c * a - s * b, y + s * a + c * b) for a, b in corners]))
-    return polygons
+
+def footprints(boxes: Tensor, scale: float = 1.0) -> Tensor:
+    """The (n, 4, 2) corners, counter-clockwise, of boxes' bird's-eye footprints (x, y, w, l,
+    yaw), sizes times ``scale``."""
+    along = boxes.new_tensor([1.0, -1.0, -1.0, 1.0]) * boxes[:, 4:5] * (scale / 2)
+    across = boxes.new_tensor([1.0, 1.0, -1.0, -1.0]) * boxes[:, 3:4] * (scale / 2)
+    c, s = boxes[:, 6:7].cos(), boxes[:, 6:7].sin()
+    return torch.stack(
+        [boxes[:, 0:1] + c * along - s * across, boxes[:, 1:2] + s * along + c * across], -1
+    )
+
+
+def _cross(a: Tensor, b: Tensor) -> Tensor:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _inside(points: Tensor, polygons: Tensor, eps: float = 1e-9) -> Tensor:
+    """Whether each of (P, k, 2) points lies in (or on) its (P, 4, 2) counter-clockwise quad."""
+    edges = polygons.roll(-1, 1) - polygons  # (P, 4, 2)
+    offsets = points[:, :, None] - polygons[:, None]  # (P, k, 4, 2)
+    return (_cross(edges[:, None], offsets) >= -eps).all(-1)
+
+
+def _area(polygons: Tensor) -> Tensor:
+    """Shoelace areas of (..., k, 2) polygons with their vertices in order."""
+    return _cross(polygons, polygons.roll(-1, -2)).sum(-1).abs() / 2
+
+
+def quad_intersection_area(a: Tensor, b: Tensor) -> Tensor:
+    """Areas of the intersections of (P, 4, 2) convex quads ``a`` and ``b`` pair by pair: the
+    polygon of a's corners in b, b's in a and the edges' crossings, in angular order."""
+    p, r = a[:, :, None], (a.roll(-1, 1) - a)[:, :, None]  # edge i of a: p + t r
+    q, e = b[:, None], (b.roll(-1, 1) - b)[:, None]  # edge j of b: q + u e
+    denominator = _cross(r, e)  # (P, 4, 4)
+    parallel = denominator.abs() < 1e-12
+    denominator = torch.where(parallel, torch.ones_like(denominator), denominator)
+    t, u = _cross(q - p, e) / denominator, _cross(q - p, r) / denominator
+    crossing = ~parallel & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
+    crossings = (p + t[..., None] * r).flatten(1, 2)  # (P, 16, 2)
+    points = torch.cat([a, b, crossings], 1)  # (P, 24, 2)
+    valid = torch.cat([_inside(a, b), _inside(b, a), crossing.flatten(1)], 1)
+    count = valid.sum(1, keepdim=True)
+    centre = (points * valid[..., None]).sum(1) / count.clamp(min=1)
+    offsets = points - centre[:, None]
+    angle = torch.atan2(offsets[..., 1], offsets[..., 0]).masked_fill(~valid, math.inf)
+    order = angle.argsort(1)
+    ordered = points.gather(1, order[..., None].expand(-1, -1, 2))
+    kept = valid.gather(1, order)
+    ordered = torch.where(kept[..., None], ordered, ordered[:, :1])  # the rest: repeats, area 0
+    return torch.where(
+        count[:, 0] >= 3, _area(ordered), torch.zeros_like(count[:, 0], dtype=a.dtype)
+    )
 
 
 def rotated_nms(boxes: Tensor, scores: Tensor, threshold: float, scale: float = 1.0) -> Tensor:
-    """Indices kept by greedy NMS on the BEV IoU of the footprints (highest score first)."""
-    order = scores.argsort(descending=True).tolist()
-    polygons = bev_polygons(boxes, scale)
-    kept: list[int] = []
-    for i in order:
-        overlaps = (
-            polygons[i].intersection(polygons[j]).area
-            / max(polygons[i].union(polygons[j]).area, 1e-9)
-            for j in kept
-        )
-        if all(iou <= threshold for iou in overlaps):
-            kept.append(i)
-    return torch.tensor(kept, dtype=torch.long)
+    """Indices kept by greedy NMS on the BEV IoU of the footprints (sizes times ``scale``),
+    highest score first. The IoU is computed, in float64, for the pairs whose circumscribed
+    circles meet (``chunk`` pairs at a time), the greedy pass then runs on the overlaps."""
+    order = scores.argsort(descending=True)
+    ranked = boxes[order].double()
+    corners = footprints(ranked, scale)
+    areas = _area(corners)
+    radius = ranked[:, 3:5].norm(dim=1) * (scale / 2)
+    reach = torch.cdist(ranked[:, :2], ranked[:, :2]) <= radius[:, None] + radius[None] + 1e-9
+    first, second = torch.triu(reach, diagonal=1).nonzero(as_tuple=True)  # ranked first < second
+    overlapping = []
+    for start in range(0, len(first), _NMS_CHUNK):
+        i, j = first[start : start + _NMS_CHUNK], second[start : start + _NMS_CHUNK]
+        shared = quad_intersection_area(corners[i], corners[j])
+        overlapping.append((shared / (areas[i] + areas[j] - shared).clamp(min=1e-12)) > threshold)
+    over = torch.cat(overlapping) if overlapping else torch.zeros(0, dtype=torch.bool)
+    suppressors = [[] for _ in range(len(order))]  # of each box, the better boxes it overlaps
+    for i, j in zip(first[over].tolist(), second[over].tolist(), strict=True):
+        suppressors[j].append(i)
+    kept = [False] * len(order)
+    for rank, better in enumerate(suppressors):
+        kept[rank] = not any(kept[i] for i in better)
+    return order[torch.tensor(kept, dtype=torch.bool)].cpu()
