@@ -79,6 +79,8 @@ class OptimConfig:
     onecycle_div_factor: float = 25.0  # OneCycleLR: the start rate is lr / this
     onecycle_final_div_factor: float = 1e4  # OneCycleLR: the last rate is the start / this
     cosine_min_lr: float = 0.0  # cosine: the rate it anneals to at the last step
+    warmup_steps: int = 0  # step schedule: a linear warm-up over the first steps (0: none),
+    warmup_ratio: float = 0.001  # from lr * this (mmcv's "linear"; BEVDet: 200 steps, 0.001)
 
 
 @dataclass
@@ -290,6 +292,18 @@ class BEVModelConfig:
 
 
 @dataclass
+class EMAConfig:
+    """An exponential moving average of the weights, BEVDet's ``MEGVIIEMAHook``: after each
+    optimiser step every float tensor of the net (parameters and BN statistics) moves to
+    ``d * ema + (1 - d) * net`` with ``d = decay * (1 - exp(-updates / 2000))``, ``updates``
+    counted from ``init_updates``. Validation scores and the exports hold the averaged net."""
+
+    enabled: bool = True
+    decay: float = 0.999
+    init_updates: int = 10560  # BEVDet-R50's (its ramp then starts at d = 0.994)
+
+
+@dataclass
 class BEVConfig(_Run):
     """BEV detection (``hybrid-depth bev-train``): BEVDet on nuScenes-layout data."""
 
@@ -301,10 +315,16 @@ class BEVConfig(_Run):
     model: BEVModelConfig = field(default_factory=BEVModelConfig)
     optim: OptimConfig = field(
         default_factory=lambda: OptimConfig(
-            optimizer="adamw", lr=2e-4, weight_decay=1e-7, epochs=24, lr_step_epochs=24
+            optimizer="adamw",
+            lr=2e-4,
+            weight_decay=1e-7,
+            epochs=24,
+            lr_step_epochs=24,
+            warmup_steps=200,
         )
     )
     trainer: TrainerConfig = field(default_factory=lambda: TrainerConfig(gradient_clip_val=5.0))
+    ema: EMAConfig = field(default_factory=EMAConfig)
 
 
 def coarse_run_name(init_from: str | None) -> str | None:

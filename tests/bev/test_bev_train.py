@@ -4,9 +4,14 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 
 import pytest
+import torch
+from lightning.pytorch.callbacks import Callback
+from safetensors.torch import load_file
 
+from hybriddepth.checkpoint import BEV_FILE
 from hybriddepth.cli import main
 from hybriddepth.config import BEVConfig, load_config
 from hybriddepth.data.synthetic import nuscenes as N
@@ -172,3 +177,77 @@ def test_under_ddp_validation_gathers_every_rank_s_detections_before_scoring(
     measured = json.loads((run / "metrics.json").read_text())
     assert set(measured["untrained"]) == set(measured["trained"]) == set(METRICS)
     assert measured["trained"]["NDS"] == pytest.approx(found["nd_score"], abs=1e-6)
+
+
+def test_one_ema_step_is_bevdets_formula_on_floats_and_keeps_integer_buffers():
+    from hybriddepth.train.bev import ema_update
+
+    torch.manual_seed(0)
+    net, average = (
+        torch.nn.Sequential(torch.nn.Conv2d(2, 3, 1), torch.nn.BatchNorm2d(3)) for _ in "ab"
+    )
+    net(torch.randn(4, 2, 5, 5))  # running statistics and a batch count of 1
+    before = {k: v.clone() for k, v in average.state_dict().items()}
+    ema_update(average, net, decay=0.9, updates=1000)
+    d = 0.9 * (1 - math.exp(-0.5))
+    for key, value in average.state_dict().items():
+        if key.endswith("num_batches_tracked"):
+            assert value == before[key] == 0
+        else:
+            expected = d * before[key] + (1 - d) * net.state_dict()[key]
+            torch.testing.assert_close(value, expected, rtol=0, atol=1e-7)
+
+
+class _Weights(Callback):
+    """The net's weights at the start and after each optimiser step, and the learning rates."""
+
+    def __init__(self):
+        self.steps, self.rates = [], []
+
+    def on_train_start(self, trainer, task):
+        self.start = {k: v.clone() for k, v in task.net.state_dict().items()}
+        self.rates.append(task.optimizers().param_groups[0]["lr"])
+
+    def on_train_batch_end(self, trainer, task, outputs, batch, batch_idx):
+        self.steps.append({k: v.clone() for k, v in task.net.state_dict().items()})
+        self.rates.append(task.optimizers().param_groups[0]["lr"])
+
+
+def test_the_run_trains_the_net_and_exports_and_checkpoints_its_average(nuscenes_world, tmp_path):
+    """Three steps at a decay of 0.9 (d = 0.9 (1 - e^-50)), from a two-step warm-up at 0.1 of
+    the rate: the exported ``bev_net`` is the average the EMA formula gives over the net's
+    weights after each step, not the net; the checkpoint holds both."""
+    from hybriddepth.config import config_to_dict
+    from hybriddepth.train.bev import BEVDataModule, BEVTask, ExportBEVNet
+    from hybriddepth.train.run import fit, make_trainer, start_run
+
+    overrides = [
+        f"data.dataroot={nuscenes_world}",
+        f"run_dir={tmp_path / 'run'}",
+        "data.val_split=",
+    ]
+    overrides += ["trainer.max_steps=3", "optim.warmup_steps=2", "optim.warmup_ratio=0.1"]
+    overrides += ["ema.enabled=true", "ema.decay=0.9", "ema.init_updates=100000"]
+    config = load_config("bevdet_r50_tiny", overrides, BEVConfig)
+    last = start_run(config, resume=False)
+    task, seen = BEVTask(config_to_dict(config)), _Weights()
+    trainer = make_trainer(config, [ExportBEVNet(config.directory), seen])
+    fit(trainer, task, BEVDataModule(config.data), last)
+
+    lr = config.optim.lr
+    assert seen.rates == pytest.approx([lr * 0.1, lr * 0.55, lr, lr])  # each step's, the next
+    average = dict(seen.start)
+    for step, weights in enumerate(seen.steps, 1):
+        d = 0.9 * (1 - math.exp(-(100000 + step) / 2000))
+        for key, value in weights.items():
+            if value.dtype.is_floating_point:
+                average[key] = d * average[key] + (1 - d) * value
+    exported = load_file(str(config.directory / BEV_FILE))
+    state = torch.load(config.directory / "checkpoints/last.ckpt", weights_only=True)["state_dict"]
+    moved = 0
+    for key, value in average.items():
+        torch.testing.assert_close(exported[key], value, rtol=0, atol=1e-6)
+        torch.testing.assert_close(state[f"ema_net.{key}"], value, rtol=0, atol=1e-6)
+        torch.testing.assert_close(state[f"net.{key}"], seen.steps[-1][key])
+        moved += not torch.equal(value, seen.steps[-1][key])
+    assert moved > len(average) // 2  # the average is not the net

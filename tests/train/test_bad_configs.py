@@ -362,6 +362,31 @@ config_case(
 )(lambda tmp, env: task("tiny", "optim.onecycle_div_factor=0.5"))
 
 config_case(
+    "warmup-steps-negative",
+    ConfigError,
+    r"optim\.warmup_steps=-5: give a whole number of steps, 0 or more",
+)(lambda tmp, env: task("tiny", "optim.warmup_steps=-5"))
+
+config_case(
+    "warmup-ratio-zero",
+    ConfigError,
+    r"optim\.warmup_ratio=0\.0: give a factor in \(0, 1\]",
+)(lambda tmp, env: task("tiny", "optim.warmup_steps=10", "optim.warmup_ratio=0"))
+
+config_case(
+    "warmup-with-a-per-step-schedule",
+    ConfigError,
+    r"optim\.warmup_steps=10 with optim\.scheduler=cosine: the warm-up is the step schedule's",
+)(lambda tmp, env: task("tiny", "optim.scheduler=cosine", "optim.warmup_steps=10"))
+
+config_case(
+    "warmup-with-optimiser-restart",
+    ConfigError,
+    r"optim\.warmup_steps=10 with the optimiser's restart at the freeze: give 0 or set "
+    r"multi\.restart_optimizer_at_freeze=false",
+)(lambda tmp, env: task("manydepth_tiny", "optim.warmup_steps=10", cls=MultiFrameDepthTask))
+
+config_case(
     "gradient-clip-negative",
     ConfigError,
     r"trainer\.gradient_clip_val=-1\.0, trainer\.gradient_clip_algorithm='norm': give a value >= 0",

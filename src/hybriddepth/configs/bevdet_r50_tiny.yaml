@@ -18,6 +18,9 @@ optim:
   lr: 2.0e-3
   epochs: 10
   lr_step_epochs: 10
+  warmup_steps: 0  # runs of tens of steps: BEVDet's 200-step warm-up would be all of them
+ema:
+  enabled: false  # and an average at 0.999 would stay near the random start
 trainer:
   accelerator: cpu
   devices: 1

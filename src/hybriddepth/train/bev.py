@@ -9,6 +9,7 @@ errors, over ``data.classes``), and writes ``bev_net.safetensors`` at every epoc
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import tempfile
@@ -41,7 +42,7 @@ from hybriddepth.checkpoint import (
     save_network,
 )
 from hybriddepth.config import BEVConfig, BEVDataConfig, config_from_dict, config_to_dict
-from hybriddepth.errors import ConfigError
+from hybriddepth.errors import ConfigError, check_number
 from hybriddepth.train.data import make_loader
 from hybriddepth.train.run import EpochExport, fit_measured, make_trainer, record_run, start_run
 from hybriddepth.train.task import build_optimizers, check_optim, log_losses, schedule_steps
@@ -140,29 +141,46 @@ class BEVTask(L.LightningModule):
         self.config: BEVConfig = config_from_dict(config, BEVConfig)
         check_optim(self.config.optim)
         self.net = build_bev_net(self.config)
+        ema = self.config.ema
+        check_number("ema.decay", ema.decay, lambda v: 0 <= v < 1, "a factor in [0, 1)")
+        check_number("ema.init_updates", ema.init_updates, lambda v: v >= 0, "0 or more")
+        # the average: in the task's state (so in its checkpoints), never trained by the optimiser
+        self.ema_net = copy.deepcopy(self.net).requires_grad_(False) if ema.enabled else None
+        self._ema_step = 0  # the optimiser step the average has last taken in
         self.val_metrics: dict[str, float] = {}
         self._results: dict[str, list[dict]] = {}
         self._nusc = None
 
-    def _losses(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
-        net = self.net
+    @property
+    def scored_net(self) -> torch.nn.Module:
+        """The net validation scores and the exports hold: the average where there is one."""
+        return self.net if self.ema_net is None else self.ema_net
+
+    def _losses(self, batch: dict[str, Any], net: torch.nn.Module) -> dict[str, torch.Tensor]:
         outputs = net(batch["images"], batch["geometry"])
         targets = encode_targets(batch["boxes"], batch["labels"], net.config.grid, net.config.head)
         losses = head_loss(outputs, targets, net.config.head)
         return {"loss": torch.stack(list(losses.values())).sum(), **losses}, outputs
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
-        losses, _ = self._losses(batch)
+        losses, _ = self._losses(batch, self.net)
         log_losses(self, "train", losses, tuple(losses), len(batch["token"]))
         return losses["loss"]
+
+    def on_train_batch_end(self, outputs, batch: dict[str, Any], batch_idx: int) -> None:
+        step = self.trainer.global_step  # once per optimiser step (not per accumulated batch)
+        if self.ema_net is not None and step > self._ema_step:
+            ema = self.config.ema
+            ema_update(self.ema_net, self.net, ema.decay, ema.init_updates + step)
+            self._ema_step = step
 
     def on_validation_epoch_start(self) -> None:
         self._results = {}
 
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
-        losses, outputs = self._losses(batch)
+        losses, outputs = self._losses(batch, self.scored_net)
         log_losses(self, "val", losses, tuple(losses), len(batch["token"]))
-        self._results.update(detections(self.nusc, outputs, batch["token"], self.net))
+        self._results.update(detections(self.nusc, outputs, batch["token"], self.scored_net))
 
     @property
     def nusc(self):
@@ -209,6 +227,18 @@ class BEVTask(L.LightningModule):
         return build_optimizers(
             self.net.parameters(), self.config.optim, total_steps=schedule_steps(self)
         )
+
+
+@torch.no_grad()
+def ema_update(average: torch.nn.Module, net: torch.nn.Module, decay: float, updates: int) -> None:
+    """One step of BEVDet's (MEGVII's) EMA: each float tensor of ``average``'s state (parameters
+    and buffers) to ``d * average + (1 - d) * net``, ``d = decay * (1 - exp(-updates / 2000))``;
+    integer buffers (BN's batch counts) stay."""
+    d = decay * (1 - math.exp(-updates / 2000))
+    current = net.state_dict()
+    for key, value in average.state_dict().items():
+        if value.dtype.is_floating_point:
+            value.mul_(d).add_(current[key].detach(), alpha=1 - d)
 
 
 def summary_metrics(summary: dict[str, Any]) -> dict[str, float]:
@@ -270,7 +300,7 @@ class ExportBEVNet(EpochExport):
         where = dict(seed=config.seed, epoch=trainer.current_epoch, step=trainer.global_step)
         options = bev_options(config)
         card = NetworkCard("bev", config.model.bev_net, options, height, width, **where)
-        save_network(self.directory / BEV_FILE, task.net, card)
+        save_network(self.directory / BEV_FILE, task.scored_net, card)
 
 
 def train_bev(config: BEVConfig, resume: bool = False) -> Path:

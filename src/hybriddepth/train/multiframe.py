@@ -95,6 +95,12 @@ class MultiFrameDepthTask(SelfSupervisedDepthTask):
                 f"optim.scheduler={scheduler} runs over the whole run's steps: it takes no "
                 "optimiser restart at the freeze; set multi.restart_optimizer_at_freeze=false"
             )
+        warmup = self.config.optim.warmup_steps
+        if multi.restart_optimizer_at_freeze and warmup:
+            raise ConfigError(
+                f"optim.warmup_steps={warmup} with the optimiser's restart at the freeze: give 0 "
+                "or set multi.restart_optimizer_at_freeze=false"
+            )
         if multi.freeze_epoch < 0:
             raise ConfigError(f"multi.freeze_epoch={multi.freeze_epoch}: give an epoch >= 0")
         if multi.freeze_epoch == 0 and not model.teacher_from:

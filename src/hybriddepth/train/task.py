@@ -208,8 +208,15 @@ def check_optim(optim: OptimConfig) -> None:
         ("onecycle_div_factor", lambda v: v >= 1, "a factor of 1 or more"),
         ("onecycle_final_div_factor", lambda v: v >= 1, "a factor of 1 or more"),
         ("cosine_min_lr", lambda v: 0 <= v <= optim.lr, "0 .. optim.lr"),
+        ("warmup_steps", lambda v: v >= 0 and v == int(v), "a whole number of steps, 0 or more"),
+        ("warmup_ratio", lambda v: 0 < v <= 1, "a factor in (0, 1]"),
     ):
         check_number(f"optim.{key}", getattr(optim, key), ok, want)
+    if optim.warmup_steps and optim.scheduler != "step":
+        raise ConfigError(
+            f"optim.warmup_steps={optim.warmup_steps} with optim.scheduler={optim.scheduler}: the "
+            "warm-up is the step schedule's (onecycle warms up by itself); give 0 or scheduler=step"
+        )
 
 
 def schedule_steps(task: L.LightningModule) -> int | None:
@@ -230,7 +237,9 @@ def build_optimizers(
     trainable ``parameters``, with its schedule: StepLR per epoch, or with ``restart_epoch`` the
     step schedule started again from the full rate at that epoch; or per step over
     ``total_steps`` OneCycleLR (cosine, momentum cycled 0.85-0.95, PyTorch's defaults) or a
-    cosine annealing from ``lr`` to ``cosine_min_lr``."""
+    cosine annealing from ``lr`` to ``cosine_min_lr``. The step schedule may start with a linear
+    warm-up (``warmup_steps`` from ``lr * warmup_ratio``, mmcv's): then the optimiser and the two
+    schedules as Lightning's lists."""
     trainable = [p for p in parameters if p.requires_grad]
     optimizer = OPTIMIZERS[optim.optimizer](trainable, lr=optim.lr, weight_decay=optim.weight_decay)
     if optim.scheduler in PER_STEP_SCHEDULERS:
@@ -252,10 +261,20 @@ def build_optimizers(
             "optimizer": optimizer,
             "lr_scheduler": {"scheduler": scheduler, "interval": "step"},
         }
+    if optim.warmup_steps and restart_epoch is not None:
+        raise ValueError("a warm-up takes no restart_epoch")
     if restart_epoch is None:
         scheduler = torch.optim.lr_scheduler.StepLR(
             optimizer, step_size=optim.lr_step_epochs, gamma=optim.lr_gamma
         )
+        if optim.warmup_steps:  # both multiply the rate: lr * warm-up(step) * gamma^(epoch // n)
+            warmup = torch.optim.lr_scheduler.LinearLR(
+                optimizer, optim.warmup_ratio, 1.0, total_iters=optim.warmup_steps
+            )
+            return [optimizer], [
+                {"scheduler": scheduler, "interval": "epoch"},
+                {"scheduler": warmup, "interval": "step"},
+            ]
     else:
 
         def factor(epoch: int) -> float:
