@@ -3,7 +3,9 @@ at 6x64x176, per sample, and ``bev_pool`` at BEVDet-R50's size, in one run, writ
 
 - ``inference_ms``: one sample (six cameras) to the head's maps, no gradients;
 - ``train_step_ms``: one sample's CenterPoint losses (random boxes), backward and AdamW;
-- ``bev_pool_ms``: summing the 6 x 59 x 16 x 44 frustum points' 64 features onto 128x128.
+- ``bev_pool_ms``: summing the 6 x 59 x 16 x 44 frustum points' 64 features onto 128x128;
+- ``nms_ms``: the rotated NMS of 500 candidates spread over the grid or clustered within 5 m,
+  against greedy NMS on shapely's polygon IoU (the devkit's geometry library), same boxes.
 
 Random weights (``pretrained`` off); median of ``--repeats`` after a warm-up.
 
@@ -19,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from hybriddepth.bev.centerhead import encode_targets, head_loss
+from hybriddepth.bev.centerhead import encode_targets, footprints, head_loss, rotated_nms
 from hybriddepth.bev.lss import BEVGrid, bev_pool
 from hybriddepth.bev.model import create_bev_net
 from hybriddepth.data.synthetic import nuscenes as N
@@ -79,6 +81,44 @@ def measure_bev_pool(device: torch.device, repeats: int, sync) -> float:
     return round(1000 * median_seconds(lambda: bev_pool(features, points, grid), repeats, sync), 1)
 
 
+def shapely_nms(boxes: torch.Tensor, scores: torch.Tensor, threshold: float) -> list[int]:
+    from shapely.geometry import Polygon
+
+    polygons = [Polygon(corners.tolist()) for corners in footprints(boxes.double())]
+    kept: list[int] = []
+    for i in scores.argsort(descending=True).tolist():
+        p = polygons[i]
+        if all(
+            p.intersection(polygons[j]).area / p.union(polygons[j]).area <= threshold for j in kept
+        ):
+            kept.append(i)
+    return kept
+
+
+def measure_nms(repeats: int) -> dict:
+    out = {}
+    for layout, spread in (("spread", 100.0), ("clustered", 5.0)):
+        g = torch.Generator().manual_seed(0)
+        boxes = torch.zeros(500, 9)
+        boxes[:, :2] = (torch.rand(500, 2, generator=g) - 0.5) * spread
+        boxes[:, 3:5] = torch.rand(500, 2, generator=g) * torch.tensor([2.0, 4.0]) + 0.3
+        boxes[:, 6] = (torch.rand(500, generator=g) - 0.5) * 6.3
+        scores = torch.rand(500, generator=g)
+        assert rotated_nms(boxes, scores, 0.2).tolist() == shapely_nms(boxes, scores, 0.2)
+        ours = median_seconds(
+            lambda b=boxes, s=scores: rotated_nms(b, s, 0.2), repeats, lambda: None
+        )
+        shapely = median_seconds(
+            lambda b=boxes, s=scores: shapely_nms(b, s, 0.2), repeats, lambda: None
+        )
+        out[layout] = {
+            "ours_ms": round(1000 * ours, 1),
+            "shapely_ms": round(1000 * shapely, 1),
+            "speed_up": round(shapely / ours, 1),
+        }
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
@@ -93,6 +133,7 @@ def main() -> None:
         "per": "sample (six cameras)",
         "nets": {n: measure(n, device, args.repeats, sync) for n in args.nets.split(",")},
         "bev_pool_ms": measure_bev_pool(device, args.repeats, sync),
+        "nms_ms": measure_nms(args.repeats),
     }
     nets = result["nets"]
     if {"bevdet_r50", "bevdet_hybrid"} <= set(nets):
