@@ -164,6 +164,7 @@ def test_under_ddp_validation_gathers_every_rank_s_detections_before_scoring(
 
     overrides = [f"data.dataroot={nuscenes_world}", f"run_dir={tmp_path / 'run'}"]
     overrides += ["optim.epochs=1", "trainer.devices=2", "trainer.strategy=ddp_spawn"]
+    overrides += ["ema.enabled=true", "ema.decay=0.5"]  # the average scored, and exported
     run = train_bev(load_config("bevdet_hybrid_tiny", overrides, BEVConfig))
     # spawned, the validation before training and the training each log a version of their own
     with open(run / "csv/version_1/metrics.csv") as f:

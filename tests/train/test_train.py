@@ -55,6 +55,10 @@ def test_train_cli_writes_run_directory_and_resumes(world_paths, tmp_path):
     other = load_config("tiny", [*world_paths, f"run_dir={run}", "model.depth_net=hybrid_tiny"])
     with pytest.raises(ConfigError, match=r"--resume: .*last\.ckpt holds another architecture"):
         train(other, resume=True)
+    # as would one that adds a warm-up: Lightning would restore one schedule, not the other
+    warmed = load_config("tiny", [*world_paths, f"run_dir={run}", "optim.warmup_steps=5"])
+    with pytest.raises(ConfigError, match=r"last\.ckpt was trained without a warm-up, optim\."):
+        train(warmed, resume=True)
     assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
 
     assert main([*args, "--resume", "optim.epochs=2"]) == 0

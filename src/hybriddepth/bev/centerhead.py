@@ -297,8 +297,9 @@ def _area(polygons: Tensor) -> Tensor:
 
 
 def quad_intersection_area(a: Tensor, b: Tensor) -> Tensor:
-    """Areas of the intersections of (P, 4, 2) convex quads ``a`` and ``b`` pair by pair: the
-    polygon of a's corners in b, b's in a and the edges' crossings, in angular order."""
+    """Areas of the intersections of (P, 4, 2) convex quads ``a`` and ``b`` (corners
+    counter-clockwise, as ``footprints`` gives them) pair by pair: the polygon of a's corners in
+    b, b's in a and the edges' crossings, in angular order."""
     p, r = a[:, :, None], (a.roll(-1, 1) - a)[:, :, None]  # edge i of a: p + t r
     q, e = b[:, None], (b.roll(-1, 1) - b)[:, None]  # edge j of b: q + u e
     denominator = _cross(r, e)  # (P, 4, 4)
@@ -317,15 +318,14 @@ def quad_intersection_area(a: Tensor, b: Tensor) -> Tensor:
     ordered = points.gather(1, order[..., None].expand(-1, -1, 2))
     kept = valid.gather(1, order)
     ordered = torch.where(kept[..., None], ordered, ordered[:, :1])  # the rest: repeats, area 0
-    return torch.where(
-        count[:, 0] >= 3, _area(ordered), torch.zeros_like(count[:, 0], dtype=a.dtype)
-    )
+    shared = torch.where(count[:, 0] >= 3, _area(ordered), torch.zeros_like(ordered[:, 0, 0]))
+    return shared.minimum(_area(a)).minimum(_area(b))  # quads under the eps cover nothing
 
 
 def rotated_nms(boxes: Tensor, scores: Tensor, threshold: float, scale: float = 1.0) -> Tensor:
     """Indices kept by greedy NMS on the BEV IoU of the footprints (sizes times ``scale``),
     highest score first. The IoU is computed, in float64, for the pairs whose circumscribed
-    circles meet (``chunk`` pairs at a time), the greedy pass then runs on the overlaps."""
+    circles meet (``_NMS_CHUNK`` pairs at a time), the greedy pass then runs on the overlaps."""
     order = scores.argsort(descending=True)
     ranked = boxes[order].double()
     corners = footprints(ranked, scale)

@@ -1,8 +1,10 @@
 # The demo: Monodepth2-R18 from scratch on the procedural world (small preset, 320x96), trained
-# on stereo pairs (Monodepth2's "S" mode) for 8 epochs (352 steps, about 5 minutes on a 2-core
-# CPU: what the 10-minute demo affords). Stereo converges in minutes from random weights;
+# on stereo pairs (Monodepth2's "S" mode) for 8 epochs (704 steps of 2, about 5 minutes on a
+# 2-core CPU: what the 10-minute demo affords). Stereo converges in minutes from random weights;
 # monocular training from scratch needs far longer (see the README). Paths are set by
-# `hybrid-depth demo`.
+# `hybrid-depth demo`. Batches of 2: twice the steps of batches of 4 in the same time, and
+# further (abs rel 0.112, a1 0.904 against 0.123, 0.895); the loading in the training process:
+# on 2 cores, two loader processes take the compute's time (40 steps in 31 s against 36 s).
 base: monodepth2_r18
 name: demo
 data:
@@ -13,8 +15,8 @@ data:
   width: 320
   frame_ids: [0]
   stereo: true
-  batch_size: 4
-  num_workers: 2
+  batch_size: 2
+  num_workers: 0
   depth_shape: [192, 640]
 model:
   depth_args: {pretrained: false}

@@ -8,6 +8,9 @@
 # with monodepth2_hybrid on a GPU.
 base: demo
 name: demo_hybrid
+data:
+  batch_size: 4  # as measured (the README's rows), not the demo's 2
+  num_workers: 2
 model:
   depth_net: hybrid_tiny
   depth_args: {align: concat}

@@ -8,6 +8,8 @@ base: demo
 name: demo_manydepth
 data:
   frame_ids: [0, -1, 1]
+  batch_size: 4  # as measured (the README's rows), not the demo's 2
+  num_workers: 2
 model:
   depth_net: manydepth_r18
   depth_args: {pretrained: false}

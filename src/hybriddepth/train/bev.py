@@ -167,6 +167,9 @@ class BEVTask(L.LightningModule):
         log_losses(self, "train", losses, tuple(losses), len(batch["token"]))
         return losses["loss"]
 
+    def on_train_start(self) -> None:
+        self._ema_step = self.trainer.global_step  # a resumed run's average has taken those
+
     def on_train_batch_end(self, outputs, batch: dict[str, Any], batch_idx: int) -> None:
         step = self.trainer.global_step  # once per optimiser step (not per accumulated batch)
         if self.ema_net is not None and step > self._ema_step:

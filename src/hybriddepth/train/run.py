@@ -248,7 +248,8 @@ def _gpu_names() -> list[str]:
 
 
 def _check_resume_fits(last: Path, task: L.LightningModule, run_dir: Path) -> None:
-    state = read_torch_file(last).get("state_dict")
+    checkpoint = read_torch_file(last)
+    state = checkpoint.get("state_dict")
     if not isinstance(state, dict):
         raise DataError(
             f"--resume: {last} holds no state_dict: not a Lightning checkpoint of a hybrid-depth "
@@ -260,6 +261,14 @@ def _check_resume_fits(last: Path, task: L.LightningModule, run_dir: Path) -> No
             f"--resume: {last} holds another architecture than this config builds ({problem}); "
             f"resume with the run's own config (--config {run_dir / 'config.yaml'}), or start a "
             "new run with name=..."
+        )
+    schedules, warmup = checkpoint.get("lr_schedulers"), task.config.optim.warmup_steps
+    if isinstance(schedules, list) and len(schedules) != 1 + bool(warmup):
+        had = "with" if len(schedules) > 1 else "without"
+        raise ConfigError(
+            f"--resume: {last} was trained {had} a warm-up, optim.warmup_steps={warmup} "
+            "asks otherwise (Lightning would restore one schedule and restart the other); "
+            "resume with the run's own optim.warmup_steps"
         )
 
 

@@ -232,7 +232,7 @@ def build_optimizers(
     optim: OptimConfig,
     restart_epoch: int | None = None,
     total_steps: int | None = None,
-) -> dict[str, Any]:
+) -> dict[str, Any] | tuple[list, list[dict[str, Any]]]:
     """The configured optimiser (checked by ``check_optim`` when the task was built) over the
     trainable ``parameters``, with its schedule: StepLR per epoch, or with ``restart_epoch`` the
     step schedule started again from the full rate at that epoch; or per step over
@@ -273,7 +273,7 @@ def build_optimizers(
             )
             return [optimizer], [
                 {"scheduler": scheduler, "interval": "epoch"},
-                {"scheduler": warmup, "interval": "step"},
+                {"scheduler": warmup, "interval": "step", "name": "lr-warmup"},
             ]
     else:
 
