@@ -2,9 +2,10 @@
 # on stereo pairs (Monodepth2's "S" mode) for 8 epochs (704 steps of 2, about 5 minutes on a
 # 2-core CPU: what the 10-minute demo affords). Stereo converges in minutes from random weights;
 # monocular training from scratch needs far longer (see the README). Paths are set by
-# `hybrid-depth demo`. Batches of 2: twice the steps of batches of 4 in the same time, and
-# further (abs rel 0.112, a1 0.904 against 0.123, 0.895); the loading in the training process:
-# on 2 cores, two loader processes take the compute's time (40 steps in 31 s against 36 s).
+# `hybrid-depth demo`. Batches of 2: twice the steps of batches of 4 in about the same time
+# (abs rel 0.095 against 0.123, the cars' a1 0.715 against 0.630, a1 0.892 against 0.895: the
+# facades lose what the cars gain; see the README); the loading in the training process:
+# on 2 cores, two loader processes take the compute's time (40 steps of 4 in 31 s against 36 s).
 base: monodepth2_r18
 name: demo
 data:
