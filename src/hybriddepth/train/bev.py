@@ -3,8 +3,9 @@
 A run trains a registered BEVDet (``hybriddepth.bev.model``) on a nuScenes-layout dataset with
 the CenterPoint losses, validates by decoding the held-out split into the devkit's results JSON
 and scoring it with the devkit's ``DetectionEval`` (``val/mAP``, ``val/NDS`` and the five TP
-errors, over ``data.classes``), and writes ``bev_net.safetensors`` at every epoch end. Its
-``metrics.json`` holds the held-out metrics before and after training.
+errors, over ``data.classes``), and writes ``bev_net.safetensors`` at every epoch end. With
+``ema.enabled`` (BEVDet-R50's) the validation and the export are of the weights' moving average.
+Its ``metrics.json`` holds the held-out metrics before and after training.
 """
 
 from __future__ import annotations
