@@ -25,7 +25,7 @@ from hybriddepth.bev.centerhead import encode_targets, footprints, head_loss, ro
 from hybriddepth.bev.lss import BEVGrid, bev_pool
 from hybriddepth.bev.model import create_bev_net
 from hybriddepth.data.synthetic import nuscenes as N
-from inference import machine_name, median_seconds  # bench/, beside this script
+from inference import machine_name, median_seconds, synchroniser  # bench/, beside this script
 
 NETS = ("bevdet_r50_tiny", "bevdet_hybrid_tiny", "bevdet_r50", "bevdet_hybrid")
 OPTIONS = {"bevdet_r50": {"pretrained": False}}
@@ -127,7 +127,7 @@ def main() -> None:
     parser.add_argument("--out", default="bench/results/bev.json")
     args = parser.parse_args()
     device = torch.device(args.device)
-    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    sync = synchroniser(device)
     result = {
         "machine": machine_name(device),
         "per": "sample (six cameras)",

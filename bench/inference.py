@@ -52,6 +52,13 @@ def machine_name(device) -> str:
     return f"{platform.machine()}, {torch.get_num_threads()} threads{gpu}"
 
 
+def synchroniser(device):
+    """What waits for ``device``'s queued work before a clock is read (nothing on a CPU)."""
+    import torch
+
+    return torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+
+
 def median_seconds(fn, repeats: int, sync) -> float:
     fn()
     sync()
@@ -72,7 +79,7 @@ def run_case(args: argparse.Namespace) -> dict:
 
     torch.manual_seed(0)
     device = torch.device(args.device)
-    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    sync = synchroniser(device)
     before = rss_mib()
     net = create_depth_net(args.model).eval()  # (ONNX: built and dropped, for the same baseline)
     if args.variant != "text_per_forward" and hasattr(net, "for_inference"):

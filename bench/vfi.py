@@ -26,7 +26,7 @@ import torch
 from hybriddepth.checkpoint import VFI_FILE, NetworkCard, save_network
 from hybriddepth.losses import vfi_loss
 from hybriddepth.models import create_vfi_net
-from inference import machine_name, median_seconds  # bench/, beside this script
+from inference import machine_name, median_seconds, synchroniser  # bench/, beside this script
 
 HEIGHT, WIDTH, CROP = 192, 640, (160, 576)
 
@@ -72,7 +72,7 @@ def main() -> None:
     parser.add_argument("--out", default="bench/results/vfi.json")
     args = parser.parse_args()
     device = torch.device(args.device)
-    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    sync = synchroniser(device)
     result = {
         "machine": machine_name(device),
         "size": f"{WIDTH}x{HEIGHT}",
