@@ -82,6 +82,8 @@ def test_bev_eval_writes_the_devkit_s_files_and_scores_the_run_as_its_validation
             "data.classes=\\['car', 'lorry'\\]: \\['lorry'\\] - give nuScenes",
         ),
         (["data.val_split=nope"], "split 'nope'"),
+        (["ema.decay=1.0"], "ema\\.decay=1\\.0: give a factor in \\[0, 1\\)"),
+        (["ema.init_updates=-1"], "ema\\.init_updates=-1: give 0 or more"),
     ],
 )
 def test_bad_bev_settings_stop_naming_the_key(nuscenes_world, tmp_path, overrides, message):
