@@ -427,3 +427,65 @@ def test_a_turned_car_looks_as_the_car_from_a_camera_turned_with_it():
     np.testing.assert_array_equal(car, labels_b == S.CAR)
     np.testing.assert_allclose(depth_b[car], depth_a[car], rtol=1e-9)
     np.testing.assert_allclose(image_b[car], image_a[car], atol=1e-9)
+
+
+def _reference_hash(x: int, y: int, z: int, seed: int) -> float:
+    """The textures' lattice hash in Python integers: 64-bit products masked to 32 bits."""
+    m32, m64 = 0xFFFFFFFF, (1 << 64) - 1
+    h = ((x * 73856093) & m64) ^ ((y * 19349663) & m64) ^ ((z * 83492791) & m64)
+    h = (h ^ seed) & m32
+    for _ in range(2):
+        h ^= h >> 16
+        h = (h * 0x45D9F3B) & m32
+    h ^= h >> 16
+    return (h & 0xFFFFFF) / (1 << 24)
+
+
+@pytest.mark.parametrize(
+    "coordinates",
+    [
+        [(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1), (7, 11, 13)],  # near the origin
+        [(-1, 0, 0), (0, -1, 0), (-5, -9, -2), (-(2**31), 2**31 - 1, -3)],  # negative
+        [(2**32, 0, 0), (2**32 + 5, 2**40, -(2**33)), (2**62, -(2**62), 1)],  # beyond 32 bits
+    ],
+    ids=["small", "negative", "wide"],
+)
+@pytest.mark.parametrize("seed", [0, 43, 2**32 + 7, 2**40 - 1])
+def test_the_texture_hash_is_the_masked_64_bit_hash(coordinates, seed):
+    from hybriddepth.data.synthetic import textures
+
+    ix, iy, iz = (np.array(c, np.int64) for c in zip(*coordinates, strict=True))
+    expected = [_reference_hash(*c, seed) for c in coordinates]
+    assert textures._hash(ix, iy, iz, seed).tolist() == expected
+
+
+def test_value_noise_interpolates_the_hash_at_the_cell_corners():
+    """At lattice points the noise is the hash itself; between them, the smoothstep-weighted mean
+    of the eight corners, computed here point by point."""
+    from hybriddepth.data.synthetic import textures
+
+    rng = np.random.default_rng(0)
+    points = np.concatenate([rng.uniform(-20, 20, (50, 3)), rng.integers(-9, 9, (10, 3)) / 2.0])
+    frequency, seed = 2.0, 17
+    expected = []
+    for p in points * frequency:
+        base = np.floor(p)
+        w = (p - base) ** 2 * (3 - 2 * (p - base))
+        value = 0.0
+        for corner in np.ndindex(2, 2, 2):
+            weight = np.prod([w[a] if corner[a] else 1 - w[a] for a in range(3)])
+            value += weight * _reference_hash(*(int(base[a]) + corner[a] for a in range(3)), seed)
+        expected.append(value)
+    np.testing.assert_allclose(textures.value_noise(points, frequency, seed), expected, atol=1e-12)
+
+
+def test_the_slab_test_s_three_axis_reductions_match_numpy_s_ties_included():
+    a = np.array(
+        [[1.0, 2.0, 3.0], [3.0, 2.0, 1.0], [2.0, 3.0, 1.0], [2.0, 2.0, 1.0], [1.0, 2.0, 2.0],
+         [2.0, 1.0, 2.0], [5.0, 5.0, 5.0], [-np.inf, 0.0, np.inf], [np.inf, np.inf, -1.0]]
+    )  # fmt: skip
+    grid = np.random.default_rng(1).integers(0, 3, (4, 6, 3)).astype(float)  # many ties
+    for x in (a, grid):
+        np.testing.assert_array_equal(render._max3(x), x.max(-1))
+        np.testing.assert_array_equal(render._min3(x), x.min(-1))
+        np.testing.assert_array_equal(render._argmax3(x), x.argmax(-1))

@@ -91,14 +91,14 @@ def cast(
         t1 = (lo[m] - start) * inv_b
         t2 = (hi[m] - start) * inv_b
         near_axes = np.minimum(t1, t2)
-        t_near = near_axes.max(-1)
-        t_far = np.maximum(t1, t2).min(-1)
+        t_near = _max3(near_axes)
+        t_far = _min3(np.maximum(t1, t2))
         t_b = t[r0:r1, c0:c1]
         better = (t_near <= t_far) & (t_near > _EPS) & (t_near < t_b)
         if better.any():
             t_b[better] = t_near[better]
             hit[r0:r1, c0:c1][better] = m
-            axis[r0:r1, c0:c1][better] = near_axes.argmax(-1)[better]
+            axis[r0:r1, c0:c1][better] = _argmax3(near_axes[better])
     normal = np.zeros((*t.shape, 3))
     rows, cols = np.indices(t.shape)
     sign = -np.sign(np.take_along_axis(directions, axis[..., None], -1)[..., 0])
@@ -113,6 +113,23 @@ def cast(
             local[np.arange(len(face)), face] = -np.sign(along)
             normal[on] = local @ rotation.T
     return t, hit, normal
+
+
+def _max3(a: np.ndarray) -> np.ndarray:
+    """``a.max(-1)`` over a last axis of 3, as two elementwise maxima: numpy reduces a last axis
+    this short element by element, several times slower."""
+    return np.maximum(np.maximum(a[..., 0], a[..., 1]), a[..., 2])
+
+
+def _min3(a: np.ndarray) -> np.ndarray:
+    """``a.min(-1)`` over a last axis of 3 (see ``_max3``)."""
+    return np.minimum(np.minimum(a[..., 0], a[..., 1]), a[..., 2])
+
+
+def _argmax3(a: np.ndarray) -> np.ndarray:
+    """``a.argmax(-1)`` over a last axis of 3 without NaNs: the first axis that holds the maximum."""
+    x, y, z = a[..., 0], a[..., 1], a[..., 2]
+    return np.where((x >= y) & (x >= z), 0, np.where(y >= z, 1, 2))
 
 
 def camera_blocks(

@@ -12,20 +12,32 @@ import numpy as np
 
 from hybriddepth.data.synthetic import scene as S
 
-_M32 = np.uint64(0xFFFFFFFF)
+_PRIMES = (np.uint32(73856093), np.uint32(19349663), np.uint32(83492791))
+_MIX = np.uint32(0x45D9F3B)
+_SHIFT = np.uint32(16)
+
+
+def _lattice(i: np.ndarray, axis: int) -> np.ndarray:
+    """The hash's term of integer coordinates ``i`` (int64) on ``axis``, modulo 2^32."""
+    return i.astype(np.uint32) * _PRIMES[axis]
+
+
+def _avalanche(h: np.ndarray, seed: int) -> np.ndarray:
+    """The xor of a lattice point's three terms -> pseudo-random float in [0, 1)."""
+    h = h ^ np.uint32(seed & 0xFFFFFFFF)
+    for _ in range(2):
+        h ^= h >> _SHIFT
+        h *= _MIX
+    h ^= h >> _SHIFT
+    return (h & np.uint32(0xFFFFFF)).astype(np.float64) / float(1 << 24)
 
 
 def _hash(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, seed: int) -> np.ndarray:
-    """Integer lattice point -> pseudo-random float in [0, 1); arrays of int64 in, float64 out."""
-    h = (ix.astype(np.uint64) * np.uint64(73856093)) ^ (iy.astype(np.uint64) * np.uint64(19349663))
-    h ^= iz.astype(np.uint64) * np.uint64(83492791)
-    h = (h ^ np.uint64(seed)) & _M32
-    h ^= h >> np.uint64(16)
-    h = (h * np.uint64(0x45D9F3B)) & _M32
-    h ^= h >> np.uint64(16)
-    h = (h * np.uint64(0x45D9F3B)) & _M32
-    h ^= h >> np.uint64(16)
-    return (h & np.uint64(0xFFFFFF)).astype(np.float64) / float(1 << 24)
+    """Integer lattice point -> pseudo-random float in [0, 1); arrays of int64 in, float64 out.
+
+    A 32-bit hash: the coordinates and the seed are taken modulo 2^32 and every product wraps
+    there (uint32 arithmetic's wrap-around is the hash's reduction)."""
+    return _avalanche(_lattice(ix, 0) ^ _lattice(iy, 1) ^ _lattice(iz, 2), seed)
 
 
 def value_noise(points: np.ndarray, frequency: float, seed: int) -> np.ndarray:
@@ -35,14 +47,16 @@ def value_noise(points: np.ndarray, frequency: float, seed: int) -> np.ndarray:
     f = q - base
     w = f * f * (3.0 - 2.0 * f)
     i = base.astype(np.int64)
+    # each axis's hash terms and weights at the cell's two corners, computed once for all eight
+    terms = [(_lattice(i[:, a], a), _lattice(i[:, a] + 1, a)) for a in range(3)]
+    weights = [(1.0 - w[:, a], w[:, a]) for a in range(3)]
     out = np.zeros(len(points))
     for dx in (0, 1):
-        wx = w[:, 0] if dx else 1.0 - w[:, 0]
         for dy in (0, 1):
-            wy = w[:, 1] if dy else 1.0 - w[:, 1]
+            wxy = weights[0][dx] * weights[1][dy]
+            hxy = terms[0][dx] ^ terms[1][dy]
             for dz in (0, 1):
-                wz = w[:, 2] if dz else 1.0 - w[:, 2]
-                out += wx * wy * wz * _hash(i[:, 0] + dx, i[:, 1] + dy, i[:, 2] + dz, seed)
+                out += wxy * weights[2][dz] * _avalanche(hxy ^ terms[2][dz], seed)
     return out
 
 
