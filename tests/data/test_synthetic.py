@@ -489,3 +489,36 @@ def test_the_slab_test_s_three_axis_reductions_match_numpy_s_ties_included():
         np.testing.assert_array_equal(render._max3(x), x.max(-1))
         np.testing.assert_array_equal(render._min3(x), x.min(-1))
         np.testing.assert_array_equal(render._argmax3(x), x.argmax(-1))
+
+
+@pytest.mark.parametrize(
+    "lo, hi, yaw",
+    [
+        ((-12.0, -8.0, -5.0), (-4.0, 1.6, 30.0), 0.0),  # a facade from behind to 30 m ahead
+        ((-12.0, -8.0, -5.0), (-4.0, 1.6, 30.0), 0.4),  # the same, turned
+        ((-3.0, -1.5, -4.0), (-1.0, 1.6, 6.0), -0.6),  # a car beside the camera, turned across
+        ((-8.0, -3.0, -3.0), (8.0, -0.8, 4.0), 1.0),  # a gantry over it, its plane cut both sides
+    ],
+    ids=["facade", "turned-facade", "turned-car", "turned-gantry-overhead"],
+)
+def test_a_box_reaching_behind_the_camera_is_cast_only_where_it_can_be_seen(lo, hi, yaw):
+    """A box reaching behind the camera: its block covers where its part in front projects, not
+    the whole image, and the cast within it hits exactly where a cast of every
+    pixel does."""
+    K = np.array([[150.0, 0, 160.0], [0, 150.0, 48.0], [0, 0, 1]])
+    height, width = 96, 320
+    lo, hi, yaws = np.array([lo]), np.array([hi]), np.array([yaw])
+    pose = np.eye(4)
+    corners = render.box_corners(lo, hi, yaws)
+    assert (corners[0, :, 2] < 0).any()  # the box reaches behind the camera
+    (block,) = render.camera_blocks(corners, pose, K, height, width, np.inf)
+    r0, r1, c0, c1 = block
+    assert (r1 - r0) * (c1 - c0) < 0.75 * height * width
+    directions = render._camera_rays(pose, K, height, width)
+    args = (np.zeros(3), directions, lo, hi, 50.0)
+    t, hit, normal = render.cast(*args, [block], yaws)
+    t_all, hit_all, normal_all = render.cast(*args, [(0, height, 0, width)], yaws)
+    assert (hit_all == 0).sum() > 500
+    np.testing.assert_array_equal(hit, hit_all)
+    np.testing.assert_array_equal(t, t_all)
+    np.testing.assert_array_equal(normal, normal_all)

@@ -135,7 +135,11 @@ def _argmax3(a: np.ndarray) -> np.ndarray:
 def camera_blocks(
     corners: np.ndarray, pose: np.ndarray, K: np.ndarray, height: int, width: int, max_depth: float
 ) -> list[Block | None]:
-    """Image-space bounding block of each box (perspective keeps convexity, so corners bound it)."""
+    """Image-space bounding block of each box (perspective keeps convexity, so corners bound it).
+
+    A box reaching behind the camera is bounded by its part in front, where hits lie (a camera
+    ray's t is its z-depth, and a hit's t exceeds ``_EPS``): its corners there and the points
+    where its edges cross the plane z = ``_EPS``."""
     R, c = pose[:3, :3], pose[:3, 3]
     cam = (corners - c) @ R  # (M, 8, 3) in camera coordinates
     blocks: list[Block | None] = []
@@ -145,14 +149,32 @@ def camera_blocks(
             blocks.append(None)
             continue
         if (z <= 0.05).any():
-            blocks.append((0, height, 0, width))
-            continue
+            pts = _in_front(pts, _EPS)
+            z = pts[:, 2]
         u = K[0, 0] * pts[:, 0] / z + K[0, 2]
         v = K[1, 1] * pts[:, 1] / z + K[1, 2]
         c0, c1 = max(int(np.floor(u.min())) - 1, 0), min(int(np.ceil(u.max())) + 2, width)
         r0, r1 = max(int(np.floor(v.min())) - 1, 0), min(int(np.ceil(v.max())) + 2, height)
         blocks.append((r0, r1, c0, c1) if r0 < r1 and c0 < c1 else None)
     return blocks
+
+
+# the 12 edges of a box, as pairs of ``box_corners`` indices (corners differing in one bit)
+_EDGES = [(i, i | bit) for i in range(8) for bit in (1, 2, 4) if not i & bit]
+
+
+def _in_front(corners: np.ndarray, near: float) -> np.ndarray:
+    """The vertices of a box's part beyond the plane z = ``near``: its corners there and where its
+    edges cross the plane; (8, 3) corners (``box_corners`` order) -> (K, 3)."""
+    z = corners[:, 2]
+    points = [corners[z > near]]
+    for i, j in _EDGES:
+        if (z[i] > near) != (z[j] > near):
+            s = (near - z[i]) / (z[j] - z[i])
+            crossing = corners[i] + s * (corners[j] - corners[i])
+            crossing[2] = near  # on the plane, not a rounding off it
+            points.append(crossing[None])
+    return np.concatenate(points)
 
 
 def lidar_blocks(
