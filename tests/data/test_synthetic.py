@@ -461,7 +461,7 @@ def test_the_texture_hash_is_the_masked_64_bit_hash(coordinates, seed):
 
 def test_value_noise_interpolates_the_hash_at_the_cell_corners():
     """At lattice points the noise is the hash itself; between them, the smoothstep-weighted mean
-    of the eight corners, computed here point by point."""
+    of the eight corners, computed here point by point in the same order of operations."""
     from hybriddepth.data.synthetic import textures
 
     rng = np.random.default_rng(0)
@@ -470,13 +470,17 @@ def test_value_noise_interpolates_the_hash_at_the_cell_corners():
     expected = []
     for p in points * frequency:
         base = np.floor(p)
-        w = (p - base) ** 2 * (3 - 2 * (p - base))
+        f = p - base
+        w = f * f * (3 - 2 * f)
         value = 0.0
-        for corner in np.ndindex(2, 2, 2):
-            weight = np.prod([w[a] if corner[a] else 1 - w[a] for a in range(3)])
-            value += weight * _reference_hash(*(int(base[a]) + corner[a] for a in range(3)), seed)
+        for corner in np.ndindex(2, 2, 2):  # x slowest, z fastest, as the renderer sums them
+            wx, wy, wz = (w[a] if corner[a] else 1 - w[a] for a in range(3))
+            value += (
+                wx * wy * wz * _reference_hash(*(int(base[a]) + corner[a] for a in range(3)), seed)
+            )
         expected.append(value)
-    np.testing.assert_allclose(textures.value_noise(points, frequency, seed), expected, atol=1e-12)
+    # to the bit: the world's files are only the same across versions if the noise is
+    np.testing.assert_array_equal(textures.value_noise(points, frequency, seed), expected)
 
 
 def test_the_slab_test_s_three_axis_reductions_match_numpy_s_ties_included():
@@ -492,25 +496,40 @@ def test_the_slab_test_s_three_axis_reductions_match_numpy_s_ties_included():
 
 
 @pytest.mark.parametrize(
-    "lo, hi, yaw",
+    "lo, hi, yaw, pitch, roll",
     [
-        ((-12.0, -8.0, -5.0), (-4.0, 1.6, 30.0), 0.0),  # a facade from behind to 30 m ahead
-        ((-12.0, -8.0, -5.0), (-4.0, 1.6, 30.0), 0.4),  # the same, turned
-        ((-3.0, -1.5, -4.0), (-1.0, 1.6, 6.0), -0.6),  # a car beside the camera, turned across
-        ((-8.0, -3.0, -3.0), (8.0, -0.8, 4.0), 1.0),  # a gantry over it, its plane cut both sides
+        ((-12.0, -8.0, -5.0), (-4.0, 1.6, 30.0), 0.0, 0.0, 0.0),  # a facade from behind to 30 m
+        ((-12.0, -8.0, -5.0), (-4.0, 1.6, 30.0), 0.4, 0.0, 0.0),  # the same, turned
+        ((-3.0, -1.5, -4.0), (-1.0, 1.6, 6.0), -0.6, 0.0, 0.0),  # a car beside it, turned across
+        ((-8.0, -3.0, -3.0), (8.0, -0.8, 4.0), 1.0, 0.0, 0.0),  # a gantry over it, cut both sides
+        ((0.01, -0.5, -1.0), (0.05, 0.5, 0.6), 0.0, 0.0, 0.0),  # a post 1 cm aside: hits from 1 cm
+        ((0.56, -0.18, -3.7), (2.12, 2.44, 0.64), -0.08, 0.52, 0.24),  # a camera pitched and
+        # rolled over a block beside it: vertical edges cross the plane too
     ],
-    ids=["facade", "turned-facade", "turned-car", "turned-gantry-overhead"],
+    ids=[
+        "facade",
+        "turned-facade",
+        "turned-car",
+        "turned-gantry-overhead",
+        "post-at-1-cm",
+        "tilted",
+    ],
 )
-def test_a_box_reaching_behind_the_camera_is_cast_only_where_it_can_be_seen(lo, hi, yaw):
+def test_a_box_reaching_behind_the_camera_is_cast_only_where_it_can_be_seen(
+    lo, hi, yaw, pitch, roll
+):
     """A box reaching behind the camera: its block covers where its part in front projects, not
-    the whole image, and the cast within it hits exactly where a cast of every
-    pixel does."""
+    the whole image, and the cast within it hits exactly where a cast of every pixel does."""
     K = np.array([[150.0, 0, 160.0], [0, 150.0, 48.0], [0, 0, 1]])
     height, width = 96, 320
     lo, hi, yaws = np.array([lo]), np.array([hi]), np.array([yaw])
+    c, s = np.cos(pitch), np.sin(pitch)
+    tilt = np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
+    c, s = np.cos(roll), np.sin(roll)
     pose = np.eye(4)
+    pose[:3, :3] = tilt @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
     corners = render.box_corners(lo, hi, yaws)
-    assert (corners[0, :, 2] < 0).any()  # the box reaches behind the camera
+    assert ((corners[0] @ pose[:3, :3])[:, 2] < 0).any()  # the box reaches behind the camera
     (block,) = render.camera_blocks(corners, pose, K, height, width, np.inf)
     r0, r1, c0, c1 = block
     assert (r1 - r0) * (c1 - c0) < 0.75 * height * width

@@ -137,9 +137,10 @@ def camera_blocks(
 ) -> list[Block | None]:
     """Image-space bounding block of each box (perspective keeps convexity, so corners bound it).
 
-    A box reaching behind the camera is bounded by its part in front, where hits lie (a camera
-    ray's t is its z-depth, and a hit's t exceeds ``_EPS``): its corners there and the points
-    where its edges cross the plane z = ``_EPS``."""
+    A box with every corner within 5 cm of the camera plane or behind it is skipped. One that
+    reaches behind the camera is bounded by its part in front, where hits lie (a camera ray's t
+    is its z-depth, and a hit's t exceeds ``_EPS``): its corners there and the points where its
+    edges cross a plane just short of that depth (half of it: rounding cannot lose a hit)."""
     R, c = pose[:3, :3], pose[:3, 3]
     cam = (corners - c) @ R  # (M, 8, 3) in camera coordinates
     blocks: list[Block | None] = []
@@ -149,7 +150,7 @@ def camera_blocks(
             blocks.append(None)
             continue
         if (z <= 0.05).any():
-            pts = _in_front(pts, _EPS)
+            pts = _in_front(pts, _EPS / 2)
             z = pts[:, 2]
         u = K[0, 0] * pts[:, 0] / z + K[0, 2]
         v = K[1, 1] * pts[:, 1] / z + K[1, 2]
