@@ -11,7 +11,13 @@ import torch
 from hybriddepth.cli import main
 from hybriddepth.data import kitti, tusimple
 from hybriddepth.data.io import read_rgb, read_uint16_png
-from hybriddepth.data.synthetic import generate_world, read_labels, render, resolve_config
+from hybriddepth.data.synthetic import (
+    generate_world,
+    read_labels,
+    render,
+    resolve_config,
+    textures,
+)
 from hybriddepth.data.synthetic import scene as S
 from hybriddepth.errors import ConfigError, DataError
 
@@ -451,19 +457,16 @@ def _reference_hash(x: int, y: int, z: int, seed: int) -> float:
     ids=["small", "negative", "wide"],
 )
 @pytest.mark.parametrize("seed", [0, 43, 2**32 + 7, 2**40 - 1])
-def test_the_texture_hash_is_the_masked_64_bit_hash(coordinates, seed):
-    from hybriddepth.data.synthetic import textures
-
-    ix, iy, iz = (np.array(c, np.int64) for c in zip(*coordinates, strict=True))
+def test_value_noise_at_a_lattice_point_is_the_masked_64_bit_hash(coordinates, seed):
+    """At integer points (one cycle per metre) every corner but the point's own weighs 0."""
+    points = np.array(coordinates, np.float64)  # these integers are exact in float64
     expected = [_reference_hash(*c, seed) for c in coordinates]
-    assert textures._hash(ix, iy, iz, seed).tolist() == expected
+    assert textures.value_noise(points, 1.0, seed).tolist() == expected
 
 
 def test_value_noise_interpolates_the_hash_at_the_cell_corners():
     """At lattice points the noise is the hash itself; between them, the smoothstep-weighted mean
     of the eight corners, computed here point by point in the same order of operations."""
-    from hybriddepth.data.synthetic import textures
-
     rng = np.random.default_rng(0)
     points = np.concatenate([rng.uniform(-20, 20, (50, 3)), rng.integers(-9, 9, (10, 3)) / 2.0])
     frequency, seed = 2.0, 17

@@ -17,6 +17,9 @@ _MIX = np.uint32(0x45D9F3B)
 _SHIFT = np.uint32(16)
 
 
+# The lattice hash: a 32-bit hash of an integer point (x, y, z) and a seed, the xor of one term
+# per axis (``_lattice``) mixed by ``_avalanche``. Coordinates and seed are taken modulo 2^32 and
+# every product wraps there: uint32 arithmetic's wrap-around is the hash's reduction.
 def _lattice(i: np.ndarray, axis: int) -> np.ndarray:
     """The hash's term of integer coordinates ``i`` (int64) on ``axis``, modulo 2^32."""
     return i.astype(np.uint32) * _PRIMES[axis]
@@ -30,14 +33,6 @@ def _avalanche(h: np.ndarray, seed: int) -> np.ndarray:
         h *= _MIX
     h ^= h >> _SHIFT
     return (h & np.uint32(0xFFFFFF)).astype(np.float64) / float(1 << 24)
-
-
-def _hash(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, seed: int) -> np.ndarray:
-    """Integer lattice point -> pseudo-random float in [0, 1); arrays of int64 in, float64 out.
-
-    A 32-bit hash: the coordinates and the seed are taken modulo 2^32 and every product wraps
-    there (uint32 arithmetic's wrap-around is the hash's reduction)."""
-    return _avalanche(_lattice(ix, 0) ^ _lattice(iy, 1) ^ _lattice(iz, 2), seed)
 
 
 def value_noise(points: np.ndarray, frequency: float, seed: int) -> np.ndarray:
