@@ -139,10 +139,37 @@ def test_unknown_net_name_lists_the_registered_ones():
 
 
 def test_unknown_option_is_named():
-    with pytest.raises(ConfigError, match=r"no option\(s\) \['width'\].*accepts \['pretrained'\]"):
+    with pytest.raises(
+        ConfigError,
+        match=r"no option\(s\) \['width'\].*accepts \['initial_disparity', 'pretrained'\]",
+    ):
         create_depth_net("monodepth2_r18", width=8)
     with pytest.raises(ConfigError, match=r"posenet_tiny.*no option\(s\) \['pretrained'\]"):
         create_pose_net("posenet_tiny", pretrained=False)
+
+
+@pytest.mark.parametrize("name", ["monodepth2_tiny", "monodepth2_r18"])
+def test_initial_disparity_is_where_the_untrained_heads_start(name):
+    torch.manual_seed(0)
+    images = torch.rand(2, 3, 64, 96)
+    with torch.no_grad():
+        default = create_depth_net(name)(images)  # PyTorch's initialisation: about 0.5
+        started = create_depth_net(name, initial_disparity=0.05)
+        out = started(images)
+    logit = -2.944438979166440  # log(0.05 / 0.95)
+    for head in started.decoder.heads:
+        torch.testing.assert_close(head.bias, torch.full((1,), logit), atol=1e-7, rtol=0)
+    for s in range(4):
+        assert 0.3 < default[s].median() < 0.7, (s, default[s].median())
+        assert 0.025 < out[s].median() < 0.1, (s, out[s].median())
+
+
+@pytest.mark.parametrize(
+    "value", [0, 1, 0.0, 1.0, -0.05, 1.5, float("nan"), float("inf"), "0.05", True, [0.05]]
+)
+def test_an_initial_disparity_outside_the_sigmoid_s_range_is_named(value):
+    with pytest.raises(ConfigError, match=r"initial_disparity=.*give a number in \(0, 1\)"):
+        create_depth_net("monodepth2_tiny", initial_disparity=value)
 
 
 @pytest.mark.parametrize(

@@ -179,8 +179,14 @@ config_case(
 config_case(
     "unknown-depth-arg",
     ConfigError,
-    r"depth net 'monodepth2_tiny' has no option\(s\) \['layers'\]; it accepts \[\]",
+    r"depth net 'monodepth2_tiny' has no option\(s\) \['layers'\]; it accepts \['initial_disparity'\]",
 )(lambda tmp, env: task("tiny", "model.depth_args={layers: 3}"))
+
+config_case(
+    "initial-disparity-1",
+    ConfigError,
+    r"initial_disparity=1: give a number in \(0, 1\)",
+)(lambda tmp, env: task("tiny", "model.depth_args={initial_disparity: 1}"))
 
 config_case(
     "max-nonfinite-steps-0",

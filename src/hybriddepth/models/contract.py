@@ -4,11 +4,31 @@ in 0..NUM_SCALES-1 out."""
 
 from __future__ import annotations
 
+import math
+
 import torch
+from torch import nn
 
 from hybriddepth.errors import ConfigError
 
 NUM_SCALES = 4
+# Where a disparity head trained from random weights starts (about 2 m in the [0.1, 100] m range,
+# 10 m on KITTI's stereo scale), rather than at the 0.5 (0.2 m) of a zero-mean bias: from 0.2 m a
+# stereo warp samples outside the image almost everywhere, auto-masking then keeps the identity
+# loss at most pixels, and a net can stay there (the tiny hybrid did at 3 of 4 seeds on one
+# thread; at 0 of 4 with this start).
+INITIAL_DISPARITY = 0.05
+
+
+def start_disparity_at(head: nn.Conv2d, disparity: float) -> None:
+    """Sets ``head``'s bias so that its sigmoid starts near ``disparity``."""
+    if isinstance(disparity, bool) or not isinstance(disparity, (int, float)):
+        raise ConfigError(f"initial_disparity={disparity!r}: give a number in (0, 1)")
+    if not 0 < disparity < 1:  # NaN included
+        raise ConfigError(
+            f"initial_disparity={disparity}: give a number in (0, 1), the sigmoid's range"
+        )
+    nn.init.constant_(head.bias, math.log(disparity / (1 - disparity)))
 
 
 def network_input(images: torch.Tensor, multiple: int, what: str) -> torch.Tensor:

@@ -41,7 +41,12 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from hybriddepth.errors import ConfigError, check_choice
-from hybriddepth.models.contract import NUM_SCALES, network_input
+from hybriddepth.models.contract import (
+    INITIAL_DISPARITY,
+    NUM_SCALES,
+    network_input,
+    start_disparity_at,
+)
 from hybriddepth.models.dpt_head import DepthAnythingHead, ResidualConvUnit
 from hybriddepth.models.registry import register_depth_net
 from hybriddepth.models.towers import ClipVisualTower, DinoTower, TextTower, create_clip
@@ -53,12 +58,6 @@ CLIP_TEMPERATURE = 0.07  # CLIP's initial temperature: the paper's ALIGN scale i
 # The fusion width by decoder: ours takes Depth-Anything's for a ViT-B backbone (128: at 640x192
 # the decoder then costs a fifth of the two trunks, not as much again); the authors' head, theirs.
 DECODER_FEATURES = {"hybrid": 128, "authors": 256}
-# Our decoder's heads start at this sigmoid disparity (about 2 m in the [0.1, 100] m range), not
-# at the 0.5 (0.2 m) of a zero bias: from 0.2 m a stereo warp samples outside the image almost
-# everywhere, auto-masking then keeps the identity loss at most pixels, and a net trained from
-# random weights can stay there (the tiny hybrid did at 3 of 4 seeds on one thread; at 0 of 4
-# with this start).
-INITIAL_DISPARITY = 0.05
 ALL_SCALES = tuple(range(NUM_SCALES))
 _CHOICES = {
     "fusion": ("project", "authors"),
@@ -271,7 +270,7 @@ class DisparityHead(nn.Module):
         super().__init__()
         self.reduce = nn.Conv2d(features, features // 2, 3, padding=1)
         self.conv = nn.Conv2d(features // 2, 1, 3, padding=1)
-        nn.init.constant_(self.conv.bias, math.log(INITIAL_DISPARITY / (1 - INITIAL_DISPARITY)))
+        start_disparity_at(self.conv, INITIAL_DISPARITY)
 
     def forward(self, path: Tensor, size: tuple[int, int]) -> Tensor:
         x = F.relu(self.reduce(path))

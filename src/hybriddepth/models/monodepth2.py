@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hybriddepth.models.contract import NUM_SCALES, network_input
+from hybriddepth.models.contract import NUM_SCALES, network_input, start_disparity_at
 from hybriddepth.models.registry import register_depth_net
 from hybriddepth.models.resnet import ResnetEncoder
 
@@ -29,11 +29,16 @@ class DepthDecoder(nn.Module):
     """Monodepth2's decoder: 5 features (strides 2..32) -> {s: sigmoid disparity at stride 2^s}.
 
     For i = 4..0: conv, nearest x2 upsampling, concatenation with skip i-1, conv; scales 0-3
-    emit a 3x3 convolution to one channel and a sigmoid.
+    emit a 3x3 convolution to one channel and a sigmoid. The heads' biases start as PyTorch
+    initialises them (Monodepth2's: a disparity near 0.5), or at ``initial_disparity`` where given
+    (see ``contract.INITIAL_DISPARITY``: for training from random weights).
     """
 
     def __init__(
-        self, encoder_channels: Sequence[int], channels: Sequence[int] = (16, 32, 64, 128, 256)
+        self,
+        encoder_channels: Sequence[int],
+        channels: Sequence[int] = (16, 32, 64, 128, 256),
+        initial_disparity: float | None = None,
     ):
         super().__init__()
         enc, dec = list(encoder_channels), list(channels)
@@ -45,6 +50,9 @@ class DepthDecoder(nn.Module):
         self.heads = nn.ModuleList(
             nn.Conv2d(dec[s], 1, 3, padding=1, padding_mode="reflect") for s in range(NUM_SCALES)
         )
+        if initial_disparity is not None:
+            for head in self.heads:
+                start_disparity_at(head, initial_disparity)
 
     def forward(self, features: Sequence[torch.Tensor]) -> dict[int, torch.Tensor]:
         disps: dict[int, torch.Tensor] = {}
@@ -81,30 +89,44 @@ class EncoderDecoderDepthNet(nn.Module):
 
 
 def _monodepth2(
-    arch: str, pretrained: bool | str, decoder_channels=(16, 32, 64, 128, 256), **arch_kwargs
+    arch: str,
+    pretrained: bool | str,
+    initial_disparity: float | None = None,
+    decoder_channels=(16, 32, 64, 128, 256),
+    **arch_kwargs,
 ):
     encoder = ResnetEncoder(arch, pretrained, **arch_kwargs)
-    return EncoderDecoderDepthNet(encoder, DepthDecoder(encoder.channels, decoder_channels))
+    decoder = DepthDecoder(encoder.channels, decoder_channels, initial_disparity)
+    return EncoderDecoderDepthNet(encoder, decoder)
+
+
+# ``initial_disparity``: where the disparity heads start (None: PyTorch's initialisation, as in
+# Monodepth2); ``contract.INITIAL_DISPARITY`` for training from random weights.
 
 
 @register_depth_net
-def monodepth2_r18(pretrained: bool | str = False) -> nn.Module:
+def monodepth2_r18(
+    pretrained: bool | str = False, initial_disparity: float | None = None
+) -> nn.Module:
     """Monodepth2 with a ResNet-18 encoder (14.3M parameters)."""
-    return _monodepth2("resnet18", pretrained)
+    return _monodepth2("resnet18", pretrained, initial_disparity)
 
 
 @register_depth_net
-def monodepth2_r50(pretrained: bool | str = False) -> nn.Module:
+def monodepth2_r50(
+    pretrained: bool | str = False, initial_disparity: float | None = None
+) -> nn.Module:
     """Monodepth2 with a ResNet-50 encoder."""
-    return _monodepth2("resnet50", pretrained)
+    return _monodepth2("resnet50", pretrained, initial_disparity)
 
 
 @register_depth_net
-def monodepth2_tiny() -> nn.Module:
+def monodepth2_tiny(initial_disparity: float | None = None) -> nn.Module:
     """A ~0.1M-parameter Monodepth2 (one block per stage, narrow) for tests and quick demos."""
     return _monodepth2(
         "resnet18",
         False,
+        initial_disparity,
         decoder_channels=(8, 8, 16, 16, 32),
         layers=(1, 1, 1, 1),
         channels=(8, 16, 32, 64),
