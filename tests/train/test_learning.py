@@ -1,22 +1,25 @@
 """Learning tests: training really improves depth on held-out drives of the procedural world.
 
-A tiny Monodepth2 is trained on stereo pairs (Monodepth2's "S" mode) of the tiny world for six
-epochs at 5e-4, then evaluated on the held-out test drive with the Eigen protocol. Measured (seed
-0, one thread of a 2-core CPU, ~2 min): abs rel 0.486 -> 0.229, a1 0.265 -> 0.626; the tiny
-hybrid (ALIGN concat, 5 epochs at 1e-3) 0.488 -> 0.192, a1 0.746 (its heads start at
-``INITIAL_DISPARITY``: from a zero bias it stayed at 0.487 on this seed). At the tiny preset's
-1e-3 the stereo run can settle on a degenerate disparity whose loss falls while the depth stays at
-the untrained level (abs rel 0.513 after 8 epochs), depending on float rounding.
+A tiny Monodepth2 is trained on stereo pairs (Monodepth2's "S" mode) of the tiny world for three
+epochs at 1e-3, its disparity heads started at ``INITIAL_DISPARITY`` (``initial_disparity``), then
+evaluated on the held-out test drive with the Eigen protocol. Measured (one thread of a 2-core
+CPU): abs rel 0.486 -> 0.222, a1 0.265 -> 0.735 (seeds 1 and 2: 0.198 and 0.238); from
+PyTorch's initialisation the same run ends at 0.249 / 0.592, six epochs at 5e-4 at 0.229 / 0.626,
+and at 1e-3 it could settle on a degenerate disparity whose loss falls while the depth stays at
+the untrained level (abs rel 0.513 after 8 epochs), depending on float rounding. The tiny hybrid
+(ALIGN concat, 5 epochs at 1e-3, its heads at ``INITIAL_DISPARITY`` too: from a zero bias it
+stayed at 0.487 on this seed) goes 0.488 -> 0.192, a1 0.746.
 
 ManyDepth w/ Hybrid-depth (tiny) then trains from that run as its teacher (the reference's
 ``--mono_weights_folder``), on the stereo pair and the previous and next frames (M+S): from
 random weights, monocular pose and depth do not converge in a CPU test's few hundred steps, but
 with a teacher whose depth already makes sense the pose net learns and the multi-frame net with
-it. Measured (3 epochs at 5e-4, teacher and pose frozen for the last, one thread, ~2.5 min):
-multi-frame abs rel 0.484 -> 0.242 with the previous frame (0.239 with a zero cost volume: in so
-few steps the net does not yet exploit the matching); its teacher 0.223, having started from the
-stereo run's 0.229. At 1e-3 the multi-frame a1 ends 0.45-0.51. Training this short is chaotic:
-thread counts and float rounding move these numbers by a few hundredths, hence the margins of the
+it. Measured (2 epochs at 5e-4, teacher and pose frozen for the second, one thread):
+multi-frame abs rel 0.486 -> 0.265, a1 0.265 -> 0.636 with the previous frame (0.266 with a zero
+cost volume: in so few steps the net does not yet exploit the matching); its teacher 0.223,
+having started from the stereo run's 0.222 (3 epochs, frozen for the last: 0.234 and teacher
+0.216). At 1e-3 the multi-frame a1 ended 0.45-0.51. Training this short is chaotic: thread
+counts and float rounding move these numbers by a few hundredths, hence the margins of the
 assertions.
 
 Mono-ViFI w/ Hybrid-depth (tiny) starts from the tiny hybrid's run (``vifi.start_from``: its
@@ -97,7 +100,15 @@ def _learn(world: dict, preset: str, name: str, *overrides: str) -> tuple[dict, 
 
 @pytest.fixture(scope="module")
 def stereo_run(world) -> tuple[dict, Path]:
-    return _learn(world, "tiny", "tiny", "data.frame_ids=[0]", "optim.epochs=6", "optim.lr=5e-4")
+    return _learn(
+        world,
+        "tiny",
+        "tiny",
+        "data.frame_ids=[0]",
+        "optim.epochs=3",
+        "optim.lr=1e-3",
+        "model.depth_args={initial_disparity: 0.05}",
+    )
 
 
 def _check_learnt(before: dict, run: Path, world: dict) -> None:
@@ -147,9 +158,9 @@ def test_manydepth_hybrid_learns_from_its_teacher_on_the_tiny_world(world, stere
         "manydepth_hybrid_tiny",
         "manydepth_hybrid",
         "data.frame_ids=[0, -1, 1]",
-        "optim.epochs=3",
+        "optim.epochs=2",
         "optim.lr=5e-4",
-        "multi.freeze_epoch=2",
+        "multi.freeze_epoch=1",
         f"model.teacher_from={teacher_run}",
     )
     after = {
