@@ -2,10 +2,12 @@
 # on stereo pairs (Monodepth2's "S" mode) for 8 epochs (704 steps of 2, about 5 minutes on a
 # 2-core CPU: what the 10-minute demo affords). Stereo converges in minutes from random weights;
 # monocular training from scratch needs far longer (see the README). Paths are set by
-# `hybrid-depth demo`. Batches of 2: twice the steps of batches of 4 in about the same time
-# (abs rel 0.095 against 0.123, the cars' a1 0.715 against 0.630, a1 0.892 against 0.895: the
-# facades lose what the cars gain; see the README); the loading in the training process:
-# on 2 cores, two loader processes take the compute's time (40 steps of 4 in 31 s against 36 s).
+# `hybrid-depth demo`. From random weights the disparity heads start at 0.05 (about 10 m on the
+# stereo scale), not at the 0.5 (1 m) of PyTorch's initialisation, and the rate follows a
+# one-cycle schedule to 1e-3: abs rel 0.084, a1 0.921, against 0.095 / 0.892 with the reference's
+# initialisation and a flat 3e-4 (see the README). Batches of 2: twice the steps of batches of 4
+# in about the same time; the loading in the training process: on 2 cores, two loader processes
+# take the compute's time (40 steps of 4 in 31 s against 36 s).
 base: monodepth2_r18
 name: demo
 data:
@@ -20,12 +22,12 @@ data:
   num_workers: 0
   depth_shape: [192, 640]
 model:
-  depth_args: {pretrained: false}
+  depth_args: {pretrained: false, initial_disparity: 0.05}
   pose_args: {pretrained: false}
 optim:
-  lr: 3.0e-4
+  lr: 1.0e-3
   epochs: 8
-  lr_step_epochs: 8  # no decay: in so short a run the last epochs at 3e-5 lose ground (a1 0.876 against 0.895)
+  scheduler: onecycle
 trainer:
   accelerator: cpu
   devices: 1

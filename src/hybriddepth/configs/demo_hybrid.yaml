@@ -16,6 +16,7 @@ model:
   depth_args: {align: concat}
   init_from: runs/demo_coarse/stage1.safetensors
 optim:
+  scheduler: step  # not the demo's one-cycle
   optimizer: adamw
   lr: 1.0e-3  # the tiny net needs it; at 2e-4 it barely moves in 5 epochs
   epochs: 5

@@ -17,6 +17,7 @@ model:
   teacher_args: {pretrained: false}
   teacher_from: runs/demo
 optim:  # as the demo's Monodepth2 row trained before it got 8 epochs
+  scheduler: step  # not the demo's one-cycle
   lr: 2.0e-4
   epochs: 5
   lr_step_epochs: 4

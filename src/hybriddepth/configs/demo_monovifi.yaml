@@ -19,6 +19,7 @@ vifi:
   vfi_from: runs/demo_vfi/vfi_net.safetensors
   start_from: runs/demo
 optim:
+  scheduler: step  # not the demo's one-cycle
   optimizer: adamw
   lr: 5.0e-5
   weight_decay: 1.0e-2
