@@ -148,7 +148,7 @@ def test_unknown_option_is_named():
         create_pose_net("posenet_tiny", pretrained=False)
 
 
-@pytest.mark.parametrize("name", ["monodepth2_tiny", "monodepth2_r18"])
+@pytest.mark.parametrize("name", ["monodepth2_tiny", "monodepth2_r18", "monovifi_tiny"])
 def test_initial_disparity_is_where_the_untrained_heads_start(name):
     torch.manual_seed(0)
     images = torch.rand(2, 3, 64, 96)
@@ -157,7 +157,9 @@ def test_initial_disparity_is_where_the_untrained_heads_start(name):
         started = create_depth_net(name, initial_disparity=0.05)
         out = started(images)
     logit = -2.944438979166440  # log(0.05 / 0.95)
-    for head in started.decoder.heads:
+    heads = [h for n, m in started.named_modules() if n.endswith("heads") for h in m]
+    assert len(heads) == (8 if name.startswith("monovifi") else 4)  # Mono-ViFI: two decoders
+    for head in heads:
         torch.testing.assert_close(head.bias, torch.full((1,), logit), atol=1e-7, rtol=0)
     for s in range(4):
         assert 0.3 < default[s].median() < 0.7, (s, default[s].median())

@@ -14,7 +14,7 @@ data:
   stereo: false
 model:
   depth_net: monovifi_r18
-  depth_args: {pretrained: false}
+  depth_args: {pretrained: false, initial_disparity: 0.05}  # the demo's R18 options
 vifi:
   vfi_from: runs/demo_vfi/vfi_net.safetensors
   start_from: runs/demo

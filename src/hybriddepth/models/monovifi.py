@@ -87,10 +87,15 @@ class MonoViFiResnet(MonoViFiNet):
     input_multiple = 32
     num_scales = NUM_SCALES
 
-    def __init__(self, encoder: ResnetEncoder, decoder_channels: Sequence[int]):
+    def __init__(
+        self,
+        encoder: ResnetEncoder,
+        decoder_channels: Sequence[int],
+        initial_disparity: float | None = None,
+    ):
         super().__init__()
         self.encoder = encoder
-        self.decoder = DepthDecoder(encoder.channels, decoder_channels)
+        self.decoder = DepthDecoder(encoder.channels, decoder_channels, initial_disparity)
         self.decoder_mf = copy.deepcopy(self.decoder)
         self.fusion = VFIFusion(encoder.channels)
 
@@ -146,16 +151,21 @@ class MonoViFiHybrid(MonoViFiNet):
 
 
 @register_neighbour_frame_depth_net
-def monovifi_r18(pretrained: bool | str = False) -> nn.Module:
-    """Mono-ViFI with Monodepth2's ResNet-18 encoder and decoder (its ``ResNet18_KITTI_MR``)."""
-    return MonoViFiResnet(ResnetEncoder("resnet18", pretrained), (16, 32, 64, 128, 256))
+def monovifi_r18(
+    pretrained: bool | str = False, initial_disparity: float | None = None
+) -> nn.Module:
+    """Mono-ViFI with Monodepth2's ResNet-18 encoder and decoder (its ``ResNet18_KITTI_MR``);
+    ``monodepth2_r18``'s options."""
+    encoder = ResnetEncoder("resnet18", pretrained)
+    return MonoViFiResnet(encoder, (16, 32, 64, 128, 256), initial_disparity)
 
 
 @register_neighbour_frame_depth_net
-def monovifi_tiny() -> nn.Module:
-    """A tiny Mono-ViFI (the tiny Monodepth2's encoder and decoder) for tests and quick demos."""
+def monovifi_tiny(initial_disparity: float | None = None) -> nn.Module:
+    """A tiny Mono-ViFI (the tiny Monodepth2's encoder and decoder) for tests and quick demos;
+    ``monodepth2_tiny``'s options."""
     encoder = ResnetEncoder("resnet18", False, layers=(1, 1, 1, 1), channels=(8, 16, 32, 64))
-    return MonoViFiResnet(encoder, (8, 8, 16, 16, 32))
+    return MonoViFiResnet(encoder, (8, 8, 16, 16, 32), initial_disparity)
 
 
 def _monovifi_hybrid(name: str, single_frame, doc: str):
