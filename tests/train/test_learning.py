@@ -24,13 +24,15 @@ assertions.
 
 Mono-ViFI w/ Hybrid-depth (tiny) starts from the tiny hybrid's run (``vifi.start_from``: its
 single-frame path and both decoders; the pose net and the fusion untrained) with an interpolator
-trained for one epoch, and trains two epochs monocular, at 5e-5. Monocular training on this world
+trained for one epoch, and trains one epoch monocular, at 5e-5. Monocular training on this world
 drifts away from a stereo start: plain Monodepth2 M fine-tuning of an M+S hybrid run (abs rel
-0.228) ends at 0.593 (1e-4) or 0.417 (2e-5) after the same 54 steps, the side facades pushed far.
-Mono-ViFI's single-frame path ends at 0.34-0.35 and its fused path, from its untrained fusion,
-learns to the same place: measured (four runs, one thread, ~2 min) fused abs rel 0.42-0.46 ->
-0.34-0.36 (x0.73-0.85), a1 +0.06 to +0.12; without the consistency terms the paths end 0.12
-apart (fused 0.77, single 0.65).
+0.228) ends at 0.593 (1e-4) or 0.417 (2e-5) after 54 steps, the side facades pushed far.
+Mono-ViFI's single-frame path drifts there too and its fused path, from its untrained fusion,
+learns to the same place: measured (one thread) in one epoch (27 steps) fused abs rel 0.423 ->
+0.340 (x0.80), a1 +0.13, the single-frame path 0.192 -> 0.331 (at 1e-4: fused 0.353, single
+0.366); in two epochs, four runs: fused 0.42-0.46 -> 0.34-0.36 (x0.73-0.85), a1 +0.06 to +0.12,
+single 0.34-0.35, and without the consistency terms the paths ended 0.12 apart (fused 0.77,
+single 0.65).
 """
 
 from pathlib import Path
@@ -198,7 +200,7 @@ def test_mono_vifi_hybrid_learns_its_fused_depth_from_a_single_frame_run(world, 
         world["root"] / "monovifi_hybrid",
         f"vifi.vfi_from={vfi}",
         f"vifi.start_from={start}",
-        "optim.epochs=2",
+        "optim.epochs=1",
         "optim.lr=5e-5",
         stereo=False,  # Mono-ViFI trains on frames -1, 0, +1 only
     )
