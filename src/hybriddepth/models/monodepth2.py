@@ -100,15 +100,13 @@ def _monodepth2(
     return EncoderDecoderDepthNet(encoder, decoder)
 
 
-# ``initial_disparity``: where the disparity heads start (None: PyTorch's initialisation, as in
-# Monodepth2); ``contract.INITIAL_DISPARITY`` for training from random weights.
-
-
 @register_depth_net
 def monodepth2_r18(
     pretrained: bool | str = False, initial_disparity: float | None = None
 ) -> nn.Module:
-    """Monodepth2 with a ResNet-18 encoder (14.3M parameters)."""
+    """Monodepth2 with a ResNet-18 encoder (14.3M parameters). ``initial_disparity``: where the
+    disparity heads start (None: PyTorch's initialisation, as in Monodepth2;
+    ``contract.INITIAL_DISPARITY`` suits training from random weights)."""
     return _monodepth2("resnet18", pretrained, initial_disparity)
 
 
@@ -116,13 +114,14 @@ def monodepth2_r18(
 def monodepth2_r50(
     pretrained: bool | str = False, initial_disparity: float | None = None
 ) -> nn.Module:
-    """Monodepth2 with a ResNet-50 encoder."""
+    """Monodepth2 with a ResNet-50 encoder; ``monodepth2_r18``'s options."""
     return _monodepth2("resnet50", pretrained, initial_disparity)
 
 
 @register_depth_net
 def monodepth2_tiny(initial_disparity: float | None = None) -> nn.Module:
-    """A ~0.1M-parameter Monodepth2 (one block per stage, narrow) for tests and quick demos."""
+    """A ~0.1M-parameter Monodepth2 (one block per stage, narrow) for tests and quick demos;
+    ``initial_disparity`` as ``monodepth2_r18``'s."""
     return _monodepth2(
         "resnet18",
         False,
