@@ -185,6 +185,26 @@ def test_mono_vifi_presets_name_the_presets_of_their_interpolators_and_start_run
         assert (start.data.height, start.data.width) == (config.data.height, config.data.width)
 
 
+def _bases(preset: str) -> list[str]:
+    """The presets ``preset`` derives from, nearest first (their ``base:`` keys)."""
+    import hybriddepth.configs
+
+    folder, bases = Path(hybriddepth.configs.__file__).parent, []
+    while preset := yaml.safe_load((folder / f"{preset}.yaml").read_text()).get("base"):
+        bases.append(preset)
+    return bases
+
+
+def test_the_demo_s_other_rows_keep_the_step_schedules_they_were_measured_with():
+    """The demo's R18 row trains on a one-cycle schedule; the rows derived from it were measured
+    (README) on step schedules and must not inherit it."""
+    assert load_config("demo").optim.scheduler == "onecycle"
+    derived = [p for p in FINE_PRESETS if "demo" in _bases(p)]
+    assert {"demo_hybrid", "demo_manydepth", "demo_monovifi_hybrid"} <= set(derived)
+    for preset in derived:
+        assert load_config(preset).optim.scheduler == "step", preset
+
+
 @pytest.mark.parametrize("preset", STAGED_PRESETS)
 def test_fine_presets_start_from_a_coarse_run_of_the_same_encoder(preset):
     config = load_config(preset)

@@ -3,10 +3,10 @@
 A tiny Monodepth2 is trained on stereo pairs (Monodepth2's "S" mode) of the tiny world for three
 epochs at 1e-3, its disparity heads started at ``INITIAL_DISPARITY`` (``initial_disparity``), then
 evaluated on the held-out test drive with the Eigen protocol. Measured (one thread of a 2-core
-CPU): abs rel 0.486 -> 0.222, a1 0.265 -> 0.735 (seeds 1 and 2: 0.198 and 0.238); from
-PyTorch's initialisation the same run ends at 0.249 / 0.592, six epochs at 5e-4 at 0.229 / 0.626,
-and at 1e-3 it could settle on a degenerate disparity whose loss falls while the depth stays at
-the untrained level (abs rel 0.513 after 8 epochs), depending on float rounding. The tiny hybrid
+CPU): abs rel 0.486 -> 0.222, a1 0.265 -> 0.735 (seeds 1 and 2: 0.198 and 0.238). From
+PyTorch's initialisation the same run ends at 0.249 / 0.592 and six epochs at 5e-4 at 0.229 /
+0.626; eight epochs at 1e-3 from there once settled on a degenerate disparity whose loss fell
+while the depth stayed at the untrained level (abs rel 0.513), depending on float rounding. The tiny hybrid
 (ALIGN concat, 5 epochs at 1e-3, its heads at ``INITIAL_DISPARITY`` too: from a zero bias it
 stayed at 0.487 on this seed) goes 0.488 -> 0.192, a1 0.746.
 
@@ -44,6 +44,7 @@ from hybriddepth.data.kitti import export_ground_truth
 from hybriddepth.data.synthetic import generate_world, resolve_config
 from hybriddepth.eval import evaluate_checkpoint
 from hybriddepth.models import create_depth_net, create_pose_net
+from hybriddepth.models.contract import INITIAL_DISPARITY
 from hybriddepth.train.monovifi import MonoViFiTask
 from hybriddepth.train.run import copy_test_interpolator, export_networks, train
 from hybriddepth.train.vfi import train_vfi
@@ -109,7 +110,7 @@ def stereo_run(world) -> tuple[dict, Path]:
         "data.frame_ids=[0]",
         "optim.epochs=3",
         "optim.lr=1e-3",
-        "model.depth_args={initial_disparity: 0.05}",
+        f"model.depth_args={{initial_disparity: {INITIAL_DISPARITY}}}",
     )
 
 

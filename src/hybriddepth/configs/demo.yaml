@@ -22,7 +22,7 @@ data:
   num_workers: 0
   depth_shape: [192, 640]
 model:
-  depth_args: {pretrained: false, initial_disparity: 0.05}
+  depth_args: {pretrained: false, initial_disparity: 0.05}  # contract.INITIAL_DISPARITY
   pose_args: {pretrained: false}
 optim:
   lr: 1.0e-3
