@@ -9,7 +9,7 @@ import math
 import torch
 from torch import nn
 
-from hybriddepth.errors import ConfigError
+from hybriddepth.errors import ConfigError, check_number
 
 NUM_SCALES = 4
 # Where a disparity head trained from random weights starts (about 2 m in the [0.1, 100] m range,
@@ -22,12 +22,7 @@ INITIAL_DISPARITY = 0.05
 
 def start_disparity_at(head: nn.Conv2d, disparity: float) -> None:
     """Sets ``head``'s bias so that its sigmoid starts near ``disparity``."""
-    if isinstance(disparity, bool) or not isinstance(disparity, (int, float)):
-        raise ConfigError(f"initial_disparity={disparity!r}: give a number in (0, 1)")
-    if not 0 < disparity < 1:  # NaN included
-        raise ConfigError(
-            f"initial_disparity={disparity}: give a number in (0, 1), the sigmoid's range"
-        )
+    check_number("initial_disparity", disparity, lambda d: 0 < d < 1, "a number in (0, 1)")
     nn.init.constant_(head.bias, math.log(disparity / (1 - disparity)))
 
 
