@@ -53,3 +53,32 @@ def test_ctrl_c_exits_130_with_a_line_not_a_traceback(monkeypatch, capsys) -> No
     monkeypatch.setattr(cli, "_cmd_synth", interrupted)
     assert main(["synth", "--out", "nowhere"]) == 130
     assert capsys.readouterr().err == "hybrid-depth synth: interrupted\n"
+
+
+_WITHOUT_TORCH = """
+import sys
+from hybriddepth.cli import main
+
+out = sys.argv[1]
+assert main(["synth", "--preset", "tiny", "--out", out + "/world", "--drives", "3", "--frames", "3", "--stereo"]) == 0
+assert main(["synth-nuscenes", "--preset", "tiny", "--out", out + "/nuscenes"]) == 0
+kitti = out + "/world/kitti"
+split = out + "/world/splits/synthetic/test_files.txt"
+assert main(["export-gt", "--data-path", kitti, "--split-file", split, "--out", out + "/gt.npz"]) == 0
+print(sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "torchvision", "lightning")))
+"""
+
+
+def test_the_data_commands_start_without_importing_torch(tmp_path) -> None:
+    """``synth``, ``synth-nuscenes`` and ``export-gt`` need numpy and PIL only: torch and
+    torchvision took about 3 s of their start-up (of 4-6 s) when they were imported."""
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-c", _WITHOUT_TORCH, str(tmp_path)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip().splitlines()[-1] == "[]"
+    assert (tmp_path / "gt.npz").is_file() and (tmp_path / "nuscenes").is_dir()

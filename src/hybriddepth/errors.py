@@ -5,6 +5,9 @@ command-line entry point prints these without a traceback.
 """
 
 import math
+from typing import NoReturn
+
+_MAX_REPORTED = 20
 
 
 class HybridDepthError(Exception):
@@ -38,3 +41,11 @@ def check_number(key: str, value: object, ok, want: str) -> None:
     finite = isinstance(value, (int, float)) and not isinstance(value, bool)
     if not (finite and math.isfinite(value) and ok(value)):
         raise ConfigError(f"{key}={value}: give {want}")
+
+
+def raise_problems(problems: list[str], what: str, hint: str) -> NoReturn:
+    """One DataError listing ``problems`` (the first ``_MAX_REPORTED``) under ``what``."""
+    problems = list(dict.fromkeys(problems))  # e.g. a calibration file both cameras need
+    shown = problems[:_MAX_REPORTED]
+    count = f"{len(problems)}, first {len(shown)} shown" if problems[len(shown) :] else len(shown)
+    raise DataError("\n  ".join([f"{what} ({count}):", *shown]) + "\n" + hint)

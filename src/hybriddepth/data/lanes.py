@@ -21,7 +21,7 @@ import torch
 from torch.utils.data import Dataset
 
 from hybriddepth.data.transforms import ColorAugmentation
-from hybriddepth.data.tusimple import TuSimpleDataset
+from hybriddepth.data.tusimple_dataset import TuSimpleDataset
 from hybriddepth.errors import ConfigError, DataError, check_choice
 
 PATCH_ROWS = ("runs", "authors")

@@ -15,14 +15,9 @@ A split file names one frame per line as ``folder frame side``: ``folder`` is
 colour camera (image_02 / image_2), ``r`` the right one (image_03 / image_3).
 """
 
+import importlib
+
 from hybriddepth.data.kitti.calib import generate_depth_map, load_velodyne_points, read_calib_file
-from hybriddepth.data.kitti.datasets import (
-    DEFAULT_INTRINSICS,
-    STEREO_BASELINE,
-    KittiOdomDataset,
-    KittiRawDataset,
-    pixel_intrinsics,
-)
 from hybriddepth.data.kitti.ground_truth import (
     export_ground_truth,
     load_ground_truth,
@@ -62,3 +57,19 @@ __all__ = [
     "resolve_split",
     "standard_split_path",
 ]
+
+# The datasets need torch; the rest (split lists, calibration, the ground-truth export) does not,
+# so ``hybrid-depth export-gt`` and ``synth`` start without importing it.
+_DATASETS = {
+    "DEFAULT_INTRINSICS",
+    "STEREO_BASELINE",
+    "KittiOdomDataset",
+    "KittiRawDataset",
+    "pixel_intrinsics",
+}
+
+
+def __getattr__(name: str):
+    if name in _DATASETS:
+        return getattr(importlib.import_module("hybriddepth.data.kitti.datasets"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

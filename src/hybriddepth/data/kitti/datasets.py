@@ -8,7 +8,7 @@ import os
 import random
 from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any, NamedTuple, NoReturn
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -27,7 +27,7 @@ from hybriddepth.data.kitti.splits import (
     read_split_file,
 )
 from hybriddepth.data.transforms import ColorAugmentation
-from hybriddepth.errors import ConfigError, DataError
+from hybriddepth.errors import ConfigError, DataError, raise_problems
 
 PathLike = str | os.PathLike[str]
 PathLike = str | os.PathLike[str]
@@ -39,7 +39,6 @@ STEREO_BASELINE = 0.1
 """Monodepth2's stereo translation, in network units (KITTI's real baseline is 0.54 m)."""
 _OTHER_SIDE = {"l": "r", "r": "l"}
 _IMAGE_EXTENSIONS = (".png", ".jpg")  # png first: if a frame exists in both, the lossless one wins
-_MAX_REPORTED = 20
 
 
 class _LidarSource(NamedTuple):
@@ -156,14 +155,6 @@ def _as_entries(entries: Sequence[SplitEntry] | PathLike) -> list[SplitEntry]:
     if not result:
         raise DataError(f"{entries}: the split file has no lines")
     return result
-
-
-def raise_problems(problems: list[str], what: str, hint: str) -> NoReturn:
-    """One DataError listing ``problems`` (the first ``_MAX_REPORTED``) under ``what``."""
-    problems = list(dict.fromkeys(problems))  # e.g. a calibration file both cameras need
-    shown = problems[:_MAX_REPORTED]
-    count = f"{len(problems)}, first {len(shown)} shown" if problems[len(shown) :] else len(shown)
-    raise DataError("\n  ".join([f"{what} ({count}):", *shown]) + "\n" + hint)
 
 
 class _KittiDataset(Dataset, abc.ABC):

@@ -13,7 +13,6 @@ from tqdm import tqdm
 
 from hybriddepth.data.io import read_uint16_png
 from hybriddepth.data.kitti.calib import DUPLICATE_MODES, generate_depth_map
-from hybriddepth.data.kitti.datasets import raise_problems
 from hybriddepth.data.kitti.splits import (
     CAMERA,
     SplitEntry,
@@ -22,7 +21,7 @@ from hybriddepth.data.kitti.splits import (
     raw_velodyne_path,
     read_split_file,
 )
-from hybriddepth.errors import ConfigError, DataError
+from hybriddepth.errors import ConfigError, DataError, raise_problems
 from hybriddepth.files import atomic_write, out_file
 
 PathLike = str | os.PathLike[str]
