@@ -161,14 +161,15 @@ def test_under_ddp_validation_gathers_every_rank_s_detections_before_scoring(
 ):
     """Two gloo processes each detect half of the held-out scene's 4 samples; rank 0 scores the
     whole split (alone it would see 2 of 4 and score nothing), as bev-eval scores the net; the
-    spawned processes' metrics reach ``metrics.json`` (the caller's task never sees them)."""
+    started processes' metrics reach ``metrics.json`` (the caller's task never sees them). They
+    fork; what spawning adds is checked by the next test."""
     from hybriddepth.train.bev import evaluate_bev, train_bev
 
     overrides = [f"data.dataroot={nuscenes_world}", f"run_dir={tmp_path / 'run'}"]
-    overrides += ["optim.epochs=1", "trainer.devices=2", "trainer.strategy=ddp_spawn"]
+    overrides += ["optim.epochs=1", "trainer.devices=2", "trainer.strategy=ddp_fork"]
     overrides += ["ema.enabled=true", "ema.decay=0.5"]  # the average scored, and exported
     run = train_bev(load_config("bevdet_hybrid_tiny", overrides, BEVConfig))
-    # spawned, the validation before training and the training each log a version of their own
+    # each launch, the validation before training and the training, logs a version of its own
     with open(run / "csv/version_1/metrics.csv") as f:
         logged = [r for r in csv.DictReader(f) if r.get("val/NDS")]
     assert logged, "no devkit metrics were logged after training"
@@ -180,6 +181,21 @@ def test_under_ddp_validation_gathers_every_rank_s_detections_before_scoring(
     measured = json.loads((run / "metrics.json").read_text())
     assert set(measured["untrained"]) == set(measured["trained"]) == set(METRICS)
     assert measured["trained"]["NDS"] == pytest.approx(found["nd_score"], abs=1e-6)
+
+
+def test_a_ddp_spawn_run_sends_its_processes_what_they_need(nuscenes_world, tmp_path, monkeypatch):
+    """Spawning pickles the trainer, the task and the data for the new interpreters."""
+    from hybriddepth.train.bev import BEVDataModule, BEVTask, train_bev
+    from support.spawn import Spawned, caught_spawn
+
+    overrides = [f"data.dataroot={nuscenes_world}", f"run_dir={tmp_path / 'run'}"]
+    overrides += ["trainer.devices=2", "trainer.strategy=ddp_spawn", "ema.enabled=true"]
+    with caught_spawn(monkeypatch), pytest.raises(Spawned) as sent:
+        train_bev(load_config("bevdet_hybrid_tiny", overrides, BEVConfig))
+    got = sent.value
+    assert got.trainer.world_size == 2 and got.function.__self__ is got.trainer
+    assert isinstance(got.task, BEVTask) and isinstance(got.datamodule, BEVDataModule)
+    assert got.task.ema_net is not None  # the average travels with the task
 
 
 def test_one_ema_step_is_bevdets_formula_on_floats_and_keeps_integer_buffers():

@@ -203,7 +203,7 @@ def test_ddp_on_two_processes_splits_the_data_reduces_the_metrics_keeps_the_form
     from hybriddepth.train.task import SelfSupervisedDepthTask
 
     single = train(load_config("tiny", [*world_paths, f"run_dir={tmp_path / 'single'}"]))
-    overrides = ["trainer.devices=2", "trainer.strategy=ddp_spawn", "trainer.accelerator=cpu"]
+    overrides = ["trainer.devices=2", "trainer.strategy=ddp_fork", "trainer.accelerator=cpu"]
     config = load_config("tiny", [*world_paths, f"run_dir={tmp_path / 'ddp'}", *overrides])
     last = start_run(config, resume=False)
     task = SelfSupervisedDepthTask(config_to_dict(config))
@@ -237,6 +237,56 @@ def test_ddp_on_two_processes_splits_the_data_reduces_the_metrics_keeps_the_form
         assert set(load_file(str(single / f"{name}.safetensors"))) == set(
             load_file(str(config.directory / f"{name}.safetensors"))
         )
+
+
+def _spawn_run(kind: str, world, world_paths, tmp_path):
+    """The entry point and config of a two-process ``ddp_spawn`` run of ``kind``'s tiny preset."""
+    from hybriddepth.checkpoint import NetworkCard, save_network
+    from hybriddepth.config import CoarseConfig, VFIConfig
+    from hybriddepth.models import create_vfi_net
+    from hybriddepth.train.coarse import train_coarse
+    from hybriddepth.train.vfi import train_vfi
+
+    spawn = ["trainer.devices=2", "trainer.strategy=ddp_spawn", f"run_dir={tmp_path / 'run'}"]
+    if kind == "coarse_tiny":
+        paths = [f"data.root={world / 'tusimple'}"]
+        return train_coarse, load_config(kind, [*paths, *spawn], CoarseConfig)
+    if kind == "vfi_tiny":
+        return train_vfi, load_config(kind, [*world_paths, *spawn], VFIConfig)
+    if kind == "monovifi_hybrid_tiny":
+        vfi = tmp_path / "vfi_net.safetensors"
+        save_network(
+            vfi, create_vfi_net("ifrnet_tiny"), NetworkCard("vfi", "ifrnet_tiny", {}, 64, 192)
+        )
+        spawn.append(f"vifi.vfi_from={vfi}")
+    return train, load_config(kind, [*world_paths, *spawn])
+
+
+@pytest.mark.parametrize(
+    "kind, task, data",
+    [
+        ("tiny", "SelfSupervisedDepthTask", "KittiDataModule"),
+        ("hybrid_tiny", "SelfSupervisedDepthTask", "KittiDataModule"),
+        ("manydepth_hybrid_tiny", "MultiFrameDepthTask", "KittiDataModule"),
+        ("monovifi_hybrid_tiny", "MonoViFiTask", "KittiDataModule"),
+        ("coarse_tiny", "CoarseDepthTask", "LanePatchDataModule"),
+        ("vfi_tiny", "VFITask", "TripletDataModule"),
+    ],
+)
+def test_a_ddp_spawn_run_sends_its_processes_what_they_need(
+    kind, task, data, world, world_paths, tmp_path, monkeypatch
+):
+    """The DDP test above forks; spawning also pickles the trainer, the task and the data for
+    the new interpreters (``support.spawn``): every kind of run survives the trip."""
+    from support.spawn import Spawned, caught_spawn
+
+    entry, config = _spawn_run(kind, world, world_paths, tmp_path)
+    with caught_spawn(monkeypatch), pytest.raises(Spawned) as sent:
+        entry(config)
+    got = sent.value
+    assert got.trainer.world_size == 2 and got.function.__self__ is got.trainer
+    assert type(got.task).__name__ == task and type(got.datamodule).__name__ == data
+    assert sum(p.numel() for p in got.task.parameters()) > 0
 
 
 def test_a_checkpoint_cut_off_while_saving_leaves_the_previous_one_whole(tmp_path, monkeypatch):
