@@ -1,4 +1,4 @@
-"""What Lightning's ``ddp_spawn`` sends its processes, caught before they start.
+"""What Lightning's DDP launchers would start, caught before they start it.
 
 The DDP runs of the tests fork (``ddp_fork``: the processes inherit the test's interpreter and
 start in about a second, where spawned ones import torch, Lightning and the models anew, 15 to
@@ -43,4 +43,19 @@ def caught_spawn(monkeypatch) -> Iterator[None]:
 
     with monkeypatch.context() as patch:
         patch.setattr(torch.multiprocessing, "start_processes", start_processes)
+        yield
+
+
+@contextmanager
+def no_launch(monkeypatch) -> Iterator[None]:
+    """Within it, any DDP launch (spawned, forked or the relaunched command line, which in a
+    test would be pytest's) fails the test instead of starting processes."""
+    from lightning.pytorch.strategies.launchers.subprocess_script import _SubprocessScriptLauncher
+
+    def launch(*args, **kwargs):
+        raise AssertionError("DDP started its processes")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(torch.multiprocessing, "start_processes", launch)
+        patch.setattr(_SubprocessScriptLauncher, "launch", launch)
         yield

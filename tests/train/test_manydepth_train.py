@@ -173,19 +173,43 @@ def test_bad_multi_frame_configs_are_refused(world_paths):
         load_config("manydepth_tiny", ["multi.freeze_epochs=3"])
 
 
-def test_plain_ddp_is_refused_before_training_when_the_teacher_will_freeze(world_paths, tmp_path):
-    # Lightning's DDP relaunches the command line in each process: run the real CLI.
-    import subprocess
-    import sys
+@pytest.mark.parametrize("strategy", ["ddp", "ddp_spawn", "ddp_fork", "auto"])
+def test_plain_ddp_is_refused_before_training_when_the_teacher_will_freeze(
+    world_paths, tmp_path, capsys, monkeypatch, strategy
+):
+    from support.spawn import no_launch
 
-    command = [sys.executable, "-m", "hybriddepth.cli", "train", "--config", "manydepth_tiny"]
-    overrides = ["trainer.devices=2", "trainer.strategy=ddp", "multi.freeze_epoch=1"]
-    done = subprocess.run(
-        [*command, *world_paths, f"run_dir={tmp_path / 'run'}", "optim.epochs=2", *overrides],
-        capture_output=True,
-        text=True,
-        timeout=300,
+    overrides = ["trainer.devices=2", f"trainer.strategy={strategy}", "multi.freeze_epoch=1"]
+    args = ["train", "--config", "manydepth_tiny", *world_paths, f"run_dir={tmp_path / 'run'}"]
+    with no_launch(monkeypatch):  # refused before DDP starts its processes
+        assert main([*args, "optim.epochs=2", *overrides]) == 2
+    assert "trainer.strategy=ddp_find_unused_parameters_true" in capsys.readouterr().err
+    assert not (tmp_path / "run/checkpoints").exists()
+
+
+@pytest.mark.parametrize(
+    "devices, strategy, freeze_epoch",
+    [
+        (2, "ddp_find_unused_parameters_true", 1),  # DDP that lets parameters go unused
+        (2, "ddp", 2),  # the run ends before the freeze
+        (1, "auto", 1),  # one process
+    ],
+)
+def test_runs_plain_ddp_cannot_break_are_not_refused(
+    world_paths, tmp_path, devices, strategy, freeze_epoch
+):
+    from hybriddepth.train.run import make_trainer
+
+    config = load_config(
+        "manydepth_tiny",
+        [
+            *world_paths,
+            f"run_dir={tmp_path}",
+            "optim.epochs=2",
+            f"trainer.devices={devices}",
+            f"trainer.strategy={strategy}",
+            f"multi.freeze_epoch={freeze_epoch}",
+        ],
     )
-    assert done.returncode == 2, done.stderr[-2000:]
-    assert "trainer.strategy=ddp_find_unused_parameters_true" in done.stderr
-    assert not (tmp_path / "run/depth_net.safetensors").exists()
+    task = MultiFrameDepthTask(config_to_dict(config))
+    task.refuse_plain_ddp(make_trainer(config, []))

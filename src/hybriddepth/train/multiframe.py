@@ -28,8 +28,10 @@ import random
 from pathlib import Path
 from typing import Any
 
+import lightning as L
 import torch
 import torch.nn.functional as F
+from lightning.pytorch.strategies import DDPStrategy
 
 from hybriddepth.checkpoint import POSE_FILE, load_network_into, load_stage1, resolve_network_file
 from hybriddepth.errors import ConfigError
@@ -142,19 +144,25 @@ class MultiFrameDepthTask(SelfSupervisedDepthTask):
         self.teacher.requires_grad_(trains)
         self.pose_net.requires_grad_(trains)
 
-    def on_fit_start(self) -> None:
+    def refuse_plain_ddp(self, trainer: L.Trainer) -> None:
+        """Stops a run that plain DDP would break at its freeze epoch; ``train`` asks before
+        DDP starts its processes, ``on_fit_start`` again for a trainer made elsewhere."""
         freeze = self.config.multi.freeze_epoch
-        wrapped = self.trainer.strategy.model
+        strategy = trainer.strategy
         if (
-            isinstance(wrapped, torch.nn.parallel.DistributedDataParallel)
-            and not wrapped.find_unused_parameters
-            and freeze < self.trainer.max_epochs
+            isinstance(strategy, DDPStrategy)
+            and trainer.world_size > 1
+            and not strategy._ddp_kwargs.get("find_unused_parameters", False)  # no public getter
+            and freeze < trainer.max_epochs
         ):
             raise ConfigError(
                 f"DDP with multi.freeze_epoch={freeze}: once frozen, the teacher and pose net get "
                 "no gradients, which plain DDP refuses; train with "
                 "trainer.strategy=ddp_find_unused_parameters_true"
             )
+
+    def on_fit_start(self) -> None:
+        self.refuse_plain_ddp(self.trainer)
         if self.config.model.teacher_from and self.trainer.ckpt_path is None:
             self._start_teacher_from(self.config.model.teacher_from)  # (a resume restores it)
 

@@ -346,6 +346,8 @@ def train(config: RunConfig, resume: bool = False) -> Path:
     task = task_class(config.model.depth_net)(config_to_dict(config))
     trainer = make_trainer(config, [ExportNetworks(config.directory)])
     datamodule = KittiDataModule(config.data, task.loaded_ids, task.optional_frames)
+    if isinstance(task, MultiFrameDepthTask):
+        task.refuse_plain_ddp(trainer)  # before DDP starts its processes
     record_run(config, task, last)
     if uses_neighbour_frames(config.model.depth_net) and trainer.is_global_zero:
         copy_test_interpolator(config, config.directory)
