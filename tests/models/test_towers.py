@@ -5,6 +5,7 @@ Everything runs on random weights; the full-size RN50 / ViT-B/14 tests are marke
 
 from __future__ import annotations
 
+import copy
 import os
 import time
 
@@ -71,6 +72,20 @@ def test_encode_prompts_equals_open_clip_on_the_truncated_context(clip_model):
     assert (ours - reference).abs().max() < 1e-5
 
 
+def _block_tokens(text: TextTower) -> list[tuple[int, int]]:
+    """Records (sequences, tokens) of every run of the first transformer block's MLP."""
+    shapes: list[tuple[int, int]] = []
+    mlp = text.transformer.resblocks[0].mlp
+    mlp.register_forward_pre_hook(lambda _, args: shapes.append(tuple(args[0].shape[:2])))
+    return shapes
+
+
+def _with_words(text: TextTower, token_ids, placeholder: int, learnable) -> torch.Tensor:
+    """The template's word embeddings with ``learnable`` at the placeholder (N, L, width)."""
+    words = text.token_embedding(token_ids).expand(learnable.shape[0], -1, -1)
+    return torch.cat([words[:, :placeholder], learnable[:, None], words[:, placeholder + 1 :]], 1)
+
+
 @pytest.mark.parametrize("clip_model", SIZES, indirect=True)
 def test_learnable_words_equal_real_words_and_take_gradients(clip_model):
     text = TextTower.from_clip(clip_model)
@@ -81,18 +96,46 @@ def test_learnable_words_equal_real_words_and_take_gradients(clip_model):
     assert all(len(ids) == 1 for ids in word_ids)
     learnable = text.token_embedding.weight[[ids[0] for ids in word_ids]].clone()
     learnable.requires_grad_(True)
-    lengths = _seq_lengths(text)
+    shapes = _block_tokens(text)
 
     features = text.encode_with_tokens(token_ids, placeholder, learnable)
     features.square().sum().backward()
 
-    assert lengths == [len(token_ids)]
+    # the words before the placeholder, the same in every prompt, go through the layers once
+    assert shapes == [(1, placeholder), (2, len(token_ids) - placeholder)]
     with torch.no_grad():
         reference = text.encode_prompts([TEMPLATE.replace("X", word) for word in words])
     assert (features - reference).abs().max() < 1e-5
-    assert learnable.grad is not None and learnable.grad.abs().sum() > 0
+    assert learnable.grad.abs().sum() > 0
     assert not any(p.requires_grad for p in text.parameters())
     assert all(p.grad is None for p in text.parameters())
+    # in float64, features and gradients are those of the whole prompts through open_clip's
+    # transformer to 1e-10 (in float32 the gradients differ by rounding, about 1e-6 of them)
+    text = copy.deepcopy(text).double()
+    ours, whole = (learnable.detach().double().requires_grad_(True) for _ in range(2))
+    features = text.encode_with_tokens(token_ids, placeholder, ours)
+    x = _with_words(text, token_ids, placeholder, whole)
+    reference = text._encode_embeddings(x, torch.full((2,), eot))
+    (features * reference.detach().sin()).sum().backward()
+    (reference * reference.detach().sin()).sum().backward()
+    torch.testing.assert_close(features, reference, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(ours.grad, whole.grad, rtol=1e-10, atol=1e-10)
+
+
+def test_a_tower_whose_blocks_differ_takes_the_whole_prompts_through_its_transformer():
+    torch.manual_seed(0)
+    text = TextTower.from_clip(create_clip(tiny=True))
+    token_ids, placeholder, _ = text.prompt_template(TEMPLATE)
+    learnable = torch.randn(3, text.width)
+    with torch.no_grad():
+        shared = text.encode_with_tokens(token_ids, placeholder, learnable)
+        text.transformer.resblocks[0].attn.head_scale = nn.Parameter(torch.ones(1, 1, 1) * 2)
+        shapes = _block_tokens(text)
+        scaled = text.encode_with_tokens(token_ids, placeholder, learnable)
+        x = _with_words(text, token_ids, placeholder, learnable)
+        assert shapes == [(3, len(token_ids))]  # not the prefix alone
+        reference = text._encode_embeddings(x, torch.full((3,), len(token_ids) - 1))
+    assert (scaled - reference).abs().max() < 1e-5 and (scaled - shared).abs().max() > 1e-3
 
 
 @pytest.mark.slow

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import open_clip
 import torch
+import torch.nn.functional as F
 from open_clip.modified_resnet import ModifiedResNet
 from torch import nn
 
@@ -316,16 +317,39 @@ class TextTower(nn.Module):
         """
         words = self.token_embedding(token_ids.to(self.token_embedding.weight.device))
         n = learnable.shape[0]
-        x = torch.cat(
+        prefix = words[:placeholder_index]
+        rest = torch.cat(
             [
-                words[:placeholder_index].expand(n, -1, -1),
                 learnable.to(words.dtype).unsqueeze(1),
                 words[placeholder_index + 1 :].expand(n, -1, -1),
             ],
             dim=1,
         )
+        if _shares_prefixes(self.transformer):
+            return self._encode_after_prefix(prefix, rest)
+        x = torch.cat([prefix.expand(n, -1, -1), rest], dim=1)
         eot = torch.full((n,), x.shape[1] - 1, device=x.device)
         return self._encode_embeddings(x, eot)
+
+    def _encode_after_prefix(self, prefix: torch.Tensor, rest: torch.Tensor) -> torch.Tensor:
+        """Prompts that all start with ``prefix`` (P, width), each going on with its ``rest``
+        (N, S, width), ending at the EOT -> features (N, embed_dim).
+
+        Under the causal mask a token's states depend only on the tokens before it, so the
+        prefix's states at every layer are the same in all N prompts: they are computed once,
+        and only the N x S later tokens go through the layers, attending to the prefix's keys
+        and values. The features are ``_encode_embeddings``'s of the whole prompts to float
+        rounding, for S / (P + S) of the work (2 of 8 tokens for the paper's template).
+        """
+        cast_dtype = self.transformer.get_cast_dtype()
+        p, length = prefix.shape[0], prefix.shape[0] + rest.shape[1]
+        position = self.positional_embedding[:length].to(cast_dtype)
+        head = (prefix.to(cast_dtype) + position[:p]).unsqueeze(0)  # (1, P, width)
+        tail = rest.to(cast_dtype) + position[p:]  # (N, S, width)
+        mask = self.attn_mask[:length, :length]
+        for block in self.transformer.resblocks:
+            head, tail = _block_after_prefix(block, head, tail, mask)
+        return self._project(self.ln_final(tail[:, -1]))
 
     def _encode_embeddings(self, x: torch.Tensor, eot: torch.Tensor) -> torch.Tensor:
         """Word embeddings (N, L, width) -> features (N, embed_dim) pooled at ``eot`` (N,)."""
@@ -343,3 +367,57 @@ class TextTower(nn.Module):
         if isinstance(self.text_projection, nn.Linear):
             return self.text_projection(x)
         return x @ self.text_projection
+
+
+def _shares_prefixes(transformer: nn.Module) -> bool:
+    """Whether ``_block_after_prefix`` computes what ``transformer``'s blocks do: open_clip's
+    plain pre-norm blocks with fused-projection attention and nothing else in them (other
+    towers take the whole prompts through the transformer)."""
+    from open_clip.transformer import Attention, ResidualAttentionBlock
+
+    blocks = getattr(transformer, "resblocks", None)
+    if blocks is None or getattr(transformer, "grad_checkpointing", False):
+        return False
+    for block in blocks:
+        attn = getattr(block, "attn", None)
+        if not (
+            type(block) is ResidualAttentionBlock
+            and type(attn) is Attention
+            and not hasattr(block, "ln_1_kv")
+            and attn.in_proj_weight is not None
+            and attn.logit_scale is None
+            and attn.head_scale is None
+            and all(isinstance(m, nn.Identity) for m in (attn.ln_q, attn.ln_k, attn.ln_inner))
+        ):
+            return False
+    return True
+
+
+def _block_after_prefix(
+    block: nn.Module, head: torch.Tensor, tail: torch.Tensor, mask: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One open_clip ``ResidualAttentionBlock`` on a shared prefix ``head`` (1, P, C) and the
+    N sequences' later tokens ``tail`` (N, S, C); ``mask`` is the causal (P+S, P+S) one."""
+    attn = block.attn
+    p, n = head.shape[1], tail.shape[0]
+
+    def split(x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        q, k, v = F.linear(block.ln_1(x), attn.in_proj_weight, attn.in_proj_bias).chunk(3, -1)
+        return tuple(
+            t.unflatten(-1, (attn.num_heads, attn.head_dim)).transpose(1, 2) for t in (q, k, v)
+        )
+
+    def attend(q, k, v, rows: slice) -> torch.Tensor:
+        m = mask[rows, : k.shape[2]].to(q.dtype)
+        x = F.scaled_dot_product_attention(q, k, v, attn_mask=m, scale=attn.scale)
+        return block.ls_1(attn.out_proj(x.transpose(1, 2).flatten(2)))
+
+    q_head, k_head, v_head = split(head)
+    q_tail, k_tail, v_tail = split(tail)
+    keys = torch.cat([k_head.expand(n, -1, -1, -1), k_tail], dim=2)
+    values = torch.cat([v_head.expand(n, -1, -1, -1), v_tail], dim=2)
+    head = head + attend(q_head, k_head, v_head, slice(0, p))
+    tail = tail + attend(q_tail, keys, values, slice(p, None))
+    head = head + block.ls_2(block.mlp(block.ln_2(head)))
+    tail = tail + block.ls_2(block.mlp(block.ln_2(tail)))
+    return head, tail
