@@ -253,6 +253,8 @@ def _spawn_run(kind: str, world, world_paths, tmp_path):
         return train_coarse, load_config(kind, [*paths, *spawn], CoarseConfig)
     if kind == "vfi_tiny":
         return train_vfi, load_config(kind, [*world_paths, *spawn], VFIConfig)
+    if kind == "manydepth_hybrid_tiny":  # plain DDP is refused before launching it (freezing)
+        spawn[1] = "trainer.strategy=ddp_spawn_find_unused_parameters_true"
     if kind == "monovifi_hybrid_tiny":
         vfi = tmp_path / "vfi_net.safetensors"
         save_network(
