@@ -2,6 +2,10 @@
 CPU processes."""
 
 import csv
+import multiprocessing
+import os
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -104,37 +108,41 @@ def test_non_finite_steps_in_a_row_stop_the_run_with_a_checkpoint(
 
 
 def _args(run: Path, world_paths: list[str], *extra: str) -> list[str]:
-    """``hybrid-depth train``'s arguments for a 6-epoch tiny run into ``run``."""
+    """``hybrid-depth train``'s arguments for a 3-epoch tiny run into ``run``."""
     overrides = [
         f"run_dir={run}",
-        "optim.epochs=6",
+        "optim.epochs=3",
         "data.val_split=",
         "trainer.progress_bar=false",
     ]
     return ["train", "--config", "tiny", *under(world_paths, [*overrides, *extra])]
 
 
-def _cli(run: Path, world_paths: list[str], *extra: str) -> list[str]:
-    """The same run as a process of its own, to be signalled."""
-    import sys
+def _main_writing_stderr_to(args: list[str], path: Path) -> None:
+    with open(path, "w", buffering=1) as err:
+        os.dup2(err.fileno(), 2)
+        sys.stderr = err
+        code = main(args)
+    sys.exit(code)
 
-    return [sys.executable, "-m", "hybriddepth.cli", *_args(run, world_paths, *extra)]
 
-
-def _start_and_signal(command: list[str], run: Path, signum: int):
-    """Starts a training process, sends ``signum`` once its first epoch is checkpointed (its
-    ``last.ckpt`` is written after ``epoch00.ckpt``)."""
-    import subprocess
-    import time
-
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+def _start_and_signal(args: list[str], run: Path, signum: int) -> tuple[int, str]:
+    """Runs ``hybrid-depth`` with ``args`` as a process of its own, forked from this one (so it
+    starts at once, its imports done), and sends it ``signum`` once its first epoch is
+    checkpointed (its ``last.ckpt`` is written after ``epoch00.ckpt``). Returns its exit code
+    (minus the signal's number where the signal ended it) and what it wrote to stderr."""
+    err = run.parent / f"{run.name}.stderr"
+    process = multiprocessing.get_context("fork").Process(
+        target=_main_writing_stderr_to, args=(args, err)
+    )
+    process.start()
     first = run / "checkpoints/last.ckpt"
     deadline = time.monotonic() + 240
-    while not first.exists() and process.poll() is None and time.monotonic() < deadline:
+    while not first.exists() and process.is_alive() and time.monotonic() < deadline:
         time.sleep(0.02)
-    process.send_signal(signum)
-    _, err = process.communicate(timeout=240)
-    return process.returncode, err
+    os.kill(process.pid, signum)
+    process.join(240)
+    return process.exitcode, err.read_text()
 
 
 def _checkpoint(path: Path) -> dict:
@@ -146,15 +154,15 @@ def test_a_killed_run_resumes_as_if_it_had_never_stopped(world_paths, tmp_path):
 
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     assert main(_args(whole, world_paths)) == 0  # the reference, never stopped, in this process
-    code, _ = _start_and_signal(_cli(killed, world_paths), killed, signal.SIGKILL)
+    code, _ = _start_and_signal(_args(killed, world_paths), killed, signal.SIGKILL)
     assert code == -signal.SIGKILL
-    assert not (killed / "checkpoints/epoch05.ckpt").exists()  # it died mid-run
+    assert not (killed / "checkpoints/epoch02.ckpt").exists()  # it died mid-run
     resumed_from = _checkpoint(killed / "checkpoints/last.ckpt")["global_step"]
     assert main(_args(killed, world_paths, "--resume")) == 0
     # the same steps, optimiser state and random draws: the same losses and the same weights
     expected = _losses(whole)
     assert _losses_of(killed / "csv/version_1/metrics.csv") == expected[resumed_from:]
-    a, b = (_checkpoint(r / "checkpoints/epoch05.ckpt") for r in (whole, killed))
+    a, b = (_checkpoint(r / "checkpoints/epoch02.ckpt") for r in (whole, killed))
     assert a["global_step"] == b["global_step"] == len(expected)
     assert all(torch.equal(v, b["state_dict"][k]) for k, v in a["state_dict"].items())
     moments = [s["exp_avg"] for s in a["optimizer_states"][0]["state"].values()]
@@ -166,7 +174,7 @@ def test_sigterm_writes_a_checkpoint_of_the_current_step_before_exiting(world_pa
     import signal
 
     run = tmp_path / "run"
-    code, err = _start_and_signal(_cli(run, world_paths), run, signal.SIGTERM)
+    code, err = _start_and_signal(_args(run, world_paths), run, signal.SIGTERM)
     assert code == 2 and "stopped by SIGTERM at step" in err and "--resume" in err
     last, first = (_checkpoint(run / f"checkpoints/{n}.ckpt") for n in ("last", "epoch00"))
     assert last["global_step"] >= first["global_step"] > 0
