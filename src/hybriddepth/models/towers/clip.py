@@ -3,6 +3,7 @@ built by ``create_clip`` from open_clip."""
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -214,7 +215,7 @@ class TextTower(nn.Module):
             self.embed_dim = text_projection.out_features
         else:
             self.embed_dim = text_projection.shape[1]
-        self.tokenizer = open_clip.SimpleTokenizer(context_length=self.context_length)
+        self.tokenizer = _tokenizer(self.context_length)
         self.requires_grad_(False)
         self.train(False)
 
@@ -367,6 +368,13 @@ class TextTower(nn.Module):
         if isinstance(self.text_projection, nn.Linear):
             return self.text_projection(x)
         return x @ self.text_projection
+
+
+@functools.cache
+def _tokenizer(context_length: int) -> open_clip.SimpleTokenizer:
+    """open_clip's BPE tokenizer, read once per context length: reading its vocabulary takes
+    about 0.1 s, two thirds of a tiny hybrid net's construction. It only memoises encodings."""
+    return open_clip.SimpleTokenizer(context_length=context_length)
 
 
 def _shares_prefixes(transformer: nn.Module) -> bool:
