@@ -26,7 +26,7 @@ from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
 from hybriddepth.errors import CheckpointError, ConfigError
 from hybriddepth.files import atomic_write
 from hybriddepth.models import create_net, is_multi_frame, without_weights
-from hybriddepth.models.registry import list_nets
+from hybriddepth.models.registry import list_nets, without_random_init
 from hybriddepth.models.weights import check_finite, shapes, state_mismatch
 
 FORMAT = "hybriddepth/2"
@@ -102,7 +102,8 @@ class NetworkCard:
     def build(self, state: dict[str, torch.Tensor], source: str) -> nn.Module:
         """The net this card describes with ``state`` loaded, in eval mode. Options that would
         fetch published weights are switched off: the weights are the file's."""
-        net = create_net(self.kind, self.name, **without_weights(self.options))
+        with without_random_init():  # ``state`` replaces every weight
+            net = create_net(self.kind, self.name, **without_weights(self.options))
         if self.folded:
             if not hasattr(net, "for_inference"):
                 raise CheckpointError(

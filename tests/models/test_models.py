@@ -21,6 +21,7 @@ from hybriddepth.models import (
     list_pose_nets,
     uses_neighbour_frames,
 )
+from hybriddepth.models.registry import without_random_init
 
 HEIGHT, WIDTH = 64, 96  # the deepest (stride-32) map is 2x3
 
@@ -146,6 +147,53 @@ def test_unknown_option_is_named():
         create_depth_net("monodepth2_r18", width=8)
     with pytest.raises(ConfigError, match=r"posenet_tiny.*no option\(s\) \['pretrained'\]"):
         create_pose_net("posenet_tiny", pretrained=False)
+
+
+@pytest.mark.parametrize(
+    "create, name",
+    [
+        (create_depth_net, "monodepth2_tiny"),
+        (create_depth_net, "hybrid_tiny"),
+        (create_depth_net, "manydepth_hybrid_tiny"),
+        (create_depth_net, "monovifi_hybrid_tiny"),
+        (create_pose_net, "posenet_tiny"),
+    ],
+)
+def test_a_net_built_without_random_init_and_loaded_is_the_net_loaded(create, name):
+    torch.manual_seed(0)
+    net = create(name).eval()
+    with without_random_init():
+        skipped = create(name).eval()
+    assert skipped.state_dict().keys() == net.state_dict().keys()
+    skipped.load_state_dict(net.state_dict())
+    # the buffers a file does not hold (a tokenised template, a causal mask) were computed
+    assert all(torch.equal(a, b) for a, b in zip(net.buffers(), skipped.buffers(), strict=True))
+    torch.manual_seed(1)
+    images = torch.rand(1, 6 if "pose" in name else 3, 64, 96)
+    with torch.no_grad():
+        ours, theirs = skipped(images), net(images)
+    if isinstance(ours, dict):  # a depth net's disparities, a pose net's (axisangle, translation)
+        ours, theirs = ours.values(), theirs.values()
+    assert all(torch.equal(a, b) for a, b in zip(ours, theirs, strict=True))
+
+
+def test_a_net_built_without_random_init_draws_no_random_numbers_but_other_threads_do():
+    import threading
+
+    torch.manual_seed(0)
+    state = torch.random.get_rng_state()
+    drawn = []
+    with without_random_init():
+        create_depth_net("monodepth2_tiny")
+        create_pose_net("posenet_tiny")
+        assert torch.equal(torch.random.get_rng_state(), state)  # no weight was drawn
+        elsewhere = threading.Thread(target=lambda: drawn.append(torch.zeros(9).uniform_(1, 2)))
+        elsewhere.start()
+        elsewhere.join()
+    assert drawn[0].min() >= 1  # another thread's fills fill
+    torch.manual_seed(0)
+    create_depth_net("monodepth2_tiny")
+    assert not torch.equal(torch.random.get_rng_state(), state)  # as without it
 
 
 @pytest.mark.parametrize("name", ["monodepth2_tiny", "monodepth2_r18", "monovifi_tiny"])

@@ -8,11 +8,14 @@ the exact architecture.
 
 from __future__ import annotations
 
+import contextlib
 import inspect
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
+import torch
 from torch import nn
+from torch.overrides import TorchFunctionMode
 
 from hybriddepth.errors import ConfigError
 
@@ -167,3 +170,43 @@ def list_pose_nets() -> list[str]:
 
 def list_vfi_nets() -> list[str]:
     return list_nets("vfi")
+
+
+# The random fills initialisers draw weights with: torch's ``nn.init`` functions (a mode sees
+# them, not the fills they call) and the tensors' own (timm and others call those directly).
+_RANDOM_FILLS = frozenset(
+    [
+        *(
+            getattr(torch.nn.init, name)
+            for name in (
+                "uniform_", "normal_", "trunc_normal_", "xavier_uniform_", "xavier_normal_",
+                "kaiming_uniform_", "kaiming_normal_", "orthogonal_", "sparse_",
+            )
+        ),
+        *(
+            getattr(torch.Tensor, name)
+            for name in (
+                "uniform_", "normal_", "bernoulli_", "random_", "exponential_", "cauchy_",
+                "log_normal_", "geometric_",
+            )
+        ),
+    ]
+)  # fmt: skip
+
+
+class _SkipRandomFills(TorchFunctionMode):
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        if func in _RANDOM_FILLS:
+            return args[0] if args else kwargs["tensor"]  # left as it was allocated
+        return func(*args, **(kwargs or {}))
+
+
+@contextlib.contextmanager
+def without_random_init() -> Iterator[None]:
+    """Nets built within it skip their random initialisation (in this thread only): for a net
+    whose every parameter and persistent buffer a file replaces next, as ``load_state`` checks.
+    What constructors compute otherwise (non-persistent buffers such as a tokenised template or
+    a causal mask, ``torch.randn``) is computed as always. A full-size hybrid net builds in
+    about 1.3 s instead of 3.4 s on one CPU core."""
+    with _SkipRandomFills():
+        yield

@@ -37,7 +37,7 @@ from hybriddepth.checkpoint import is_int, load_state
 from hybriddepth.constants import MAX_DEPTH, MIN_DEPTH
 from hybriddepth.errors import CheckpointError
 from hybriddepth.models import create_net
-from hybriddepth.models.registry import without_weights
+from hybriddepth.models.registry import without_random_init, without_weights
 from hybriddepth.models.weights import archive_state_dict, listing, read_torch_file, shapes
 from hybriddepth.published.mapping import KeyMap, State
 
@@ -195,7 +195,8 @@ def _load(
 ) -> ImportedNet:
     """Our ``name`` net with ``source`` mapped onto it by ``keymap`` and loaded; what the map
     dropped is added to ``dropped``."""
-    net = create_net(kind, name, **without_weights(options))
+    with without_random_init():  # ``load_state`` replaces every weight
+        net = create_net(kind, name, **without_weights(options))
     state, drops = keymap.apply(source, shapes(net.state_dict()), what)
     load_state(net, state, what, name)
     dropped.update({f"{what}: {k}": why for k, why in drops.items()})
@@ -346,7 +347,8 @@ def read_authors_stage1(path: Path) -> tuple[ImportedNet, dict[str, str], Any]:
 
     config = load_config("coarse_authors", kind=CoarseConfig)
     options = without_weights(config.model.depth_args)
-    net = create_net("depth", config.model.depth_net, **options)
+    with without_random_init():  # the modules loaded below are all the import keeps
+        net = create_net("depth", config.model.depth_net, **options)
     modules = net.stage1_modules()
     expected = {
         f"{group}.{k}": v
