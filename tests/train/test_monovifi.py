@@ -196,13 +196,14 @@ def test_a_step_sums_mono_vifis_terms_and_trains_all_but_the_interpolator(
 
 
 def test_training_lowers_the_loss_of_a_batch(world_paths, vfi_file, tmp_path):
-    """Measured (seed 0, one thread): the last three of ten steps at 0.86 of the first three."""
+    """Measured (seed 0, one thread, a batch of 2): the last three of ten steps at 0.86 of the
+    first three (a batch of 4: 0.86 too)."""
     torch.manual_seed(0)
     config = _config(
         world_paths, vfi_file, tmp_path, "vifi.affine=false", preset="monovifi_hybrid_tiny"
     )
     task = MonoViFiTask(config_to_dict(config)).train()
-    batch = _batch(config, size=4)
+    batch = _batch(config, size=2)
     optimizer = torch.optim.Adam([p for p in task.parameters() if p.requires_grad], lr=1e-3)
     losses = []
     for _ in range(10):
@@ -307,7 +308,7 @@ def test_a_run_stopped_after_an_epoch_resumes_as_if_it_had_never_stopped(
     """The affine views draw from Python's generator, the colour augmentation from torch's: a
     resume restores both. The stop: a copy of the run as it stood after epoch 0 (its
     ``last.ckpt`` that epoch's checkpoint, the later ones never written)."""
-    overrides = ["optim.epochs=2", "data.val_split="]
+    overrides = ["optim.epochs=2", "data.val_split=", "trainer.limit_train_batches=3"]
     whole = train(_config(world_paths, vfi_file, tmp_path / "whole", *overrides))
     stopped = shutil.copytree(whole, tmp_path / "stopped/run")
     checkpoints = stopped / "checkpoints"
