@@ -7,8 +7,8 @@ CPU): abs rel 0.486 -> 0.222, a1 0.265 -> 0.735 (seeds 1 and 2: 0.198 and 0.238)
 PyTorch's initialisation the same run ends at 0.249 / 0.592 and six epochs at 5e-4 at 0.229 /
 0.626; eight epochs at 1e-3 from there once settled on a degenerate disparity whose loss fell
 while the depth stayed at the untrained level (abs rel 0.513), depending on float rounding. The tiny hybrid
-(ALIGN concat, 5 epochs at 1e-3, its heads at ``INITIAL_DISPARITY`` too: from a zero bias it
-stayed at 0.487 on this seed) goes 0.488 -> 0.192, a1 0.746.
+(ALIGN concat, 3 epochs at 1e-3, its heads at ``INITIAL_DISPARITY`` too: from a zero bias it
+stayed at 0.487 on this seed) goes 0.489 -> 0.213, a1 0.740 (5 epochs: 0.192, a1 0.746).
 
 ManyDepth w/ Hybrid-depth (tiny) then trains from that run as its teacher (the reference's
 ``--mono_weights_folder``), on the stereo pair and the previous and next frames (M+S): from
@@ -28,8 +28,9 @@ trained for one epoch, and trains one epoch monocular, at 5e-5. Monocular traini
 drifts away from a stereo start: plain Monodepth2 M fine-tuning of an M+S hybrid run (abs rel
 0.228) ends at 0.593 (1e-4) or 0.417 (2e-5) after 54 steps, the side facades pushed far.
 Mono-ViFI's single-frame path drifts there too and its fused path, from its untrained fusion,
-learns to the same place: measured (one thread) in one epoch (27 steps) fused abs rel 0.423 ->
-0.340 (x0.80), a1 +0.13, the single-frame path 0.192 -> 0.331 (at 1e-4: fused 0.353, single
+learns to the same place: measured (one thread) in one epoch (27 steps) fused abs rel 0.430 ->
+0.353 (x0.82), a1 +0.09, the single-frame path 0.213 -> 0.334; from the 5-epoch hybrid run
+(0.192) fused 0.423 -> 0.340 (x0.80), a1 +0.13, single 0.331 (at 1e-4: fused 0.353, single
 0.366); in two epochs, four runs: fused 0.42-0.46 -> 0.34-0.36 (x0.73-0.85), a1 +0.06 to +0.12,
 single 0.34-0.35, and without the consistency terms the paths ended 0.12 apart (fused 0.77,
 single 0.65).
@@ -142,7 +143,7 @@ def hybrid_run(world) -> tuple[dict, Path]:
         "hybrid_tiny",
         "hybrid_tiny",
         "data.frame_ids=[0]",
-        "optim.epochs=5",
+        "optim.epochs=3",
         "model.depth_args={align: concat}",
     )
 

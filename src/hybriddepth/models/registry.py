@@ -207,6 +207,6 @@ def without_random_init() -> Iterator[None]:
     whose every parameter and persistent buffer a file replaces next, as ``load_state`` checks.
     What constructors compute otherwise (non-persistent buffers such as a tokenised template or
     a causal mask, ``torch.randn``) is computed as always. A full-size hybrid net builds in
-    about 1.3 s instead of 3.4 s on one CPU core."""
+    about 1.3 s instead of 2.7 s on one CPU core."""
     with _SkipRandomFills():
         yield
