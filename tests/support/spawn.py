@@ -3,7 +3,11 @@
 The DDP runs of the tests fork (``ddp_fork``: the processes inherit the test's interpreter and
 start in about a second, where spawned ones import torch, Lightning and the models anew, 15 to
 35 s here). What spawning adds is that the trainer, the task and the data module are pickled to
-the new interpreters; ``caught_spawn`` checks exactly that for any run.
+the new interpreters; ``caught_spawn`` pickles what the first launch of a run would send (a
+validation before training where the run has held-out data, else the training; the same
+trainer, task and data either way) with plain pickle and back. multiprocessing's own pickler
+also shares tensors rather than copying them, and refuses a non-leaf tensor that requires a
+gradient, which plain pickle copies; the tasks hold none between steps.
 """
 
 from __future__ import annotations

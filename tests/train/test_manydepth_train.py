@@ -173,13 +173,16 @@ def test_bad_multi_frame_configs_are_refused(world_paths):
         load_config("manydepth_tiny", ["multi.freeze_epochs=3"])
 
 
-@pytest.mark.parametrize("strategy", ["ddp", "ddp_spawn", "ddp_fork", "auto"])
+@pytest.mark.parametrize(
+    "devices, strategy", [(2, "ddp"), (2, "ddp_spawn"), (2, "ddp_fork"), (2, "auto"), (1, "ddp")]
+)
 def test_plain_ddp_is_refused_before_training_when_the_teacher_will_freeze(
-    world_paths, tmp_path, capsys, monkeypatch, strategy
+    world_paths, tmp_path, capsys, monkeypatch, devices, strategy
 ):
     from support.spawn import no_launch
 
-    overrides = ["trainer.devices=2", f"trainer.strategy={strategy}", "multi.freeze_epoch=1"]
+    overrides = [f"trainer.devices={devices}", f"trainer.strategy={strategy}"]
+    overrides.append("multi.freeze_epoch=1")
     args = ["train", "--config", "manydepth_tiny", *world_paths, f"run_dir={tmp_path / 'run'}"]
     with no_launch(monkeypatch):  # refused before DDP starts its processes
         assert main([*args, "optim.epochs=2", *overrides]) == 2
@@ -192,7 +195,7 @@ def test_plain_ddp_is_refused_before_training_when_the_teacher_will_freeze(
     [
         (2, "ddp_find_unused_parameters_true", 1),  # DDP that lets parameters go unused
         (2, "ddp", 2),  # the run ends before the freeze
-        (1, "auto", 1),  # one process
+        (1, "auto", 1),  # one process, no DDP
     ],
 )
 def test_runs_plain_ddp_cannot_break_are_not_refused(

@@ -130,7 +130,9 @@ def _start_and_signal(args: list[str], run: Path, signum: int) -> tuple[int, str
     """Runs ``hybrid-depth`` with ``args`` as a process of its own, forked from this one (so it
     starts at once, its imports done), and sends it ``signum`` once its first epoch is
     checkpointed (its ``last.ckpt`` is written after ``epoch00.ckpt``). Returns its exit code
-    (minus the signal's number where the signal ended it) and what it wrote to stderr."""
+    (minus the signal's number where the signal ended it) and what it wrote to stderr. Forking
+    a process that has trained is safe here: the tests' torch runs one thread (conftest), so
+    no OpenMP pool is inherited half-way; pytest-timeout would end a hang."""
     err = run.parent / f"{run.name}.stderr"
     process = multiprocessing.get_context("fork").Process(
         target=_main_writing_stderr_to, args=(args, err)
@@ -255,14 +257,14 @@ def _spawn_run(kind: str, world, world_paths, tmp_path):
     from hybriddepth.train.coarse import train_coarse
     from hybriddepth.train.vfi import train_vfi
 
-    spawn = ["trainer.devices=2", "trainer.strategy=ddp_spawn", f"run_dir={tmp_path / 'run'}"]
+    # plain DDP is refused before the launch where a ManyDepth teacher will freeze
+    strategy = "ddp_spawn_find_unused_parameters_true" if "manydepth" in kind else "ddp_spawn"
+    spawn = ["trainer.devices=2", f"trainer.strategy={strategy}", f"run_dir={tmp_path / 'run'}"]
     if kind == "coarse_tiny":
         paths = [f"data.root={world / 'tusimple'}"]
         return train_coarse, load_config(kind, [*paths, *spawn], CoarseConfig)
     if kind == "vfi_tiny":
         return train_vfi, load_config(kind, [*world_paths, *spawn], VFIConfig)
-    if kind == "manydepth_hybrid_tiny":  # plain DDP is refused before launching it (freezing)
-        spawn[1] = "trainer.strategy=ddp_spawn_find_unused_parameters_true"
     if kind == "monovifi_hybrid_tiny":
         vfi = tmp_path / "vfi_net.safetensors"
         save_network(

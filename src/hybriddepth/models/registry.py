@@ -172,17 +172,12 @@ def list_vfi_nets() -> list[str]:
     return list_nets("vfi")
 
 
-# The random fills initialisers draw weights with: torch's ``nn.init`` functions (a mode sees
-# them, not the fills they call) and the tensors' own (timm and others call those directly).
+# The random fills initialisers draw weights with: the ``nn.init`` functions that hand
+# themselves to a torch function mode (which then never sees the fills they call), and the
+# tensors' own fills, which the other initialisers (torch's, timm's) call.
 _RANDOM_FILLS = frozenset(
     [
-        *(
-            getattr(torch.nn.init, name)
-            for name in (
-                "uniform_", "normal_", "trunc_normal_", "xavier_uniform_", "xavier_normal_",
-                "kaiming_uniform_", "kaiming_normal_", "orthogonal_", "sparse_",
-            )
-        ),
+        *(getattr(torch.nn.init, name) for name in ("uniform_", "normal_", "kaiming_uniform_")),
         *(
             getattr(torch.Tensor, name)
             for name in (

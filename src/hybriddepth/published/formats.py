@@ -342,7 +342,8 @@ def read_authors(folder: Path) -> Imported:
 
 def read_authors_stage1(path: Path) -> tuple[ImportedNet, dict[str, str], Any]:
     """The authors' ``stage1.ckpt`` on the ``coarse_authors`` preset's net, its encoder and text
-    tower loaded (the parts a stage-1 file holds); also what was dropped, and the preset."""
+    tower loaded (the parts a stage-1 file holds); also what was dropped, and the preset. The
+    rest of the net is left as allocated, not initialised: use its ``stage1_modules()`` only."""
     from hybriddepth.config import CoarseConfig, load_config
 
     config = load_config("coarse_authors", kind=CoarseConfig)

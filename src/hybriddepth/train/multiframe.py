@@ -151,7 +151,6 @@ class MultiFrameDepthTask(SelfSupervisedDepthTask):
         strategy = trainer.strategy
         if (
             isinstance(strategy, DDPStrategy)
-            and trainer.world_size > 1
             and not strategy._ddp_kwargs.get("find_unused_parameters", False)  # no public getter
             and freeze < trainer.max_epochs
         ):

@@ -11,6 +11,7 @@ import open_clip
 import torch
 import torch.nn.functional as F
 from open_clip.modified_resnet import ModifiedResNet
+from open_clip.transformer import Attention, ResidualAttentionBlock
 from torch import nn
 
 from hybriddepth.errors import ConfigError, check_choice
@@ -379,10 +380,9 @@ def _tokenizer(context_length: int) -> open_clip.SimpleTokenizer:
 
 def _shares_prefixes(transformer: nn.Module) -> bool:
     """Whether ``_block_after_prefix`` computes what ``transformer``'s blocks do: open_clip's
-    plain pre-norm blocks with fused-projection attention and nothing else in them (other
-    towers take the whole prompts through the transformer)."""
-    from open_clip.transformer import Attention, ResidualAttentionBlock
-
+    plain pre-norm blocks with fused-projection attention and nothing else in them, in eval
+    mode (other towers, or a shared transformer put in training, take the whole prompts
+    through the transformer)."""
     blocks = getattr(transformer, "resblocks", None)
     if blocks is None or getattr(transformer, "grad_checkpointing", False):
         return False
@@ -391,6 +391,7 @@ def _shares_prefixes(transformer: nn.Module) -> bool:
         if not (
             type(block) is ResidualAttentionBlock
             and type(attn) is Attention
+            and not block.training
             and not hasattr(block, "ln_1_kv")
             and attn.in_proj_weight is not None
             and attn.logit_scale is None
@@ -416,7 +417,8 @@ def _block_after_prefix(
         )
 
     def attend(q, k, v, rows: slice) -> torch.Tensor:
-        m = mask[rows, : k.shape[2]].to(q.dtype)
+        m = mask[rows, : k.shape[2]]
+        m = m if m.dtype == torch.bool else m.to(q.dtype)  # as open_clip's block passes it
         x = F.scaled_dot_product_attention(q, k, v, attn_mask=m, scale=attn.scale)
         return block.ls_1(attn.out_proj(x.transpose(1, 2).flatten(2)))
 
