@@ -153,3 +153,32 @@ def test_a_g_cached_under_autocast_is_not_reused_outside_it(dtype):
         with torch.autocast("cpu", dtype=dtype):
             net.prompts()
         assert net.prompts().dtype == torch.float32
+
+
+def test_computed_once_shares_one_g_within_and_none_after():
+    """A step that runs the net on several images (Mono-ViFI's) shares one g within the block;
+    leaving it, even by an exception, drops that g, so the next step's forward computes its own
+    from the updated tokens and frees nothing twice."""
+    net = create_depth_net("hybrid_tiny").train()
+    prompts = net.prompts
+    optimizer = torch.optim.AdamW(net.parameters(), lr=1e-2)
+    with prompts.computed_once():
+        g = prompts()
+        with prompts.computed_once():  # nested: the outer block's g
+            assert prompts() is g
+        assert prompts() is g and g.requires_grad
+        loss = _loss(net, _images(seed=1)) + _loss(net, _images(seed=2))
+    loss.backward()
+    optimizer.step()
+    after = prompts()
+    assert after is not g
+    with prompts.computed_once():  # the next step's block: its own g
+        assert prompts() is not g
+    torch.testing.assert_close(after.detach(), _fresh_g(net), atol=1e-6, rtol=0)
+    assert not torch.allclose(after.detach(), g.detach(), atol=1e-6)
+    with pytest.raises(RuntimeError, match="stop"), prompts.computed_once():
+        inside = prompts()
+        raise RuntimeError("stop")
+    with prompts.computed_once():
+        assert prompts() is not inside
+    _loss(net, _images(seed=3)).backward()  # a graph of its own, not the block's freed one

@@ -4,6 +4,7 @@ evaluation of its multi-frame depth with both neighbours, on the tiny world."""
 from __future__ import annotations
 
 import csv
+import random
 import shutil
 from pathlib import Path
 
@@ -193,6 +194,45 @@ def test_a_step_sums_mono_vifis_terms_and_trains_all_but_the_interpolator(
             assert p.grad is not None and p.grad.abs().sum() > 0, name
     assert all(p.grad is None for p in task.vfi.parameters())
     assert all(torch.equal(v, vfi_before[k]) for k, v in task.vfi.state_dict().items())
+
+
+def test_a_hybrid_step_runs_one_text_pass_with_the_gradients_of_one_per_encode(
+    world_paths, vfi_file, tmp_path
+):
+    """Five frames and three views share one g: the loss and every gradient (float64) equal
+    those of the step with a text pass per encode, which ran eight."""
+    config = _config(world_paths, vfi_file, tmp_path, preset="monovifi_hybrid_tiny")
+    torch.manual_seed(0)
+    task = MonoViFiTask(config_to_dict(config)).train().double()
+    batch = torch.utils._pytree.tree_map(
+        lambda v: v.double() if torch.is_tensor(v) and v.is_floating_point() else v,
+        _batch(config, size=1),
+    )
+    text = task.depth_net.hybrid.prompts.text
+    passes, encode = [], text.encode_with_tokens
+
+    def counted(*args, **kwargs):
+        passes.append(1)
+        return encode(*args, **kwargs)
+
+    text.encode_with_tokens = counted
+    results = {}
+    for name, step in (("shared", task.compute_losses), ("one per encode", task._losses)):
+        passes.clear()
+        task.zero_grad()
+        random.seed(3)  # the affine views
+        torch.manual_seed(3)  # the automask's tie-breaking noise
+        loss = step(batch)[0]["loss"]
+        loss.backward()
+        grads = {n: p.grad.clone() for n, p in task.named_parameters() if p.grad is not None}
+        results[name] = loss.detach(), grads, len(passes)
+    (loss, grads, count), (their_loss, their_grads, their_count) = results.values()
+    assert (count, their_count) == (1, 8)
+    assert loss.dtype == torch.float64
+    torch.testing.assert_close(loss, their_loss, atol=1e-12, rtol=1e-10)
+    assert grads.keys() == their_grads.keys() and "depth_net.hybrid.prompts.tokens" in grads
+    for name, grad in grads.items():
+        torch.testing.assert_close(grad, their_grads[name], atol=1e-12, rtol=1e-8, msg=name)
 
 
 def test_training_lowers_the_loss_of_a_batch(world_paths, vfi_file, tmp_path):

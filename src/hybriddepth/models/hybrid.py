@@ -31,7 +31,8 @@ from __future__ import annotations
 
 import inspect
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, fields
 from functools import partial
 
@@ -82,7 +83,10 @@ class DepthPrompts(nn.Module):
     is cached while the tokens and the text tower stay as they are (their in-place version
     counters, moved by loads and by in-place edits), on the same device, dtype and autocast
     state; any training forward drops the cache, since the step after it may change the tokens
-    without moving their counters (fused optimisers do).
+    without moving their counters (fused optimisers do). Within ``computed_once()`` every call
+    returns the first's g, graph and all: a step that runs the net on several images (Mono-ViFI
+    encodes five frames and three views) pays for one text pass, and the uses' gradients add up
+    through it as they would through passes of their own.
     """
 
     def __init__(self, text: TextTower, num_tokens: int = 256, template: str = TEMPLATE):
@@ -97,8 +101,29 @@ class DepthPrompts(nn.Module):
         )  # N(0, 0.02), as the paper
         self._cache: Tensor | None = None
         self._cache_key: tuple | None = None
+        self._sharing, self._shared = False, None
+
+    @contextmanager
+    def computed_once(self) -> Iterator[None]:
+        """Within: one g for every call (see the class), dropped on leaving. The tokens and the
+        text tower must not change within (an optimiser step belongs after it)."""
+        if self._sharing:  # nested: the outer block's g
+            yield
+            return
+        self._sharing = True
+        try:
+            yield
+        finally:
+            self._sharing, self._shared = False, None
 
     def forward(self) -> Tensor:
+        if self._sharing:
+            if self._shared is None:
+                self._shared = self._forward()
+            return self._shared
+        return self._forward()
+
+    def _forward(self) -> Tensor:
         if torch.is_grad_enabled():
             self._cache = self._cache_key = None
             return self._encode()

@@ -17,6 +17,7 @@ middle frame to its neighbours and their merge mask (``IFRNet.flows``).
 from __future__ import annotations
 
 import abc
+import contextlib
 import copy
 from collections.abc import Sequence
 
@@ -70,6 +71,11 @@ class MonoViFiNet(nn.Module, abc.ABC):
     def forward(self, images: Tensor) -> dict[int, Tensor]:
         images = network_input(images, self.input_multiple, type(self).__name__)
         return self.decode(self.single_frame_decoder, self.encode(images), images.shape[-2:])
+
+    def sharing_prompts(self) -> contextlib.AbstractContextManager:
+        """A block within which the encoder's text pass, if it has one, runs once for every
+        ``encode`` and forward (``DepthPrompts.computed_once``): a training step's."""
+        return contextlib.nullcontext()
 
     def fused(
         self,
@@ -142,6 +148,9 @@ class MonoViFiHybrid(MonoViFiNet):
     def encode(self, images: Tensor) -> list[Tensor]:
         hybrid = self.hybrid
         return aligned_levels(hybrid.align_mode, hybrid.encoder(images), hybrid.align_weight())
+
+    def sharing_prompts(self) -> contextlib.AbstractContextManager:
+        return self.hybrid.prompts.computed_once()
 
     def decode(self, decoder: nn.Module, levels: list[Tensor], size: tuple[int, int]):
         return decoder(levels, size)

@@ -157,6 +157,10 @@ class MonoViFiTask(SelfSupervisedDepthTask):
         )
 
     def compute_losses(self, batch: dict[str, Any]) -> tuple[dict[str, Any], dict[int, Tensor]]:
+        with self.depth_net.sharing_prompts():  # one text pass for the step's eight encodes
+            return self._losses(batch)
+
+    def _losses(self, batch: dict[str, Any]) -> tuple[dict[str, Any], dict[int, Tensor]]:
         color, color_aug = batch["color"][0], batch["color_aug"][0]
         before, frame, after = (color[:, FRAMES.index(i)] for i in (-1, 0, 1))
         aug_before, aug_frame, aug_after = (color_aug[:, FRAMES.index(i)] for i in (-1, 0, 1))
