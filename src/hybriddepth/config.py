@@ -122,6 +122,8 @@ class TrainerConfig:
     max_steps: int = -1  # stop after this many optimiser steps (-1: run all epochs)
     limit_train_batches: float | int = 1.0  # fraction (float) or number (int) of batches per epoch
     limit_val_batches: float | int = 1.0
+    # validate after every N-th epoch (metrics.json's "trained" is the last validation's)
+    check_val_every_n_epoch: int = 1
     log_every_n_steps: int = 50
     image_log_every_n_steps: int = 250  # TensorBoard image panels
     progress_bar: bool = True

@@ -188,15 +188,16 @@ config_case(
     r"initial_disparity=1: give a number in \(0, 1\)",
 )(lambda tmp, env: task("tiny", "model.depth_args={initial_disparity: 1}"))
 
-config_case(
-    "max-nonfinite-steps-0",
-    ConfigError,
-    r"trainer\.max_nonfinite_steps=0: give 1 or more",
-)(
-    lambda tmp, env: make_trainer(
-        load_config("tiny", ["trainer.max_nonfinite_steps=0", f"run_dir={tmp}/run"]), []
+for key, value in (("max_nonfinite_steps", 0), ("check_val_every_n_epoch", 0)):
+    config_case(
+        f"{key.replace('_', '-')}-{value}",
+        ConfigError,
+        rf"trainer\.{key}={value}: give 1 or more",
+    )(
+        lambda tmp, env, key=key, value=value: make_trainer(
+            load_config("tiny", [f"trainer.{key}={value}", f"run_dir={tmp}/run"]), []
+        )
     )
-)
 
 config_case(
     "static-camera-prob-2",

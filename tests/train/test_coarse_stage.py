@@ -3,6 +3,7 @@ into the fine stage, the switches, bad configs, the CLI."""
 
 from __future__ import annotations
 
+import csv
 import json
 from pathlib import Path
 
@@ -47,9 +48,11 @@ def _fine_paths(world: Path) -> list[str]:
 
 @pytest.fixture(scope="module")
 def stage1(world, tmp_path_factory) -> Path:
-    """A short coarse run: 12 epochs on the tiny world's 12 training images."""
+    """A short coarse run: 12 epochs on the tiny world's 12 training images, validated before
+    and after them (``trainer.check_val_every_n_epoch``)."""
     run_dir = tmp_path_factory.mktemp("coarse") / "run"
-    train_coarse(_coarse(world, run_dir, "optim.epochs=12", "optim.lr_step_epochs=12"))
+    epochs = ["optim.epochs=12", "optim.lr_step_epochs=12", "trainer.check_val_every_n_epoch=12"]
+    train_coarse(_coarse(world, run_dir, *epochs))
     return run_dir
 
 
@@ -59,10 +62,13 @@ def test_a_short_coarse_run_ranks_held_out_lanes_well_above_chance(stage1, capsy
     print(
         f"held-out ordinal accuracy {before['ordinal_accuracy']:.3f} -> {after['ordinal_accuracy']:.3f}"
     )
-    # measured: 0.587 -> 0.896, 12 epochs, about 10 s
+    # measured: 0.577 -> 0.910, 12 epochs, about 10 s (validated after every epoch: 0.911)
     assert after["ordinal_accuracy"] > 0.85
     assert after["ordinal_accuracy"] > before["ordinal_accuracy"] + 0.15
     assert after["spearman"] > 0.8
+    with open(stage1 / "csv/version_0/metrics.csv") as f:  # validated before and after alone
+        rows = [r for r in csv.DictReader(f) if r["val/ordinal_accuracy"]]
+    assert [(r["epoch"], r["step"]) for r in rows] == [("0", "0"), ("11", "35")]
     contents = json.loads((stage1 / "stage1.json").read_text())
     assert contents["metrics"]["ordinal_accuracy"] == pytest.approx(after["ordinal_accuracy"])
     assert contents["depth_net"] == "hybrid_tiny" and contents["trained"] == ["encoder"]

@@ -3,6 +3,7 @@ stereo, evaluation, the demo in a reduced form."""
 
 import json
 import re
+import warnings
 
 import pytest
 import torch
@@ -143,6 +144,26 @@ def test_bad_training_configs_are_refused(world_paths):
         SelfSupervisedDepthTask(_config(world_paths, "data.frame_ids=[0]"))
     with pytest.raises(ConfigError, match=r"optim\.optimizer='sgd'"):
         SelfSupervisedDepthTask(_config(world_paths, "optim.optimizer=sgd"))
+
+
+@pytest.mark.parametrize("epochs, every, warns", [(4, 2, False), (5, 2, True), (3, 1, False)])
+def test_validating_every_n_epochs_warns_when_the_last_epoch_goes_unvalidated(
+    tmp_path, epochs, every, warns
+):
+    from hybriddepth.train.run import make_trainer
+
+    overrides = [f"optim.epochs={epochs}", f"trainer.check_val_every_n_epoch={every}"]
+    config = load_config("tiny", [*overrides, f"run_dir={tmp_path}"])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        trainer = make_trainer(config, [])
+    assert trainer.check_val_every_n_epoch == every
+    said = [str(w.message) for w in caught if "check_val_every_n_epoch" in str(w.message)]
+    assert said == (
+        ["trainer.check_val_every_n_epoch=2 does not divide optim.epochs=5: the last validation "
+         "(metrics.json's trained) is after epoch 4, not of the final weights"]
+        if warns else []
+    )  # fmt: skip
 
 
 def _config(world_paths: list[str], *overrides: str) -> dict:

@@ -12,6 +12,7 @@ import shutil
 import subprocess
 import sys
 import time
+import warnings
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -278,8 +279,17 @@ def make_trainer(config: RunConfig | CoarseConfig, callbacks: list[Callback]) ->
     with the random state in every checkpoint, non-finite steps skipped and a checkpoint on
     SIGTERM (``hybriddepth.train.faults``)."""
     run_dir, t = config.directory, config.trainer
-    if t.max_nonfinite_steps < 1:
-        raise ConfigError(f"trainer.max_nonfinite_steps={t.max_nonfinite_steps}: give 1 or more")
+    for key in ("max_nonfinite_steps", "check_val_every_n_epoch"):
+        if getattr(t, key) < 1:
+            raise ConfigError(f"trainer.{key}={getattr(t, key)}: give 1 or more")
+    if config.optim.epochs % t.check_val_every_n_epoch:
+        last = config.optim.epochs - config.optim.epochs % t.check_val_every_n_epoch
+        warnings.warn(
+            f"trainer.check_val_every_n_epoch={t.check_val_every_n_epoch} does not divide "
+            f"optim.epochs={config.optim.epochs}: the last validation (metrics.json's trained) "
+            f"is after epoch {last}, not of the final weights",
+            stacklevel=2,
+        )
     if not t.gradient_clip_val >= 0 or t.gradient_clip_algorithm not in ("norm", "value"):
         raise ConfigError(
             f"trainer.gradient_clip_val={t.gradient_clip_val}, trainer.gradient_clip_algorithm="
@@ -305,6 +315,7 @@ def _trainer(config: RunConfig | CoarseConfig, callbacks: list[Callback], checkp
         precision=t.precision,
         limit_train_batches=t.limit_train_batches,
         limit_val_batches=t.limit_val_batches,
+        check_val_every_n_epoch=t.check_val_every_n_epoch,
         log_every_n_steps=t.log_every_n_steps,
         gradient_clip_val=t.gradient_clip_val or None,
         gradient_clip_algorithm=t.gradient_clip_algorithm,
