@@ -8,7 +8,7 @@ PyTorch's initialisation the same run ends at 0.249 / 0.592 and six epochs at 5e
 0.626; eight epochs at 1e-3 from there once settled on a degenerate disparity whose loss fell
 while the depth stayed at the untrained level (abs rel 0.513), depending on float rounding. The tiny hybrid
 (ALIGN concat, 3 epochs at 1e-3, its heads at ``INITIAL_DISPARITY`` too: from a zero bias it
-stayed at 0.487 on this seed) goes 0.489 -> 0.213, a1 0.740 (5 epochs: 0.192, a1 0.746).
+stayed at 0.487 on this seed) goes 0.483 -> 0.213, a1 0.267 -> 0.740 (5 epochs: 0.192, a1 0.746).
 
 ManyDepth w/ Hybrid-depth (tiny) then trains from that run as its teacher (the reference's
 ``--mono_weights_folder``), on the stereo pair and the previous and next frames (M+S): from
