@@ -146,9 +146,18 @@ def test_bad_training_configs_are_refused(world_paths):
         SelfSupervisedDepthTask(_config(world_paths, "optim.optimizer=sgd"))
 
 
-@pytest.mark.parametrize("epochs, every, warns", [(4, 2, False), (5, 2, True), (3, 1, False)])
+@pytest.mark.parametrize(
+    "epochs, every, warning",
+    [
+        (4, 2, None),
+        (3, 1, None),
+        (5, 2, "the last validation in training (metrics.json's trained) is after epoch 4, not "
+         "of the final weights"),
+        (3, 8, "the last validation in training (metrics.json's trained) never runs"),
+    ],
+)  # fmt: skip
 def test_validating_every_n_epochs_warns_when_the_last_epoch_goes_unvalidated(
-    tmp_path, epochs, every, warns
+    tmp_path, epochs, every, warning
 ):
     from hybriddepth.train.run import make_trainer
 
@@ -159,11 +168,8 @@ def test_validating_every_n_epochs_warns_when_the_last_epoch_goes_unvalidated(
         trainer = make_trainer(config, [])
     assert trainer.check_val_every_n_epoch == every
     said = [str(w.message) for w in caught if "check_val_every_n_epoch" in str(w.message)]
-    assert said == (
-        ["trainer.check_val_every_n_epoch=2 does not divide optim.epochs=5: the last validation "
-         "(metrics.json's trained) is after epoch 4, not of the final weights"]
-        if warns else []
-    )  # fmt: skip
+    start = f"trainer.check_val_every_n_epoch={every} does not divide optim.epochs={epochs}: "
+    assert said == ([start + warning] if warning else [])
 
 
 def _config(world_paths: list[str], *overrides: str) -> dict:

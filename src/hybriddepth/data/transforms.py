@@ -1,7 +1,7 @@
 """Photometric augmentation shared by the datasets: Monodepth2's colour jitter.
 
 The hue step is ours: torchvision's tensor ``adjust_hue`` to the bit (the same HSV arithmetic),
-about 2.5x faster on CPU. Its HSV -> RGB picks each channel from (v, q, p, t) by the hue's sector
+about 3x faster on CPU (2.8x for a sample's whole jitter). Its HSV -> RGB picks each channel from (v, q, p, t) by the hue's sector
 with a gather, where torchvision sums the six sectors' candidates times a one-hot mask, and its
 RGB -> HSV selects the hue's branch where torchvision adds the three branches masked. It is most
 of the jitter's cost, paid per scale of every augmented sample in the data loader.
@@ -40,8 +40,8 @@ class ColorAugmentation:
         return cls(tuple(order.tolist()), tuple(factors))
 
     def __call__(self, images: torch.Tensor) -> torch.Tensor:
-        """Jitters (..., 3, H, W) float images in [0, 1]; the result is contiguous (the hue
-        adjustment leaves it channels-last, as the un-jittered frames are not)."""
+        """Jitters (..., 3, H, W) float images in [0, 1]; the result is contiguous, as the
+        un-jittered frames are (whatever layout the input had)."""
         adjust = (TF.adjust_brightness, TF.adjust_contrast, TF.adjust_saturation, adjust_hue)
         for op in self.order:
             images = adjust[op](images, self.factors[op])

@@ -282,12 +282,13 @@ def make_trainer(config: RunConfig | CoarseConfig, callbacks: list[Callback]) ->
     for key in ("max_nonfinite_steps", "check_val_every_n_epoch"):
         if getattr(t, key) < 1:
             raise ConfigError(f"trainer.{key}={getattr(t, key)}: give 1 or more")
-    if config.optim.epochs % t.check_val_every_n_epoch:
-        last = config.optim.epochs - config.optim.epochs % t.check_val_every_n_epoch
+    every, epochs = t.check_val_every_n_epoch, config.optim.epochs
+    if epochs % every:
+        last = epochs - epochs % every
+        what = f"is after epoch {last}, not of the final weights" if last else "never runs"
         warnings.warn(
-            f"trainer.check_val_every_n_epoch={t.check_val_every_n_epoch} does not divide "
-            f"optim.epochs={config.optim.epochs}: the last validation (metrics.json's trained) "
-            f"is after epoch {last}, not of the final weights",
+            f"trainer.check_val_every_n_epoch={every} does not divide optim.epochs={epochs}: "
+            f"the last validation in training (metrics.json's trained) {what}",
             stacklevel=2,
         )
     if not t.gradient_clip_val >= 0 or t.gradient_clip_algorithm not in ("norm", "value"):
