@@ -54,20 +54,29 @@ def test_every_shape_and_memory_layout_gives_torchvision_s_result(shape, layout)
     if layout == "channels_last":
         images = images.movedim(-3, -1).contiguous().movedim(-1, -3)
     elif layout == "sliced":
-        images = torch.rand((*shape[:-1], 2 * shape[-1]))[..., ::2]
+        images = torch.rand(
+            (*shape[:-1], 2 * shape[-1]), generator=torch.Generator().manual_seed(4)
+        )
+        images = images[..., ::2]
     assert not images.is_contiguous() or layout == "contiguous"
     found = adjust_hue(images, 0.07)
     assert found.shape == images.shape
     assert torch.equal(found, TF.adjust_hue(images, 0.07))
 
 
-def test_double_precision_images_stay_double_and_match() -> None:
-    images = torch.rand(3, 6, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float16, torch.bfloat16])
+def test_other_float_dtypes_are_computed_in_float32_and_returned_as_they_came(dtype) -> None:
+    """As torchvision: to float32, adjusted, back to the images' dtype."""
+    images = torch.rand(3, 6, 6, generator=torch.Generator().manual_seed(2)).to(dtype)
     found = adjust_hue(images, -0.03)
-    assert found.dtype == torch.float64
-    torch.testing.assert_close(
-        found, TF.adjust_hue(images.float(), -0.03).double(), atol=1e-6, rtol=0
-    )
+    assert found.dtype == dtype
+    assert torch.equal(found, TF.adjust_hue(images, -0.03))
+
+
+@pytest.mark.parametrize("dtype", [torch.uint8, torch.int64, torch.bool])
+def test_integer_images_are_refused(dtype) -> None:
+    with pytest.raises(TypeError, match="floating-point images"):
+        adjust_hue(torch.ones(3, 2, 2, dtype=dtype), 0.1)
 
 
 @pytest.mark.parametrize("factor", [-0.51, 0.5000001, float("nan"), float("inf")])

@@ -182,3 +182,21 @@ def test_computed_once_shares_one_g_within_and_none_after():
     with prompts.computed_once():
         assert prompts() is not inside
     _loss(net, _images(seed=3)).backward()  # a graph of its own, not the block's freed one
+
+
+def test_computed_once_keeps_one_g_per_autograd_and_autocast_mode():
+    """A first call without autograd (or under autocast) must not hand its g to a later call
+    that trains: the tokens would silently get no gradient."""
+    net = create_depth_net("hybrid_tiny").train()
+    prompts = net.prompts
+    with prompts.computed_once():
+        with torch.no_grad():
+            frozen = prompts()
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low = prompts()
+        g = prompts()
+        assert not frozen.requires_grad and g.requires_grad and g is not frozen
+        assert low.dtype == torch.bfloat16 and g.dtype == torch.float32
+        assert prompts() is g and torch.no_grad()(prompts)() is frozen
+    g.sum().backward()
+    assert prompts.tokens.grad is not None and prompts.tokens.grad.abs().sum() > 0

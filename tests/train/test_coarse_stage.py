@@ -69,6 +69,8 @@ def test_a_short_coarse_run_ranks_held_out_lanes_well_above_chance(stage1, capsy
     with open(stage1 / "csv/version_0/metrics.csv") as f:  # validated before and after alone
         rows = [r for r in csv.DictReader(f) if r["val/ordinal_accuracy"]]
     assert [(r["epoch"], r["step"]) for r in rows] == [("0", "0"), ("11", "35")]
+    kept = sorted(p.name for p in (stage1 / "checkpoints").glob("*.ckpt"))
+    assert kept == [f"epoch{e:02d}.ckpt" for e in range(12)] + ["last.ckpt"]  # validated or not
     contents = json.loads((stage1 / "stage1.json").read_text())
     assert contents["metrics"]["ordinal_accuracy"] == pytest.approx(after["ordinal_accuracy"])
     assert contents["depth_net"] == "hybrid_tiny" and contents["trained"] == ["encoder"]

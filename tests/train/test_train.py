@@ -146,22 +146,25 @@ def test_bad_training_configs_are_refused(world_paths):
         SelfSupervisedDepthTask(_config(world_paths, "optim.optimizer=sgd"))
 
 
+_LAST = "the last validation in training (metrics.json's trained) "
+
+
 @pytest.mark.parametrize(
-    "epochs, every, warning",
+    "epochs, every, more, warning",
     [
-        (4, 2, None),
-        (3, 1, None),
-        (5, 2, "the last validation in training (metrics.json's trained) is after epoch 4, not "
-         "of the final weights"),
-        (3, 8, "the last validation in training (metrics.json's trained) never runs"),
+        (4, 2, [], None),
+        (3, 1, [], None),
+        (5, 2, [], _LAST + "is of epoch03.ckpt, not the final weights"),
+        (3, 8, [], _LAST + "never runs"),
+        (5, 2, ["trainer.max_steps=7"], None),  # where max_steps ends the run, nothing is known
     ],
-)  # fmt: skip
+)
 def test_validating_every_n_epochs_warns_when_the_last_epoch_goes_unvalidated(
-    tmp_path, epochs, every, warning
+    tmp_path, epochs, every, more, warning
 ):
     from hybriddepth.train.run import make_trainer
 
-    overrides = [f"optim.epochs={epochs}", f"trainer.check_val_every_n_epoch={every}"]
+    overrides = [f"optim.epochs={epochs}", f"trainer.check_val_every_n_epoch={every}", *more]
     config = load_config("tiny", [*overrides, f"run_dir={tmp_path}"])
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

@@ -9,6 +9,7 @@ of the jitter's cost, paid per scale of every augmented sample in the data loade
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -52,13 +53,21 @@ class ColorAugmentation:
 _SECTOR_CHANNELS = ((0, 1, 2, 2, 3, 0), (3, 0, 0, 1, 2, 2), (2, 2, 3, 0, 0, 1))
 
 
+@functools.cache
+def _sector_table(device: torch.device) -> torch.Tensor:
+    return torch.tensor(_SECTOR_CHANNELS, device=device)  # one copy per device, not per call
+
+
 def adjust_hue(images: torch.Tensor, hue_factor: float) -> torch.Tensor:
-    """``torchvision.transforms.functional.adjust_hue`` of (..., 3, H, W) float images in [0, 1]
-    (see the module): the hue rotated by ``hue_factor`` turns, in [-0.5, 0.5]."""
+    """``torchvision.transforms.functional.adjust_hue`` of (..., 3, H, W) floating-point images
+    in [0, 1] (see the module): the hue rotated by ``hue_factor`` turns, in [-0.5, 0.5].
+    Computed in float32 and returned in the images' dtype, as torchvision does."""
     if not -0.5 <= hue_factor <= 0.5:
         raise ValueError(f"hue_factor {hue_factor} is not in [-0.5, 0.5]")
-    h, s, v = _rgb_to_hsv(images)
-    return _hsv_to_rgb((h + hue_factor) % 1.0, s, v)
+    if not images.is_floating_point():
+        raise TypeError(f"adjust_hue takes floating-point images in [0, 1], not {images.dtype}")
+    h, s, v = _rgb_to_hsv(images.to(torch.float32))
+    return _hsv_to_rgb((h + hue_factor) % 1.0, s, v).to(images.dtype)
 
 
 def _rgb_to_hsv(images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -79,6 +88,5 @@ def _hsv_to_rgb(h: torch.Tensor, s: torch.Tensor, v: torch.Tensor) -> torch.Tens
     p = torch.clamp(v * (1.0 - s), 0.0, 1.0)
     q = torch.clamp(v * (1.0 - s * f), 0.0, 1.0)
     t = torch.clamp(v * (1.0 - s * (1.0 - f)), 0.0, 1.0)
-    table = torch.tensor(_SECTOR_CHANNELS, device=h.device)
-    index = table[:, sector.to(torch.int64) % 6].movedim(0, -3)  # (..., 3, H, W)
+    index = _sector_table(h.device)[:, sector.to(torch.int64) % 6].movedim(0, -3)  # (..., 3, H, W)
     return torch.gather(torch.stack((v, q, p, t), dim=-3), -3, index)

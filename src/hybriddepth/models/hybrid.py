@@ -84,9 +84,10 @@ class DepthPrompts(nn.Module):
     counters, moved by loads and by in-place edits), on the same device, dtype and autocast
     state; any training forward drops the cache, since the step after it may change the tokens
     without moving their counters (fused optimisers do). Within ``computed_once()`` every call
-    returns the first's g, graph and all: a step that runs the net on several images (Mono-ViFI
-    encodes five frames and three views) pays for one text pass, and the uses' gradients add up
-    through it as they would through passes of their own.
+    in one autograd and autocast mode returns that mode's first g, graph and all: a step that
+    runs the net on several images (Mono-ViFI encodes five frames and three views) pays for one
+    text pass, and the uses' gradients add up through it as they would through passes of their
+    own.
     """
 
     def __init__(self, text: TextTower, num_tokens: int = 256, template: str = TEMPLATE):
@@ -101,27 +102,29 @@ class DepthPrompts(nn.Module):
         )  # N(0, 0.02), as the paper
         self._cache: Tensor | None = None
         self._cache_key: tuple | None = None
-        self._sharing, self._shared = False, None
+        self._shared: dict[tuple, Tensor] | None = None  # within computed_once: g per mode
 
     @contextmanager
     def computed_once(self) -> Iterator[None]:
-        """Within: one g for every call (see the class), dropped on leaving. The tokens and the
-        text tower must not change within (an optimiser step belongs after it)."""
-        if self._sharing:  # nested: the outer block's g
+        """Within: one g for every call in the same autograd and autocast mode (see the class),
+        dropped on leaving. The tokens and the text tower must not change within (an optimiser
+        step belongs after it)."""
+        if self._shared is not None:  # nested: the outer block's
             yield
             return
-        self._sharing = True
+        self._shared = {}
         try:
             yield
         finally:
-            self._sharing, self._shared = False, None
+            self._shared = None
 
     def forward(self) -> Tensor:
-        if self._sharing:
-            if self._shared is None:
-                self._shared = self._forward()
-            return self._shared
-        return self._forward()
+        if self._shared is None:
+            return self._forward()
+        mode = (torch.is_grad_enabled(), self._autocast())
+        if mode not in self._shared:
+            self._shared[mode] = self._forward()
+        return self._shared[mode]
 
     def _forward(self) -> Tensor:
         if torch.is_grad_enabled():
@@ -136,15 +139,14 @@ class DepthPrompts(nn.Module):
         g = self.text.encode_with_tokens(self.token_ids, self.placeholder, self.tokens)
         return F.normalize(g, dim=-1)
 
+    def _autocast(self) -> torch.dtype | None:
+        """The autocast dtype on the tokens' device (None: autocast off)."""
+        device = self.tokens.device.type
+        return torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else None
+
     def _state_key(self) -> tuple:
-        device = self.tokens.device
-        autocast = (
-            torch.get_autocast_dtype(device.type)
-            if torch.is_autocast_enabled(device.type)
-            else None
-        )
         versions = tuple(t._version for t in (self.tokens, *self.text.parameters()))
-        return versions, device, self.tokens.dtype, autocast
+        return versions, self.tokens.device, self.tokens.dtype, self._autocast()
 
 
 class HybridEncoder(nn.Module):

@@ -283,9 +283,9 @@ def make_trainer(config: RunConfig | CoarseConfig, callbacks: list[Callback]) ->
         if getattr(t, key) < 1:
             raise ConfigError(f"trainer.{key}={getattr(t, key)}: give 1 or more")
     every, epochs = t.check_val_every_n_epoch, config.optim.epochs
-    if epochs % every:
+    if epochs % every and t.max_steps < 0:  # (where max_steps ends the run, nothing is known)
         last = epochs - epochs % every
-        what = f"is after epoch {last}, not of the final weights" if last else "never runs"
+        what = f"is of epoch{last - 1:02d}.ckpt, not the final weights" if last else "never runs"
         warnings.warn(
             f"trainer.check_val_every_n_epoch={every} does not divide optim.epochs={epochs}: "
             f"the last validation in training (metrics.json's trained) {what}",
@@ -336,6 +336,7 @@ def _trainer(config: RunConfig | CoarseConfig, callbacks: list[Callback], checkp
                 save_last=True,
                 save_top_k=-1,
                 every_n_epochs=1,
+                save_on_train_epoch_end=True,  # every epoch, validated or not
             ),
             LearningRateMonitor(),  # each schedule at its own interval (OneCycle: every step)
             RandomState(),
