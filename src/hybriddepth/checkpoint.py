@@ -110,7 +110,7 @@ class NetworkCard:
                     f"{source}: network card field 'folded' is true, but {self.name} has no "
                     "inference form; export the network again"
                 )
-            net = net.for_inference()
+            net = net.for_inference(fold=False)  # its ALIGN weight is the file's
         load_state(net, state, source, f"a {self.name} {self.options}")
         return net.eval()
 

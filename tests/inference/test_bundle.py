@@ -130,6 +130,28 @@ def test_the_hybrid_bundle_holds_no_text_encoder(hybrid) -> None:
         assert json.loads(f.metadata()["card"]) == config["card"]
 
 
+def test_a_folded_bundle_loads_without_a_text_pass(hybrid, monkeypatch) -> None:
+    """Its ALIGN weight is the file's: the form it loads into is built with a zero weight of
+    that shape, not by encoding prompts whose weights are not loaded yet."""
+    net, _, bundle = hybrid
+    passes, encode = [], TextTower.encode_with_tokens
+
+    def counted(self, *args, **kwargs):
+        passes.append(1)
+        return encode(self, *args, **kwargs)
+
+    monkeypatch.setattr(TextTower, "encode_with_tokens", counted)
+    unfolded = net.for_inference(fold=False)
+    assert passes == [] and not unfolded.align_weight.any()
+    assert unfolded.align_weight.shape == net.for_inference().align_weight.shape
+    passes.clear()
+    loaded = load_model(bundle).net
+    assert passes == [] and isinstance(loaded, FoldedHybridDepthNet)
+    torch.testing.assert_close(
+        loaded.align_weight, load_file(bundle / "model.safetensors")["align_weight"], rtol=0, atol=0
+    )
+
+
 @pytest.mark.parametrize("align", ["replace", "concat", "none"])
 def test_the_folded_bundle_reproduces_the_original_net(tmp_path: Path, align: str, save) -> None:
     net, path = save(tmp_path / DEPTH_FILE, "hybrid_tiny", {"align": align})

@@ -421,11 +421,18 @@ class HybridDepthNet(_DecodedNet):
             g = g / g.norm()
         return self.align_scale * g
 
-    def for_inference(self) -> FoldedHybridDepthNet:
+    def for_inference(self, fold: bool = True) -> FoldedHybridDepthNet:
         """This net with the prompt embeddings folded into ALIGN as a fixed 1x1 convolution and
-        no text tower: what is exported and served (it shares the encoder and decoder)."""
-        with torch.no_grad():
-            weight = self.align_weight()
+        no text tower: what is exported and served (it shares the encoder and decoder).
+        ``fold=False`` skips the text pass and leaves that weight zero: the form a saved
+        inference state loads into."""
+        weight = None
+        if self.align_mode != "none" and fold:
+            with torch.no_grad():
+                weight = self.align_weight()
+        elif self.align_mode != "none":
+            tokens = self.prompts.tokens
+            weight = tokens.new_zeros(len(tokens), self.prompts.text.embed_dim)
         return FoldedHybridDepthNet(self.encoder, self.decoder, self.align_mode, weight)
 
     def stage1_modules(self) -> dict[str, nn.Module]:
