@@ -157,7 +157,7 @@ class MonoViFiTask(SelfSupervisedDepthTask):
         )
 
     def compute_losses(self, batch: dict[str, Any]) -> tuple[dict[str, Any], dict[int, Tensor]]:
-        with self.depth_net.sharing_prompts():  # one text pass for the step's eight encodes
+        with self.depth_net.sharing_prompts():  # one text pass for the step's 5-8 encodes
             return self._losses(batch)
 
     def _losses(self, batch: dict[str, Any]) -> tuple[dict[str, Any], dict[int, Tensor]]:
