@@ -196,6 +196,13 @@ def test_a_step_sums_mono_vifis_terms_and_trains_all_but_the_interpolator(
     assert all(torch.equal(v, vfi_before[k]) for k, v in task.vfi.state_dict().items())
 
 
+def _double(value):
+    """A batch with its floating-point tensors, at any depth of its dicts, in float64."""
+    if isinstance(value, dict):
+        return {key: _double(item) for key, item in value.items()}
+    return value.double() if torch.is_tensor(value) and value.is_floating_point() else value
+
+
 def test_a_hybrid_step_runs_one_text_pass_with_the_gradients_of_one_per_encode(
     world_paths, vfi_file, tmp_path
 ):
@@ -204,10 +211,7 @@ def test_a_hybrid_step_runs_one_text_pass_with_the_gradients_of_one_per_encode(
     config = _config(world_paths, vfi_file, tmp_path, preset="monovifi_hybrid_tiny")
     torch.manual_seed(0)
     task = MonoViFiTask(config_to_dict(config)).train().double()
-    batch = torch.utils._pytree.tree_map(
-        lambda v: v.double() if torch.is_tensor(v) and v.is_floating_point() else v,
-        _batch(config, size=1),
-    )
+    batch = _double(_batch(config, size=1))
     text = task.depth_net.hybrid.prompts.text
     passes, encode = [], text.encode_with_tokens
 
