@@ -9,7 +9,9 @@ loads: frames 0, -1, +1 decoded, flipped and colour-jittered at random, resized 
 pyramid at 640x192. Reported per worker count: samples / s of the DataLoader, and per stage (one
 process) the share of decoding, resizing and jitter. With a ``bench/train_step.py`` result for
 the same batch size it also reports how many samples / s a training step consumes and whether
-loading keeps up. Numbers are one run on one machine: compare rows of the same run.
+loading keeps up. ``jitter_torchvision_hue`` is the same jitter (the same draws) with
+torchvision's hue step in place of ours, for comparison. Numbers are one run on one machine:
+compare rows of the same run.
 """
 
 import argparse
@@ -19,11 +21,14 @@ import platform
 import tempfile
 import time
 from pathlib import Path
+from unittest import mock
 
 import torch
+import torchvision.transforms.functional as TF
 from PIL import Image
 from torch.utils.data import DataLoader, RandomSampler
 
+from hybriddepth.data import transforms
 from hybriddepth.data.io import read_rgb
 from hybriddepth.data.kitti import KittiRawDataset, read_split_file
 from hybriddepth.data.synthetic import generate_world, resolve_config
@@ -60,13 +65,18 @@ def _stages(dataset: KittiRawDataset, count: int) -> dict[str, float]:
     start = time.perf_counter()
     pyramids = [dataset._pyramid(images[i : i + 3]) for i in range(0, len(images), 3)]
     resize = time.perf_counter() - start
-    start = time.perf_counter()
-    for pyramid in pyramids:
-        jitter = ColorAugmentation.sample()
-        for scale in pyramid.values():
-            jitter(scale)
-    color = time.perf_counter() - start
-    return {"decode": decode / count, "resize": resize / count, "jitter": color / count}
+    jitters = [ColorAugmentation.sample(seed=i) for i in range(len(pyramids))]
+    color = {}
+    for name, hue in (("jitter", transforms.adjust_hue), ("jitter_torchvision_hue", TF.adjust_hue)):
+        with mock.patch.object(transforms, "adjust_hue", hue):  # the step the jitter calls
+            start = time.perf_counter()
+            for pyramid, jitter in zip(pyramids, jitters, strict=True):
+                for scale in pyramid.values():
+                    jitter(scale)
+            color[name] = time.perf_counter() - start
+    return {"decode": decode / count, "resize": resize / count} | {
+        name: seconds / count for name, seconds in color.items()
+    }
 
 
 def main() -> None:

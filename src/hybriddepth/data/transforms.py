@@ -1,10 +1,11 @@
 """Photometric augmentation shared by the datasets: Monodepth2's colour jitter.
 
 The hue step is ours: torchvision's tensor ``adjust_hue`` to the bit (the same HSV arithmetic),
-about 3x faster on CPU (2.8x for a sample's whole jitter). Its HSV -> RGB picks each channel from (v, q, p, t) by the hue's sector
-with a gather, where torchvision sums the six sectors' candidates times a one-hot mask, and its
-RGB -> HSV selects the hue's branch where torchvision adds the three branches masked. It is most
-of the jitter's cost, paid per scale of every augmented sample in the data loader.
+about 3x faster on CPU (2.8-2.9x for a sample's whole jitter, ``bench/data_loading.py``). Its
+HSV -> RGB picks each channel from (v, q, p, t) by the hue's sector with a gather, where
+torchvision sums the six sectors' candidates times a one-hot mask, and its RGB -> HSV selects
+the hue's branch where torchvision adds the three branches masked. It is most of the jitter's
+cost, paid per scale of every augmented sample in the data loader.
 """
 
 from __future__ import annotations
