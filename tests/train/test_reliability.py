@@ -4,6 +4,7 @@ CPU processes."""
 import csv
 import multiprocessing
 import os
+import random
 import sys
 import time
 from pathlib import Path
@@ -16,6 +17,7 @@ from safetensors.torch import load_file
 from hybriddepth.cli import main
 from hybriddepth.config import load_config, under
 from hybriddepth.errors import TrainingError
+from hybriddepth.train.faults import RandomState
 from hybriddepth.train.run import train
 
 pytestmark = pytest.mark.e2e  # runs of the commands, end to end
@@ -49,6 +51,41 @@ def test_two_runs_with_one_seed_give_identical_losses_on_cpu(world_paths, tmp_pa
         )
     )
     assert _losses(other) != first
+
+
+@pytest.mark.parametrize("preset", ["tiny", "manydepth_tiny"])
+def test_how_often_a_run_validates_does_not_change_its_training(world_paths, tmp_path, preset):
+    """Validation draws random numbers (its loader's base seed, the auto-mask's tie-breaking
+    noise), but none from training's stream: a run validated after each epoch trains bit for
+    bit as one never validated."""
+    common = [*world_paths, "optim.epochs=2", "trainer.limit_train_batches=2", "seed=3"]
+    validated = [*common, "trainer.limit_val_batches=2", f"run_dir={tmp_path / 'validated'}"]
+    never = [
+        *(o for o in common if not o.startswith("data.val_split=")),
+        "data.val_split=",
+        f"run_dir={tmp_path / 'never'}",
+    ]
+    runs = [train(load_config(preset, overrides)) for overrides in (validated, never)]
+    with open(runs[0] / "csv/version_0/metrics.csv") as f:
+        assert sum(1 for row in csv.DictReader(f) if row.get("val/loss")) == 2
+    first, second = (_losses(run) for run in runs)
+    assert len(first) == 4 and first == second
+
+
+def test_a_checkpoint_written_during_a_validation_keeps_training_s_random_state():
+    """An interrupt in a validation checkpoints the state training will go on from: the one the
+    validation started from, whatever it drew since."""
+    keeper = RandomState()
+    torch.manual_seed(5)
+    random.seed(5)
+    keeper.on_validation_start(None, None)
+    expected = (torch.rand(3), random.random())
+    torch.rand(7), random.random()  # what the validation draws
+    saved = keeper.state_dict()
+    keeper.on_validation_end(None, None)
+    assert (torch.rand(3).tolist(), random.random()) == (expected[0].tolist(), expected[1])
+    keeper.load_state_dict(saved)  # as on resume
+    assert (torch.rand(3).tolist(), random.random()) == (expected[0].tolist(), expected[1])
 
 
 def _poisoned_loss(monkeypatch, bad_steps):

@@ -82,4 +82,7 @@ def make_loader(dataset, data, train: bool, collate_fn=None) -> DataLoader:
         persistent_workers=data.num_workers > 0,
         pin_memory=torch.cuda.is_available(),
         collate_fn=collate_fn,
+        # the base seed each iterator draws: from the global generator, training's stream, only
+        # when training (see train.faults.RandomState)
+        generator=None if train else torch.Generator().manual_seed(0),
     )

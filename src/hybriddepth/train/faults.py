@@ -23,6 +23,9 @@ temporary folder, which is a copy, not a rename, when the run is on another file
 **Random state.** ``RandomState`` keeps the Python and torch (CPU and CUDA) generators in every
 checkpoint and restores them on resume: augmentation, shuffling and the auto-mask tie-breaker go
 on as if the run had never stopped. (The package draws nothing from NumPy's global generator.)
+It also puts them back after each validation, whose auto-mask noise would otherwise come out of
+training's stream, and validation loaders draw their workers' base seed from a generator of their
+own (``make_loader``): how often a run validates, and on how much, never changes its training.
 """
 
 from __future__ import annotations
@@ -111,9 +114,25 @@ class CheckpointOnInterrupt(Callback):
 
 
 class RandomState(Callback):
-    """The random generators' states, kept in checkpoints and restored on resume."""
+    """The random generators' states, kept in checkpoints and restored on resume; and put back
+    after each validation, so what validation draws never moves training's stream."""
+
+    def __init__(self):
+        self._training: dict[str, Any] | None = None  # the states a validation started from
+
+    def on_validation_start(self, trainer: L.Trainer, module) -> None:
+        self._training = self._current()
+
+    def on_validation_end(self, trainer: L.Trainer, module) -> None:
+        self.load_state_dict(self._training)
+        self._training = None
 
     def state_dict(self) -> dict[str, Any]:
+        # a checkpoint written during a validation (an interrupt) resumes training's stream
+        return self._training if self._training is not None else self._current()
+
+    @staticmethod
+    def _current() -> dict[str, Any]:
         version, key, gauss = random.getstate()
         state = {"python": (version, list(key), gauss), "torch": torch.get_rng_state()}
         if torch.cuda.is_available() and torch.cuda.is_initialized():
