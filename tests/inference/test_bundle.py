@@ -23,6 +23,9 @@ from hybriddepth.models.towers import TextTower
 HEIGHT, WIDTH = 64, 192
 CONFIG_KEYS = {"format", "card", "files"}
 
+# One worker for the module: its bundles' ONNX exports (about 10 s for the hybrid's) once.
+pytestmark = pytest.mark.xdist_group("bundle")
+
 
 @pytest.fixture(scope="session")
 def save(write_depth_net):

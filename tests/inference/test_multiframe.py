@@ -42,7 +42,8 @@ from hybriddepth.inference import (
 from hybriddepth.models import is_multi_frame
 from hybriddepth.train.run import train
 
-pytestmark = pytest.mark.e2e  # runs of the commands, end to end
+# runs of the commands, end to end; on one worker, which builds the module's world and run once
+pytestmark = [pytest.mark.e2e, pytest.mark.xdist_group("multiframe")]
 
 INTRINSICS = Path(__file__).parents[1] / "fixtures" / "real" / "sequence_intrinsics.json"
 MODES = ("previous", "zero_cost_volume", "static_camera", "teacher")
