@@ -27,7 +27,12 @@ def run(nuscenes_world, tmp_path_factory):
     out = tmp_path_factory.mktemp("bev")
     config = load_config(
         "bevdet_r50_tiny",
-        [f"data.dataroot={nuscenes_world}", f"run_dir={out / 'run'}", "optim.epochs=8"],
+        [
+            f"data.dataroot={nuscenes_world}",
+            f"run_dir={out / 'run'}",
+            "optim.epochs=8",
+            "trainer.check_val_every_n_epoch=8",  # before and after: the same training as every epoch
+        ],
         BEVConfig,
     )
     return train_bev(config)
@@ -36,11 +41,13 @@ def run(nuscenes_world, tmp_path_factory):
 @pytest.mark.e2e
 @pytest.mark.xdist_group("bev_run")  # one worker trains the run both tests read
 def test_a_tiny_run_lowers_its_loss_and_beats_the_untrained_nds_held_out(run):
-    """Measured (seed 0, one thread, ~70 s): the loss 4.1 -> 2.6 over 32 steps (first and
-    last 4); held-out NDS 0 (no box above the score threshold) -> 0.10, mAP 0.000, mASE 0.71,
-    mAAE 0.28 (8 epochs of 4 steps, BEVDet-R50's one task for both classes: it learns sizes and
-    attributes and roughly where, not yet to rank boxes). With a task per class it had reached
-    NDS 0.145, mASE 0.24; after 5 epochs no box was above the threshold yet."""
+    """Measured (one thread, ~35 s): over 32 steps the loss falls to 0.60-0.62 of its start
+    (first and last 4) and the held-out NDS goes from 0 (no box above the score threshold) to
+    0.069 (seeds 1-4: 0.075, 0.060, 0.071, 0.064), mAP 0.000, mASE 0.65 (0.64-0.79), mAAE 0.65
+    (8 epochs of 4 steps, BEVDet-R50's one task for both classes: it learns sizes and
+    attributes and roughly where, not yet to rank boxes; with mAP 0 and mATE, mAOE and mAVE
+    above 1, NDS is (2 - mASE - mAAE) / 10). With a task per class it had reached NDS 0.145, mASE 0.24; after 5 epochs no box was
+    above the threshold yet."""
     with open(run / "csv/version_0/metrics.csv") as f:
         losses = [float(r["train/loss"]) for r in csv.DictReader(f) if r.get("train/loss")]
     assert len(losses) == 32 and sum(losses[-4:]) < 0.8 * sum(losses[:4]), losses

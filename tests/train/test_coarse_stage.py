@@ -62,7 +62,7 @@ def test_a_short_coarse_run_ranks_held_out_lanes_well_above_chance(stage1, capsy
     print(
         f"held-out ordinal accuracy {before['ordinal_accuracy']:.3f} -> {after['ordinal_accuracy']:.3f}"
     )
-    # measured: 0.577 -> 0.910, 12 epochs, about 10 s (validated after every epoch: 0.911)
+    # measured: 0.577 -> 0.901, 12 epochs, about 10 s (the same validated after every epoch)
     assert after["ordinal_accuracy"] > 0.85
     assert after["ordinal_accuracy"] > before["ordinal_accuracy"] + 0.15
     assert after["spearman"] > 0.8
