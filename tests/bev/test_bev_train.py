@@ -46,8 +46,8 @@ def test_a_tiny_run_lowers_its_loss_and_beats_the_untrained_nds_held_out(run):
     0.069 (seeds 1-4: 0.075, 0.060, 0.071, 0.064), mAP 0.000, mASE 0.65 (0.64-0.79), mAAE 0.65
     (8 epochs of 4 steps, BEVDet-R50's one task for both classes: it learns sizes and
     attributes and roughly where, not yet to rank boxes; with mAP 0 and mATE, mAOE and mAVE
-    above 1, NDS is (2 - mASE - mAAE) / 10). With a task per class it had reached NDS 0.145, mASE 0.24; after 5 epochs no box was
-    above the threshold yet."""
+    above 1, NDS is (2 - mASE - mAAE) / 10). With a task per class it had reached NDS 0.145,
+    mASE 0.24; after 5 epochs no box was above the threshold yet."""
     with open(run / "csv/version_0/metrics.csv") as f:
         losses = [float(r["train/loss"]) for r in csv.DictReader(f) if r.get("train/loss")]
     assert len(losses) == 32 and sum(losses[-4:]) < 0.8 * sum(losses[:4]), losses

@@ -58,13 +58,11 @@ def test_how_often_a_run_validates_does_not_change_its_training(world_paths, tmp
     """Validation draws random numbers (its loader's base seed, the auto-mask's tie-breaking
     noise), but none from training's stream: a run validated after each epoch trains bit for
     bit as one never validated."""
-    common = [*world_paths, "optim.epochs=2", "trainer.limit_train_batches=2", "seed=3"]
-    validated = [*common, "trainer.limit_val_batches=2", f"run_dir={tmp_path / 'validated'}"]
-    never = [
-        *(o for o in common if not o.startswith("data.val_split=")),
-        "data.val_split=",
-        f"run_dir={tmp_path / 'never'}",
-    ]
+    settings = ["optim.epochs=2", "trainer.limit_train_batches=2", "seed=3"]
+    validated = [*world_paths, *settings, "trainer.limit_val_batches=2"]
+    never = [*(o for o in world_paths if not o.startswith("data.val_split=")), *settings]
+    validated.append(f"run_dir={tmp_path / 'validated'}")
+    never += ["data.val_split=", f"run_dir={tmp_path / 'never'}"]
     runs = [train(load_config(preset, overrides)) for overrides in (validated, never)]
     with open(runs[0] / "csv/version_0/metrics.csv") as f:
         assert sum(1 for row in csv.DictReader(f) if row.get("val/loss")) == 2
@@ -75,17 +73,20 @@ def test_how_often_a_run_validates_does_not_change_its_training(world_paths, tmp
 def test_a_checkpoint_written_during_a_validation_keeps_training_s_random_state():
     """An interrupt in a validation checkpoints the state training will go on from: the one the
     validation started from, whatever it drew since."""
-    keeper = RandomState()
-    torch.manual_seed(5)
-    random.seed(5)
-    keeper.on_validation_start(None, None)
-    expected = (torch.rand(3), random.random())
-    torch.rand(7), random.random()  # what the validation draws
-    saved = keeper.state_dict()
-    keeper.on_validation_end(None, None)
-    assert (torch.rand(3).tolist(), random.random()) == (expected[0].tolist(), expected[1])
-    keeper.load_state_dict(saved)  # as on resume
-    assert (torch.rand(3).tolist(), random.random()) == (expected[0].tolist(), expected[1])
+    keeper, outside = RandomState(), RandomState().state_dict()  # the worker's, put back after
+    try:
+        torch.manual_seed(5)
+        random.seed(5)
+        keeper.on_validation_start(None, None)
+        expected = (torch.rand(3).tolist(), random.random())
+        torch.rand(7), random.random()  # what the validation draws
+        saved = keeper.state_dict()
+        keeper.on_validation_end(None, None)
+        assert (torch.rand(3).tolist(), random.random()) == expected
+        keeper.load_state_dict(saved)  # as on resume
+        assert (torch.rand(3).tolist(), random.random()) == expected
+    finally:
+        keeper.load_state_dict(outside)
 
 
 def _poisoned_loss(monkeypatch, bad_steps):
