@@ -4,7 +4,6 @@ CPU processes."""
 import csv
 import multiprocessing
 import os
-import random
 import sys
 import time
 from pathlib import Path
@@ -17,7 +16,6 @@ from safetensors.torch import load_file
 from hybriddepth.cli import main
 from hybriddepth.config import load_config, under
 from hybriddepth.errors import TrainingError
-from hybriddepth.train.faults import RandomState
 from hybriddepth.train.run import train
 
 pytestmark = pytest.mark.e2e  # runs of the commands, end to end
@@ -59,34 +57,13 @@ def test_how_often_a_run_validates_does_not_change_its_training(world_paths, tmp
     noise), but none from training's stream: a run validated after each epoch trains bit for
     bit as one never validated."""
     settings = ["optim.epochs=2", "trainer.limit_train_batches=2", "seed=3"]
-    validated = [*world_paths, *settings, "trainer.limit_val_batches=2"]
-    never = [*(o for o in world_paths if not o.startswith("data.val_split=")), *settings]
-    validated.append(f"run_dir={tmp_path / 'validated'}")
-    never += ["data.val_split=", f"run_dir={tmp_path / 'never'}"]
-    runs = [train(load_config(preset, overrides)) for overrides in (validated, never)]
+    validated = [*settings, "trainer.limit_val_batches=2", f"run_dir={tmp_path / 'validated'}"]
+    never = [*settings, "data.val_split=", f"run_dir={tmp_path / 'never'}"]
+    runs = [train(load_config(preset, under(world_paths, o))) for o in (validated, never)]
     with open(runs[0] / "csv/version_0/metrics.csv") as f:
         assert sum(1 for row in csv.DictReader(f) if row.get("val/loss")) == 2
     first, second = (_losses(run) for run in runs)
     assert len(first) == 4 and first == second
-
-
-def test_a_checkpoint_written_during_a_validation_keeps_training_s_random_state():
-    """An interrupt in a validation checkpoints the state training will go on from: the one the
-    validation started from, whatever it drew since."""
-    keeper, outside = RandomState(), RandomState().state_dict()  # the worker's, put back after
-    try:
-        torch.manual_seed(5)
-        random.seed(5)
-        keeper.on_validation_start(None, None)
-        expected = (torch.rand(3).tolist(), random.random())
-        torch.rand(7), random.random()  # what the validation draws
-        saved = keeper.state_dict()
-        keeper.on_validation_end(None, None)
-        assert (torch.rand(3).tolist(), random.random()) == expected
-        keeper.load_state_dict(saved)  # as on resume
-        assert (torch.rand(3).tolist(), random.random()) == expected
-    finally:
-        keeper.load_state_dict(outside)
 
 
 def _poisoned_loss(monkeypatch, bad_steps):

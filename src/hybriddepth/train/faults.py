@@ -118,18 +118,22 @@ class RandomState(Callback):
     after each validation, so what validation draws never moves training's stream."""
 
     def __init__(self):
-        self._training: dict[str, Any] | None = None  # the states a validation started from
+        self._before_validation: dict[str, Any] | None = None  # the states it started from
 
     def on_validation_start(self, trainer: L.Trainer, module) -> None:
-        self._training = self._current()
+        self._before_validation = self._current()
 
     def on_validation_end(self, trainer: L.Trainer, module) -> None:
-        self.load_state_dict(self._training)
-        self._training = None
+        if self._before_validation is not None:
+            self.load_state_dict(self._before_validation)
+            self._before_validation = None
 
     def state_dict(self) -> dict[str, Any]:
-        # a checkpoint written during a validation (an interrupt) resumes training's stream
-        return self._training if self._training is not None else self._current()
+        # a checkpoint written during a validation (an interrupt) holds training's state, the
+        # one the validation started from, not what the validation has drawn since
+        if self._before_validation is not None:
+            return self._before_validation
+        return self._current()
 
     @staticmethod
     def _current() -> dict[str, Any]:
