@@ -426,11 +426,12 @@ class HybridDepthNet(_DecodedNet):
         no text tower: what is exported and served (it shares the encoder and decoder).
         ``fold=False`` skips the text pass and leaves that weight zero: the form a saved
         inference state loads into."""
-        weight = None
-        if self.align_mode != "none" and fold:
+        if fold:
             with torch.no_grad():
-                weight = self.align_weight()
-        elif self.align_mode != "none":
+                weight = self.align_weight()  # None without ALIGN
+        elif self.align_mode == "none":
+            weight = None
+        else:
             tokens = self.prompts.tokens
             weight = tokens.new_zeros(len(tokens), self.prompts.text.embed_dim)
         return FoldedHybridDepthNet(self.encoder, self.decoder, self.align_mode, weight)
