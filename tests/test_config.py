@@ -13,6 +13,7 @@ from hybriddepth.config import (
     CoarseConfig,
     RunConfig,
     VFIConfig,
+    _StrictLoader,
     coarse_run_name,
     config_from_dict,
     config_to_dict,
@@ -578,6 +579,15 @@ def test_a_base_cycle_is_refused(tmp_path):
     selfish = _write(tmp_path / "self.yaml", f"base: {tmp_path / 'self.yaml'}\n")
     with pytest.raises(ConfigError, match=r"self\.yaml: 'base' presets form a cycle"):
         load_config(str(selfish))
+
+
+def test_every_preset_reads_as_pyyamls_own_parser_reads_it():
+    """Presets are read through libyaml's parser: each file means what the pure-Python one says."""
+    from importlib import resources
+
+    for preset in list_presets():
+        text = (resources.files("hybriddepth.configs") / f"{preset}.yaml").read_text("utf-8")
+        assert yaml.load(text, Loader=_StrictLoader) == yaml.safe_load(text), preset
 
 
 def test_invalid_yaml_names_the_file(tmp_path):

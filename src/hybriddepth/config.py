@@ -383,10 +383,12 @@ def _preset_path(name_or_path: str) -> Path:
     return packaged
 
 
-class _StrictLoader(yaml.SafeLoader):
+class _StrictLoader(getattr(yaml, "CSafeLoader", yaml.SafeLoader)):
     """YAML's safe loader, refusing a key given twice in one mapping (PyYAML keeps the last).
     Keys a merge (``<<: *defaults``) brings in may be overridden: only a mapping's own keys
-    count."""
+    count. On libyaml's parser where PyYAML has it (its wheels do): reading a preset and its
+    bases takes a third to a fifth of the pure-Python parser's time (the tests read 650 while
+    they are collected)."""
 
     def construct_mapping(self, node, deep=False):
         seen: dict[Any, yaml.Mark] = {}
