@@ -40,15 +40,18 @@ def _clone(commit: str, into: Path) -> str:
     ).stdout.strip()
 
 
-def _cases(report: Path) -> list[tuple[str, float, str]]:
-    """(test id, seconds, outcome) of each test case in a JUnit XML report."""
+def _cases(report: Path) -> list[tuple[str, float, str, str]]:
+    """(test id, seconds, outcome, message) of each test case in a JUnit XML report; the
+    message is the failure's or error's first line, empty otherwise."""
     cases = []
     for case in ET.parse(report).getroot().iter("testcase"):
         module = case.get("classname", "").split(".")
         path = "/".join(p for p in module if not p[:1].isupper())  # drop a test class's name
-        ends = [child.tag for child in case if child.tag in ("failure", "error", "skipped")]
-        outcome = ends[0] if ends else "passed"
-        cases.append((f"{path}.py::{case.get('name')}", float(case.get("time", 0)), outcome))
+        ends = [child for child in case if child.tag in ("failure", "error", "skipped")]
+        outcome = ends[0].tag if ends else "passed"
+        message = (ends[0].get("message") or "").split("\n")[0] if ends else ""
+        test = f"{path}.py::{case.get('name')}"
+        cases.append((test, float(case.get("time", 0)), outcome, message))
     return cases
 
 
@@ -74,16 +77,17 @@ def main() -> None:
     if not cases:
         sys.exit(f"the suite reported no tests (exit {done.returncode}):\n{done.stdout[-4000:]}")
     modules: Counter = Counter()
-    for test, seconds, _ in cases:
+    for test, seconds, *_ in cases:
         modules[test.split("::")[0]] += seconds
-    summed = sum(seconds for _, seconds, _ in cases)
+    summed = sum(seconds for _, seconds, *_ in cases)
     results = {
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
         "cpus": os.cpu_count(),
         "commit": commit,
         "workers": args.workers,
         "exit_status": done.returncode,
-        "outcomes": dict(Counter(outcome for _, _, outcome in cases)),
+        "outcomes": dict(Counter(outcome for _, _, outcome, _ in cases)),
+        "failed": {t: m for t, _, o, m in cases if o in ("failure", "error")},
         "wall_s": round(wall, 1),
         "cpu_s": {
             "user": round(after.ru_utime - before.ru_utime, 1),
@@ -95,7 +99,7 @@ def main() -> None:
         "outside_tests_s": round(wall - summed / args.workers, 1),
         "modules_s": {m: round(s, 1) for m, s in modules.most_common(args.top)},
         "slowest_tests_s": {
-            t: round(s, 1) for t, s, _ in sorted(cases, key=lambda c: -c[1])[: args.top]
+            t: round(s, 1) for t, s, *_ in sorted(cases, key=lambda c: -c[1])[: args.top]
         },
     }
     out = Path(args.out)
