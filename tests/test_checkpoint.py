@@ -27,6 +27,7 @@ from hybriddepth.checkpoint import (
 from hybriddepth.config import code_revision
 from hybriddepth.errors import CheckpointError, ConfigError, DataError
 from hybriddepth.models import create_depth_net, create_pose_net
+from hybriddepth.models.weights import check_finite
 
 
 @pytest.fixture
@@ -67,6 +68,41 @@ def test_depth_net_round_trip(tiny_depth_file):
     assert (card.seed, card.epoch, card.step) == (3, 2, None)
     assert card.revision == code_revision()  # stamped on writing
     assert read_card(path) == card
+
+
+INF, NAN = float("inf"), float("nan")
+
+
+@pytest.mark.parametrize(
+    "values, dtype, finite",
+    [
+        ([1.0, -2.0, 0.0], torch.float32, True),
+        ([3e38, 3e38, 3e38, 3e38], torch.float32, True),  # the sum overflows, every value fits
+        ([-3e38, -3e38], torch.float32, True),
+        ([6e4, 6e4], torch.float16, True),  # float16's sum overflows at 65504
+        ([3e38, 3e38], torch.bfloat16, True),
+        ([1e308, 1e308], torch.float64, True),
+        ([], torch.float32, True),
+        ([1.0, INF], torch.float32, False),
+        ([-INF, 1.0], torch.float32, False),
+        ([INF, -INF], torch.float32, False),  # their sum is NaN
+        ([3e38, 3e38, INF], torch.float32, False),
+        ([NAN, 1.0], torch.float32, False),
+        ([NAN], torch.float16, False),
+        ([INF, 2.0], torch.bfloat16, False),
+        ([NAN, 0.0], torch.float64, False),
+    ],
+)
+def test_non_finite_weights_are_found_whatever_their_sum(values, dtype, finite):
+    state = {"ok": torch.ones(3), "w": torch.tensor(values, dtype=dtype).reshape(-1, 1)}
+    if finite:
+        check_finite(state, "file.safetensors", "advice")
+    else:
+        with pytest.raises(
+            CheckpointError,
+            match=r"^file\.safetensors: 1 of 2 tensors hold NaN or infinite values \(w\); advice$",
+        ):
+            check_finite(state, "file.safetensors", "advice")
 
 
 def test_pose_net_round_trip(tmp_path):

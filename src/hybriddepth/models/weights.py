@@ -116,9 +116,7 @@ def check_finite(state: Mapping[str, torch.Tensor], source: str, advice: str) ->
     """Stops when a floating-point tensor of ``state`` holds NaN or infinity (such weights predict
     NaN everywhere), naming ``source``, the first tensors at fault and ``advice``."""
     bad = [
-        name
-        for name, value in state.items()
-        if value.is_floating_point() and not bool(torch.isfinite(value).all())
+        name for name, value in state.items() if value.is_floating_point() and not _finite(value)
     ]
     if bad:
         shown = ", ".join(bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
@@ -126,6 +124,14 @@ def check_finite(state: Mapping[str, torch.Tensor], source: str, advice: str) ->
             f"{source}: {len(bad)} of {len(state)} tensors hold NaN or infinite values "
             f"({shown}); {advice}"
         )
+
+
+def _finite(value: torch.Tensor) -> bool:
+    """Whether every element of ``value`` is finite. NaN and infinity survive addition, so a
+    finite sum decides in one pass without an element-wise mask (on one CPU core 0.73-0.82 s ->
+    0.045 s for ``hybrid_rn50_vitb14``'s 184M weights); only a sum that overflowed is checked
+    element by element."""
+    return bool(torch.isfinite(value.sum())) or bool(torch.isfinite(value).all())
 
 
 def load_weights_file(model: nn.Module, path: Path, hint: str, convert=None) -> None:
