@@ -176,7 +176,8 @@ def list_vfi_nets() -> list[str]:
 # themselves to a torch function mode (which then never sees the fills they call), and the
 # tensors' own fills, which the other initialisers (torch's, timm's) call; and ``erfinv_``, with
 # which a truncated-normal initialiser (timm's ``trunc_normal_``, all of a ViT's linear layers)
-# turns its uniform draw into a normal one, here it would transform unfilled memory.
+# turns its uniform draw into a normal one: after a skipped draw it would only transform unfilled
+# memory.
 _RANDOM_FILLS = frozenset(
     [
         *(getattr(torch.nn.init, name) for name in ("uniform_", "normal_", "kaiming_uniform_")),
@@ -204,6 +205,6 @@ def without_random_init() -> Iterator[None]:
     whose every parameter and persistent buffer a file replaces next, as ``load_state`` checks.
     What constructors compute otherwise (non-persistent buffers such as a tokenised template or
     a causal mask, ``torch.randn``) is computed as always. A full-size hybrid net builds in
-    0.35-0.48 s instead of 1.9-2.7 s on one CPU core (0.7-0.9 s while ``erfinv_`` still ran)."""
+    0.35-0.48 s instead of 1.9-2.7 s on one CPU core."""
     with _SkipRandomFills():
         yield
