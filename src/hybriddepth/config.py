@@ -333,6 +333,71 @@ class BEVConfig(_Run):
     ema: EMAConfig = field(default_factory=EMAConfig)
 
 
+@dataclass
+class StillsConfig:
+    """Stills of the procedural world (``hybriddepth.data.synthetic.stills``): scenes of their
+    own random stream, none of them a drive of the demo's world (seed 0) or of the probes'."""
+
+    seed: int = 100  # the stream the scenes are drawn from
+    scenes: int = 160  # scenes drawn
+    frames: int = 8  # stills per scene, 5 frames (about 5 m) apart
+    width: int = 320  # still width, pixels (the demo's training width)
+    height: int = 96  # still height, pixels
+    workers: int = 2  # processes rendering the stills (the stills do not depend on it)
+
+
+@dataclass
+class DinoPretrainConfig:
+    """DINOv2-style self-distillation (the ``dino`` tower only)."""
+
+    prototypes: int = 256  # the heads' output dimension K
+    head_hidden: int = 256  # the heads' MLP width
+    head_bottleneck: int = 64  # the heads' bottleneck before the prototypes
+    student_temperature: float = 0.1  # softmax temperature of the student
+    teacher_temperature: float = 0.04  # of the teacher (sharpening)
+    center_momentum: float = 0.9  # EMA of the teacher's output centre (centring)
+    teacher_momentum: float = 0.99  # the teacher's EMA of the student at the first step;
+    # it rises to 1 on a cosine over the run
+    global_crops: list[int] = field(default_factory=lambda: [84, 252])  # (H, W) of the 2 global
+    # crops: 6x18 patches of 14
+    global_scale: list[float] = field(default_factory=lambda: [0.35, 1.0])  # share of the still
+    local_crops: int = 4  # local crops per still, seen by the student only
+    local_size: list[int] = field(default_factory=lambda: [42, 126])  # (H, W) of each
+    local_scale: list[float] = field(default_factory=lambda: [0.08, 0.35])  # share of the still
+
+
+@dataclass
+class ProbeConfig:
+    """The probes run at the end (``hybrid-depth probe-towers``): stills of one more stream."""
+
+    seed: int = 200  # the probes' stream: neither the pretraining's nor the demo's
+    scenes: int = 50  # the first half's stills fit the linear probe, the second's score it
+    frames: int = 4  # stills per scene
+
+
+@dataclass
+class TowersConfig(_Run):
+    """Pretraining of a tower on the world's stills (``hybrid-depth pretrain-towers``): no
+    depth, pose or distance signal."""
+
+    stage: str = "towers"
+    name: str = "towers_resnet"  # run name; the run directory defaults to runs/<name>
+    run_dir: str | None = None  # where config, logs, checkpoints and the tower go
+    seed: int = 0  # Python, NumPy and torch generators (init, crops, order)
+    tower: str = "resnet"  # clip (contrastive on captions) | dino (self-distillation) | resnet
+    # (multi-label classes present in each crop): the towers of the demo's nets
+    batch_size: int = 32  # stills per step
+    data: StillsConfig = field(default_factory=StillsConfig)
+    dino: DinoPretrainConfig = field(default_factory=DinoPretrainConfig)
+    probe: ProbeConfig = field(default_factory=ProbeConfig)
+    optim: OptimConfig = field(
+        default_factory=lambda: OptimConfig(
+            optimizer="adamw", lr=1e-3, weight_decay=0.05, epochs=10, scheduler="onecycle"
+        )
+    )
+    trainer: TrainerConfig = field(default_factory=lambda: TrainerConfig(log_every_n_steps=10))
+
+
 def coarse_run_name(init_from: str | None) -> str | None:
     """The coarse run a fine config starts from, when ``model.init_from`` is the conventional
     ``runs/<name>/stage1.safetensors`` (``<name>`` then also names the coarse preset)."""
@@ -356,6 +421,7 @@ STAGE_COMMANDS = {
     "coarse": "hybrid-depth coarse",
     "vfi": "hybrid-depth train-vfi",
     "bev": "hybrid-depth bev-train",
+    "towers": "hybrid-depth pretrain-towers",
 }
 
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import timm
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -34,6 +33,7 @@ from hybriddepth.checkpoint import (
 from hybriddepth.errors import ConfigError
 from hybriddepth.models import create_depth_net
 from hybriddepth.models.hybrid import HybridDepthNet, aligned_levels
+from hybriddepth.models.resnet import create_timm_features
 from hybriddepth.models.registry import _create, register_bev_net
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -53,10 +53,10 @@ class ResNetFPN(nn.Module):
     """A timm ResNet's stride-16 and stride-32 stages -> BEVDet's CustomFPN: 1x1 laterals, the
     stride-32 map upsampled and added, a 3x3 conv; (B, out, H/16, W/16)."""
 
-    def __init__(self, backbone: str, out_channels: int, pretrained: bool):
+    def __init__(self, backbone: str, out_channels: int, pretrained: bool | str):
         super().__init__()
-        self.body = timm.create_model(
-            backbone, pretrained=pretrained, features_only=True, out_indices=(3, 4)
+        self.body = create_timm_features(
+            backbone, pretrained, out_indices=(3, 4), zero_init_last=True
         )
         low, high = self.body.feature_info.channels()
         self.lateral = nn.ModuleList(nn.Conv2d(c, out_channels, 1) for c in (low, high))
@@ -253,16 +253,20 @@ _CLASSES = ("car", "pedestrian")
 
 
 @register_bev_net
-def bevdet_r50(image_size=(256, 704), classes=_CLASSES, pretrained: bool = True) -> BEVDet:
-    """BEVDet-R50: ResNet-50 (ImageNet weights from timm with ``pretrained``) + FPN."""
+def bevdet_r50(image_size=(256, 704), classes=_CLASSES, pretrained: bool | str = True) -> BEVDet:
+    """BEVDet-R50: ResNet-50 (torchvision's ImageNet weights through timm with ``pretrained``,
+    or a local file) + FPN."""
     encoder = ResNetFPN("resnet50", 256, pretrained)
     return BEVDet(encoder, _config(image_size, classes, tiny=False))
 
 
 @register_bev_net
-def bevdet_r50_tiny(image_size=(64, 176), classes=_CLASSES) -> BEVDet:
-    """A tiny BEVDet for tests and the demo: ResNet-18, 32 channels, a 64x64 grid of 1.6 m."""
-    return BEVDet(ResNetFPN("resnet18", 32, False), _config(image_size, classes, tiny=True))
+def bevdet_r50_tiny(
+    image_size=(64, 176), classes=_CLASSES, pretrained: bool | str = False
+) -> BEVDet:
+    """A tiny BEVDet for tests and the demo: ResNet-18 (``pretrained: world``: the
+    world-pretrained one), 32 channels, a 64x64 grid of 1.6 m."""
+    return BEVDet(ResNetFPN("resnet18", 32, pretrained), _config(image_size, classes, tiny=True))
 
 
 def _hybrid_encoder(depth_net: str, depth_args: dict, init_from: str | None, out: int):

@@ -30,6 +30,7 @@ from hybriddepth.models.contract import (
 from hybriddepth.models.dpt_head import DepthAnythingHead, ResidualConvUnit
 from hybriddepth.models.registry import register_depth_net
 from hybriddepth.models.towers import ClipVisualTower, DinoTower, TextTower, create_clip
+from hybriddepth.models.towers.dino import TINY_VIT
 
 # X: where each learnable depth token goes. No full stop: neither the paper nor the authors'
 # tokens ([SOT] this patch appears to be <|depth_i|> [EOT]) end the sentence with one.
@@ -520,11 +521,17 @@ def hybrid_rn50_vitb14(
 
 @register_depth_net
 @_options
-def hybrid_tiny(**options) -> nn.Module:
+def hybrid_tiny(
+    clip_weights: str | None = None, dino_weights: str | None = None, **options
+) -> nn.Module:
     """A tiny Hybrid-depth (tiny CLIP, 4-block 32-wide ViT) for tests and quick demos:
-    ``HybridConfig``'s options, with 16 tokens and 16 decoder features by default."""
+    ``HybridConfig``'s options, with 16 tokens and 16 decoder features by default.
+
+    ``clip_weights`` / ``dino_weights``: None (random), ``"world"`` (the world-pretrained towers
+    shipped with the package) or a local file of the tiny tower's shapes.
+    """
     return _build(
-        create_clip("RN50", tiny=True),
-        partial(DinoTower, embed_dim=32, depth=4, num_heads=2, indices=(0, 1, 2, 3)),
+        create_clip("RN50", clip_weights, tiny=True),
+        partial(DinoTower, weights=dino_weights, **TINY_VIT),
         HybridConfig(**{"num_tokens": 16, "decoder_features": 16, **options}),
     )

@@ -9,6 +9,7 @@ import torch
 from torch import nn
 
 from hybriddepth.errors import ConfigError, check_choice
+from hybriddepth.models.towers import world
 from hybriddepth.models.weights import check_finite, read_state_dict, shapes, state_mismatch
 
 # Monodepth2 normalises every input this way (not with the ImageNet mean/std).
@@ -19,34 +20,44 @@ IMAGENET_TAGS = {"resnet18": "resnet18.tv_in1k", "resnet50": "resnet50.tv_in1k"}
 
 
 def create_timm_features(
-    arch: str, pretrained: bool | str = False, in_chans: int = 3, **arch_kwargs
+    arch: str,
+    pretrained: bool | str = False,
+    in_chans: int = 3,
+    out_indices: tuple[int, ...] = (0, 1, 2, 3, 4),
+    zero_init_last: bool = False,
+    **arch_kwargs,
 ) -> nn.Module:
-    """A timm ``features_only`` model returning its 5 stages (strides 2..32).
+    """A timm ``features_only`` model returning the stages ``out_indices`` (all 5 by default:
+    strides 2..32).
 
     Args:
         arch: timm architecture, e.g. ``"resnet18"``.
         pretrained: False (random init), True (the ImageNet weights Monodepth2 used, fetched by
-            timm from its hub), or a local weights file (.safetensors or .pth/.bin state dict),
-            loaded by timm, which also adapts the first convolution to ``in_chans``.
+            timm from its hub), ``"world"`` (the world-pretrained ResNet-18 shipped with the
+            package), or a local weights file (.safetensors or .pth/.bin state dict), loaded by
+            timm, which also adapts the first convolution to ``in_chans``.
         in_chans: input channels (6 for a pose net on two stacked frames).
+        zero_init_last: timm's zeroing of every block's last BatchNorm scale, which starts
+            training with all residual branches switched off; False is torchvision's (and so
+            Monodepth2's) initialisation.
         arch_kwargs: passed to the timm constructor (e.g. ``layers``, ``channels`` for tiny nets).
     """
     name = IMAGENET_TAGS.get(arch, arch)
-    # zero_init_last=False: torchvision's (and so Monodepth2's) initialisation; timm's default
-    # zeroes every block's last BatchNorm scale, which starts training from scratch with all
-    # residual branches switched off.
     options = dict(
         features_only=True,
-        out_indices=(0, 1, 2, 3, 4),
+        out_indices=out_indices,
         in_chans=in_chans,
-        zero_init_last=False,
+        zero_init_last=zero_init_last,
         **arch_kwargs,
     )
+    hint = None
+    if pretrained == world.WORLD:
+        pretrained, hint = world.world_file("resnet"), world.refusal_hint("resnet")
     if isinstance(pretrained, (str, Path)):
         path = Path(pretrained)
         if not path.is_file():
             raise ConfigError(f"pretrained weights file {path} not found")
-        _check_weights_file(path, timm.create_model(name, pretrained=False, **options))
+        _check_weights_file(path, timm.create_model(name, pretrained=False, **options), hint)
         return timm.create_model(
             name, pretrained=True, pretrained_cfg_overlay={"file": str(path)}, **options
         )
@@ -59,16 +70,17 @@ def create_timm_features(
             f"could not fetch the ImageNet weights of {name} ({type(err).__name__}: {err}). "
             "Offline? Download them where you have a connection (timm.create_model"
             f"('{name}', pretrained=True) caches them) or pass pretrained=<local .safetensors file>; "
-            "pretrained=false trains from scratch."
+            "pretrained=false trains from scratch; pretrained=world takes the world-pretrained "
+            "ResNet-18 shipped with the package."
         ) from err
 
 
-def _check_weights_file(path: Path, model: nn.Module) -> None:
+def _check_weights_file(path: Path, model: nn.Module, hint: str | None = None) -> None:
     """Refuses a weights file that would not fill ``model`` (timm loads non-strictly and only
     warns, which would leave the encoder silently random). The classifier (``fc.*``) may be there;
     the first convolution may have 3 channels where the model has more (timm adapts it)."""
-    hint = "download it again (a .safetensors or a state-dict .pth)"
-    state = read_state_dict(path, hint)
+    advice = "download it again (a .safetensors or a state-dict .pth)"
+    state = read_state_dict(path, advice)
     found = shapes(state)
     expected = shapes(model.state_dict())
     problem = state_mismatch(
@@ -77,9 +89,9 @@ def _check_weights_file(path: Path, model: nn.Module) -> None:
     if problem:
         raise ConfigError(
             f"pretrained weights file {path} does not fit a {type(model).__name__} encoder: {problem}; "
-            "give the ImageNet state dict of the same timm architecture"
+            + (hint or "give the ImageNet state dict of the same timm architecture")
         )
-    check_finite(state, str(path), hint)
+    check_finite(state, str(path), advice)
 
 
 INPUT_NORMALISATIONS = ("monodepth2", "none")

@@ -162,7 +162,9 @@ _DATA_ROOTS = {
 def check_inputs(config) -> None:
     """The inputs a run reads, checked before anything is written: the data root itself (not a
     file under it), the KITTI split files, TuSimple label files or nuScenes tables' folder it
-    names, and a Mono-ViFI run's interpolators."""
+    names, and a Mono-ViFI run's interpolators. (A tower pretraining renders its stills.)"""
+    if not hasattr(config.data, "data_path"):
+        return
     root = Path(config.data.data_path)
     if not root.is_dir():
         state = "a file, not a folder" if root.exists() else "does not exist"

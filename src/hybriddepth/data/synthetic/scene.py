@@ -122,30 +122,31 @@ class _BoxList:
         )
 
 
+# The base colours buildings and cars are drawn around, by the names captions give them.
+BUILDING_COLOURS = {
+    "beige": (0.72, 0.62, 0.50),
+    "brick": (0.60, 0.35, 0.28),
+    "white": (0.78, 0.76, 0.70),
+    "grey": (0.55, 0.58, 0.62),
+    "sand": (0.80, 0.70, 0.55),
+}
+CAR_COLOURS = {
+    "red": (0.75, 0.1, 0.1),
+    "blue": (0.1, 0.2, 0.6),
+    "white": (0.85, 0.85, 0.85),
+    "black": (0.1, 0.1, 0.1),
+    "grey": (0.5, 0.5, 0.52),
+    "green": (0.2, 0.45, 0.25),
+}
+
+
 def _building_color(rng: np.random.Generator) -> np.ndarray:
-    base = rng.choice(
-        [
-            [0.72, 0.62, 0.50],
-            [0.60, 0.35, 0.28],
-            [0.78, 0.76, 0.70],
-            [0.55, 0.58, 0.62],
-            [0.80, 0.70, 0.55],
-        ]
-    )
+    base = rng.choice(list(BUILDING_COLOURS.values()))
     return np.clip(np.asarray(base) * rng.uniform(0.8, 1.15) + rng.normal(0, 0.03, 3), 0.05, 0.95)
 
 
 def _car_color(rng: np.random.Generator) -> np.ndarray:
-    base = rng.choice(
-        [
-            [0.75, 0.1, 0.1],
-            [0.1, 0.2, 0.6],
-            [0.85, 0.85, 0.85],
-            [0.1, 0.1, 0.1],
-            [0.5, 0.5, 0.52],
-            [0.2, 0.45, 0.25],
-        ]
-    )
+    base = rng.choice(list(CAR_COLOURS.values()))
     return np.clip(np.asarray(base) + rng.normal(0, 0.04, 3), 0.03, 0.95)
 
 

@@ -269,8 +269,13 @@ def sky(directions: np.ndarray, seed: int) -> np.ndarray:
     up = np.clip(-directions[:, 1], -1.0, 1.0)
     t = np.clip(up * 3.0, 0.0, 1.0)[:, None]
     color = np.array([0.78, 0.84, 0.90]) * (1 - t) + np.array([0.36, 0.56, 0.86]) * t
+    cover = cloud_cover(directions, seed)[:, None]
+    return color * (1 - cover) + np.array([0.93, 0.93, 0.95]) * cover
+
+
+def cloud_cover(directions: np.ndarray, seed: int) -> np.ndarray:
+    """How much cloud the sky holds along unit view directions (N, 3) -> (N,) in [0, 0.7]."""
     clouds = value_noise(directions * 3.0, 1.0, seed + 43) + 0.5 * value_noise(
         directions * 9.0, 1.0, seed + 47
     )
-    cover = np.clip((clouds - 0.8) * 2.0, 0.0, 0.7)[:, None]
-    return color * (1 - cover) + np.array([0.93, 0.93, 0.95]) * cover
+    return np.clip((clouds - 0.8) * 2.0, 0.0, 0.7)

@@ -15,6 +15,7 @@ from open_clip.transformer import Attention, ResidualAttentionBlock
 from torch import nn
 
 from hybriddepth.errors import ConfigError, check_choice
+from hybriddepth.models.towers import world
 from hybriddepth.models.towers.normalisation import InputNormalisation
 from hybriddepth.models.weights import (
     WeightsPath,
@@ -46,8 +47,9 @@ def create_clip(
 
     Args:
         arch: open_clip architecture name (ignored when ``tiny``).
-        weights: None (random), an open_clip tag such as ``"openai"``, or a local file path. A
-            file is loaded into whichever architecture is built, ``tiny`` included.
+        weights: None (random), an open_clip tag such as ``"openai"``, ``"world"`` (the
+            world-pretrained tiny CLIP shipped with the package), or a local file path. A file
+            is loaded into whichever architecture is built, ``tiny`` included.
         tiny: build a tiny CLIP of the same kind for tests: a ModifiedResNet with one block per
             stage (32/64/128/256 channels), 64-pixel images, a 2-layer 32-wide text transformer
             with CLIP's 49408-token vocabulary and 77-token context, 32-d embeddings.
@@ -58,6 +60,8 @@ def create_clip(
     Returns:
         The CLIP model (``.visual`` is a ModifiedResNet for RN50-style architectures).
     """
+    hint = world.refusal_hint("clip") if weights == world.WORLD else _CLIP_WEIGHTS_HINT
+    weights = world.resolve(weights, "clip")
     published = weights is not None and not is_weights_path(weights)
     if tiny:
         if published:
@@ -70,7 +74,7 @@ def create_clip(
             return _published_clip(arch, str(weights), quick_gelu)
         model = open_clip.create_model(arch, pretrained=None, force_quick_gelu=quick_gelu)
     if weights is not None:
-        load_weights_file(model, Path(weights), _CLIP_WEIGHTS_HINT, _from_openai_layout)
+        load_weights_file(model, Path(weights), hint, _from_openai_layout)
     return model
 
 

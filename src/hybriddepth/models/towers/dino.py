@@ -12,6 +12,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from hybriddepth.errors import ConfigError, check_choice
+from hybriddepth.models.towers import world
 from hybriddepth.models.towers.normalisation import InputNormalisation
 from hybriddepth.models.weights import (
     WeightsPath,
@@ -20,6 +21,8 @@ from hybriddepth.models.weights import (
 )
 
 DINO_TRAINABLE = ("all", "last_block", "none")
+# The tiny ViT of ``hybrid_tiny`` (and of the world-pretrained tower): DinoTower's options.
+TINY_VIT = {"embed_dim": 32, "depth": 4, "num_heads": 2, "indices": (0, 1, 2, 3)}
 # DINOv2 resamples its position embedding by a scale factor with this offset added to the grid
 # size (bicubic, no antialiasing): the grid it was trained and is used with at any input size.
 _POS_EMBED_OFFSET = 0.1
@@ -42,7 +45,8 @@ class DinoTower(InputNormalisation, nn.Module):
         model_name: timm model name of a DINOv2-style ViT (a class token, no registers).
         indices: block indices (0-based, increasing) whose outputs are returned.
         weights: None/False (random), True (timm's default published weights), a timm tag such as
-            ``"lvd142m"``, or a local file holding the timm model's state dict.
+            ``"lvd142m"``, ``"world"`` (the world-pretrained tiny ViT shipped with the package),
+            or a local file holding the timm model's state dict.
         norm: apply the final LayerNorm to each returned block output.
         normalisation: the input's ``NORMALISATIONS`` entry ("imagenet": DINOv2's own).
         **timm_kwargs: passed to ``timm.create_model`` (e.g. ``embed_dim=32, depth=4,
@@ -115,21 +119,26 @@ class DinoTower(InputNormalisation, nn.Module):
 
     def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
         """[0, 1] RGB (B, 3, H, W) -> [(B, C, h, w)] * 4 with (h, w) = input_size(H, W) / patch."""
+        tokens, (height, width) = self.tokens(images)
+        return [t[:, 1:].reshape(t.shape[0], height, width, -1).permute(0, 3, 1, 2) for t in tokens]
+
+    def tokens(self, images: torch.Tensor) -> tuple[list[torch.Tensor], tuple[int, int]]:
+        """[0, 1] RGB (B, 3, H, W) -> each tapped block's tokens (B, 1 + h * w, C), the class
+        token first (through the final LayerNorm when ``norm``), and the token grid (h, w)."""
         size = self.input_size(*images.shape[-2:])
         if size != tuple(images.shape[-2:]):
             images = F.interpolate(images, size=size, mode="bilinear", align_corners=False)
         model = self.model
         patches = model.patch_embed((images - self.mean) / self.std)  # (B, h, w, C)
-        batch, height, width, channels = patches.shape
+        batch, height, width, _ = patches.shape
         x = torch.cat([model.cls_token.expand(batch, -1, -1), patches.flatten(1, 2)], dim=1)
         x = x + self.position_embedding(height, width)
-        maps = []
+        taps = []
         for i, block in enumerate(model.blocks):
             x = block(x)
             if i in self.indices:
-                tokens = (model.norm(x) if self.norm else x)[:, 1:]
-                maps.append(tokens.reshape(batch, height, width, channels).permute(0, 3, 1, 2))
-        return maps
+                taps.append(model.norm(x) if self.norm else x)
+        return taps, (height, width)
 
 
 def _check_dinov2_layout(model: nn.Module, name: str) -> None:
@@ -162,10 +171,15 @@ def _check_dinov2_layout(model: nn.Module, name: str) -> None:
 def _create_timm(model_name: str, weights: WeightsPath | bool | None, kwargs: dict) -> nn.Module:
     if weights is None or weights is False:
         return timm.create_model(model_name, pretrained=False, **kwargs)
+    tagged = weights == world.WORLD
+    weights = world.resolve(weights, "dino")
     if weights is not True and is_weights_path(weights):
         model = timm.create_model(model_name, pretrained=False, **kwargs)
         hint = (
-            f"save the state dict of timm.create_model({model_name!r}) or {_timm_hint(model_name)}"
+            world.refusal_hint("dino")
+            if tagged
+            else f"save the state dict of timm.create_model({model_name!r}) or "
+            f"{_timm_hint(model_name)}"
         )
         load_weights_file(model, Path(weights), hint, _from_meta_layout)
         return model

@@ -1,0 +1,465 @@
+"""``hybrid-depth pretrain-towers``: the towers of the demo's nets pretrained on stills of the
+procedural world, with no depth, pose or distance signal.
+
+- **clip**: the tiny CLIP of ``hybrid_tiny``, image and text towers, trained with open_clip's
+  contrastive loss on stills and their captions (``hybriddepth.data.synthetic.stills``),
+  tokenised by open_clip's tokenizer.
+- **dino**: ``hybrid_tiny``'s ViT by DINOv2-style self-distillation: a student and its EMA
+  teacher, each with a projection head onto prototypes; the teacher's outputs centred (an EMA of
+  their mean) and sharpened (a lower temperature); two global crops for the teacher, those and
+  local crops for the student.
+- **resnet**: Monodepth2's ResNet-18 trained as ImageNet trains it, on image-level labels: the
+  classes present in each random crop (multi-label, from the world's label maps).
+
+The run directory holds the merged config, logs and checkpoints (resumable), and at the end the
+tower's ``tower.safetensors`` (float16, the shipped form) and its ``card.json``: the command,
+seeds, stills, steps, time, code revision and the probes (``hybriddepth.eval.probes``) of the
+float16 tower, the float32 one and the same tower at random initialisation.
+"""
+
+from __future__ import annotations
+
+import copy
+import datetime
+import hashlib
+import json
+import math
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import safetensors.torch
+import torch
+import torch.nn.functional as F
+from open_clip.loss import ClipLoss
+from torch import nn
+from torch.utils.data import DataLoader, Dataset
+from torchvision.ops import roi_align
+
+from hybriddepth.config import (
+    TowersConfig,
+    code_revision,
+    config_from_dict,
+    config_to_dict,
+)
+from hybriddepth.data.synthetic.stills import Stills, render_stills
+from hybriddepth.errors import ConfigError, check_choice, check_number
+from hybriddepth.files import atomic_write
+from hybriddepth.models.towers.clip import _tokenizer
+from hybriddepth.models.towers.world import TOWERS
+from hybriddepth.models.towers.world.build import (
+    WORLD_CLASSES,
+    clip_image_embedding,
+    pretraining_model,
+    resnet_input,
+)
+from hybriddepth.train.run import fit, make_trainer, record_run, start_run
+from hybriddepth.train.task import build_optimizers, check_optim, schedule_steps
+
+TOWER_FILE, CARD_FILE = "tower.safetensors", "card.json"
+PRESENT_SHARE = 0.01  # a class covering this share of a crop is one of its labels
+RESNET_CROP = (96, 192)  # (H, W) of the ResNet's training crops
+RESNET_SCALE, RESNET_RATIO = (0.25, 1.0), (1.5, 4.5)  # crop area share, width / height
+
+
+def check_towers_config(config: TowersConfig) -> None:
+    """Stops on a value no pretraining can run with, naming the key."""
+    check_choice("tower", config.tower, TOWERS)
+    check_optim(config.optim)
+    for key, value in (
+        ("batch_size", config.batch_size),
+        ("data.scenes", config.data.scenes),
+        ("data.frames", config.data.frames),
+        ("data.workers", config.data.workers),
+        ("probe.scenes", config.probe.scenes),
+        ("probe.frames", config.probe.frames),
+    ):
+        check_number(key, value, lambda v: v >= 1 and v == int(v), "a whole number, 1 or more")
+    if config.probe.scenes < 2:
+        raise ConfigError("probe.scenes must be 2 or more: half fit the probe, half score it")
+    if config.data.seed == config.probe.seed:
+        raise ConfigError(
+            f"data.seed and probe.seed are both {config.data.seed}: the probes must score "
+            "stills the tower never saw; give them different seeds"
+        )
+    if config.data.width % 32 or config.data.height % 32:
+        raise ConfigError(
+            f"data.width={config.data.width}, data.height={config.data.height}: give multiples "
+            "of 32 (the towers' coarsest stride)"
+        )
+    if config.data.scenes * config.data.frames < config.batch_size:
+        raise ConfigError(
+            f"{config.data.scenes} scenes x {config.data.frames} stills are fewer than "
+            f"batch_size={config.batch_size}; draw more scenes or take smaller batches"
+        )
+
+
+class StillsDataset(Dataset):
+    """Stills as [0, 1] images (3, H, W), label maps (H, W) and caption tokens (77,)."""
+
+    def __init__(self, stills: Stills, tokens: torch.Tensor | None):
+        self.stills, self.tokens = stills, tokens
+
+    def __len__(self) -> int:
+        return len(self.stills)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        item = {
+            "image": torch.from_numpy(self.stills.images[index]).permute(2, 0, 1).float() / 255,
+            "labels": torch.from_numpy(self.stills.labels[index]).long(),
+        }
+        if self.tokens is not None:
+            item["tokens"] = self.tokens[index]
+        return item
+
+
+class StillsDataModule(L.LightningDataModule):
+    """The pretraining's stills, rendered in memory when the run starts (the same every start)."""
+
+    def __init__(self, config: TowersConfig):
+        super().__init__()
+        self.config = config
+
+    def setup(self, stage: str | None = None) -> None:
+        if hasattr(self, "train_set"):
+            return
+        d = self.config.data
+        stills = render_stills(
+            d.seed,
+            d.scenes,
+            d.frames,
+            d.width,
+            d.height,
+            d.workers,
+            self.config.trainer.progress_bar,
+        )
+        tokens = _tokenizer(77)(stills.captions) if self.config.tower == "clip" else None
+        self.train_set = StillsDataset(stills, tokens)
+
+    def train_dataloader(self) -> DataLoader:
+        return DataLoader(
+            self.train_set, batch_size=self.config.batch_size, shuffle=True, drop_last=True
+        )
+
+
+def random_boxes(
+    batch: int, height: int, width: int, scale: tuple[float, float], ratio: tuple[float, float]
+) -> torch.Tensor:
+    """``batch`` crop boxes (x0, y0, x1, y1) in pixels, each of a share ``scale`` of the image's
+    area and a width / height in ``ratio`` (log-uniform), clipped to the image, placed
+    uniformly (torchvision's RandomResizedCrop draws, vectorised)."""
+    area = height * width * torch.empty(batch).uniform_(*scale)
+    log_ratio = torch.empty(batch).uniform_(math.log(ratio[0]), math.log(ratio[1]))
+    aspect = log_ratio.exp()
+    w = (area * aspect).sqrt().clamp(8, width)
+    h = (area / aspect).sqrt().clamp(8, height)
+    x0 = torch.rand(batch) * (width - w)
+    y0 = torch.rand(batch) * (height - h)
+    return torch.stack([x0, y0, x0 + w, y0 + h], dim=1)
+
+
+def crop(images: torch.Tensor, boxes: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Each image's box resampled (bilinear, area-averaged) to ``size``."""
+    indexed = torch.cat([torch.arange(len(boxes), dtype=boxes.dtype)[:, None], boxes], dim=1)
+    return roi_align(images, indexed.to(images), size, spatial_scale=1.0, aligned=True)
+
+
+def present_in_boxes(labels: torch.Tensor, boxes: torch.Tensor, classes: int) -> torch.Tensor:
+    """(B, classes) multi-hot: the classes covering ``PRESENT_SHARE`` of each box of the label
+    maps (B, H, W)."""
+    present = torch.zeros(len(labels), classes)
+    for i, (x0, y0, x1, y1) in enumerate(boxes.tolist()):
+        region = labels[
+            i, int(y0) : max(int(y0) + 1, round(y1)), int(x0) : max(int(x0) + 1, round(x1))
+        ]
+        counts = torch.bincount(region.flatten(), minlength=classes)[:classes].float()
+        present[i] = (counts >= PRESENT_SHARE * region.numel()).float()
+    return present
+
+
+def flip_half(images: torch.Tensor) -> torch.Tensor:
+    """Half the images (at random) mirrored left to right."""
+    flip = torch.rand(len(images)) < 0.5
+    return torch.where(flip[:, None, None, None], images.flip(-1), images)
+
+
+def colour_jitter(images: torch.Tensor, strength: float = 0.3) -> torch.Tensor:
+    """Random brightness, contrast and saturation per image (factors in 1 +- ``strength``), and a
+    fifth of them turned grey."""
+    n = len(images)
+
+    def factor() -> torch.Tensor:
+        return (1 + strength * (2 * torch.rand(n, 1, 1, 1) - 1)).to(images)
+
+    grey = images.mean(1, keepdim=True)
+    images = images * factor()
+    images = (images - images.mean((1, 2, 3), keepdim=True)) * factor() + images.mean(
+        (1, 2, 3), keepdim=True
+    )
+    images = grey + (images - grey) * factor()
+    to_grey = (torch.rand(n, 1, 1, 1) < 0.2).to(images)
+    images = images * (1 - to_grey) + images.mean(1, keepdim=True) * to_grey
+    return images.clamp(0, 1)
+
+
+class TowerTask(L.LightningModule):
+    """A tower's pretraining; ``model`` is what it trains, ``tower_state`` what it ships."""
+
+    def __init__(self, config: dict[str, Any]):
+        super().__init__()
+        self.save_hyperparameters({"config": config})
+        self.config = config_from_dict(config, TowersConfig)
+        check_towers_config(self.config)
+        self.model = pretraining_model(self.config.tower)
+
+    def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        raise NotImplementedError
+
+    def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
+        loss = self.loss(batch)
+        self.log("train/loss", loss, prog_bar=True, on_step=True, on_epoch=True)
+        return loss
+
+    def configure_optimizers(self):
+        return build_optimizers(
+            self.parameters(), self.config.optim, total_steps=schedule_steps(self)
+        )
+
+    def tower_state(self) -> dict[str, torch.Tensor]:
+        """The weights the tower file holds: what ``clip_weights`` / ``dino_weights`` /
+        ``pretrained`` load."""
+        return {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+
+
+class ClipTask(TowerTask):
+    """Contrastive image-caption training (open_clip's ``ClipLoss``, its learnable scale)."""
+
+    def __init__(self, config: dict[str, Any]):
+        super().__init__(config)
+        self.criterion = ClipLoss()
+
+    def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        images = colour_jitter(batch["image"], strength=0.1)
+        image = F.normalize(clip_image_embedding(self.model, images), dim=-1)
+        text = F.normalize(self.model.encode_text(batch["tokens"]), dim=-1)
+        scale = self.model.logit_scale.exp().clamp(max=100)
+        self.log("train/logit_scale", scale, on_step=True)
+        return self.criterion(image, text, scale)
+
+
+class DinoHead(nn.Module):
+    """DINO's projection head: an MLP to a bottleneck, L2-normalised, then cosine logits
+    against ``prototypes`` unit vectors (DINO's weight-normalised last layer, its norm fixed
+    to 1)."""
+
+    def __init__(self, channels: int, hidden: int, bottleneck: int, prototypes: int):
+        super().__init__()
+        self.mlp = nn.Sequential(
+            nn.Linear(channels, hidden),
+            nn.GELU(),
+            nn.Linear(hidden, hidden),
+            nn.GELU(),
+            nn.Linear(hidden, bottleneck),
+        )
+        self.prototypes = nn.Parameter(torch.randn(prototypes, bottleneck) * 0.02)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.linear(F.normalize(self.mlp(x), dim=-1), F.normalize(self.prototypes, dim=-1))
+
+
+class DinoTask(TowerTask):
+    """Self-distillation with no labels (DINO / DINOv2's image-level term)."""
+
+    def __init__(self, config: dict[str, Any]):
+        super().__init__(config)
+        d = self.config.dino
+        check_number("dino.teacher_momentum", d.teacher_momentum, lambda v: 0 <= v < 1, "in [0, 1)")
+        channels = self.model.channels[-1]
+        self.head = DinoHead(channels, d.head_hidden, d.head_bottleneck, d.prototypes)
+        self.teacher = copy.deepcopy(nn.ModuleDict({"tower": self.model, "head": self.head}))
+        self.teacher.requires_grad_(False)
+        self.register_buffer("center", torch.zeros(1, d.prototypes))
+
+    def _embed(self, tower: nn.Module, head: nn.Module, images: torch.Tensor) -> torch.Tensor:
+        tokens, _ = tower.tokens(images)
+        return head(tokens[-1][:, 0])  # the last block's class token
+
+    def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        d = self.config.dino
+        images = batch["image"]
+        n, _, height, width = images.shape
+        views = []
+        for size, scale, count in (
+            (d.global_crops, d.global_scale, 2),
+            (d.local_size, d.local_scale, d.local_crops),
+        ):
+            ratio = size[1] / size[0]
+            for _ in range(count):
+                boxes = random_boxes(n, height, width, tuple(scale), (ratio / 1.5, ratio * 1.5))
+                views.append(colour_jitter(flip_half(crop(images, boxes, tuple(size)))))
+        with torch.no_grad():
+            self.teacher.eval()
+            teacher = [
+                self._embed(self.teacher["tower"], self.teacher["head"], v) for v in views[:2]
+            ]
+            targets = [
+                F.softmax((t - self.center) / d.teacher_temperature, dim=-1) for t in teacher
+            ]
+        student = [
+            F.log_softmax(self._embed(self.model, self.head, v) / d.student_temperature, dim=-1)
+            for v in views
+        ]
+        terms = [
+            -(target * student[j]).sum(-1).mean()
+            for i, target in enumerate(targets)
+            for j in range(len(student))
+            if j != i
+        ]
+        with torch.no_grad():
+            mean = torch.cat(teacher).mean(0, keepdim=True)
+            self.center.mul_(d.center_momentum).add_(mean, alpha=1 - d.center_momentum)
+        return torch.stack(terms).mean()
+
+    def on_train_batch_end(self, outputs, batch, batch_idx: int) -> None:
+        """The teacher follows the student: an EMA whose momentum rises to 1 on a cosine."""
+        total = max(1, int(self.trainer.estimated_stepping_batches))
+        start = self.config.dino.teacher_momentum
+        momentum = (
+            1 - (1 - start) * (math.cos(math.pi * min(1.0, self.global_step / total)) + 1) / 2
+        )
+        student = nn.ModuleDict({"tower": self.model, "head": self.head})
+        with torch.no_grad():
+            for t, s in zip(self.teacher.parameters(), student.parameters(), strict=True):
+                t.mul_(momentum).add_(s.detach(), alpha=1 - momentum)
+        self.log("train/teacher_momentum", momentum, on_step=True)
+
+    def tower_state(self) -> dict[str, torch.Tensor]:
+        """The teacher's tower, as DINO and DINOv2 release it."""
+        return {k: v.detach().clone() for k, v in self.teacher["tower"].model.state_dict().items()}
+
+
+class ResnetTask(TowerTask):
+    """Multi-label classification of random crops: the classes present in each."""
+
+    def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        images, labels = batch["image"], batch["labels"]
+        boxes = random_boxes(len(images), *images.shape[-2:], RESNET_SCALE, RESNET_RATIO)
+        targets = present_in_boxes(labels, boxes, len(WORLD_CLASSES)).to(images)
+        crops = flip_half(colour_jitter(crop(images, boxes, RESNET_CROP)))
+        logits = self.model(resnet_input(crops))
+        return F.binary_cross_entropy_with_logits(logits, targets)
+
+
+TASKS = {"clip": ClipTask, "dino": DinoTask, "resnet": ResnetTask}
+
+
+def save_tower(path: Path, state: dict[str, torch.Tensor]) -> None:
+    """The tower's weights as the package ships them: float16 safetensors (integer buffers, such
+    as BatchNorm's step count, as they are)."""
+    half = {k: (v.half() if v.is_floating_point() else v).contiguous() for k, v in state.items()}
+    atomic_write(path, lambda tmp: safetensors.torch.save_file(half, tmp))
+
+
+def sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def pretrain_tower(config: TowersConfig, resume: bool = False) -> Path:
+    """Pretrains ``config.tower`` as ``config`` says (see the module); returns the run
+    directory, which holds ``tower.safetensors`` and ``card.json`` at the end."""
+    from hybriddepth.eval.probes import probe_tower
+
+    check_towers_config(config)
+    last = start_run(config, resume)
+    run_dir = config.directory
+    task = TASKS[config.tower](config_to_dict(config))
+    trainer = make_trainer(config, [])
+    record_run(config, task, last)
+    revision = code_revision()  # of the code that trains, not of a tree edited meanwhile
+    start = time.perf_counter()
+    fit(trainer, task, StillsDataModule(config), last)
+    seconds = time.perf_counter() - start
+    if not trainer.is_global_zero:
+        return run_dir
+    state = task.tower_state()
+    full = run_dir / "tower_fp32.safetensors"
+    atomic_write(
+        full,
+        lambda tmp: safetensors.torch.save_file({k: v.contiguous() for k, v in state.items()}, tmp),
+    )
+    save_tower(run_dir / TOWER_FILE, state)
+    probes = {
+        "pretrained": probe_tower(config.tower, run_dir / TOWER_FILE, config.probe),
+        "pretrained_fp32": probe_tower(config.tower, full, config.probe),
+        "random": probe_tower(config.tower, None, config.probe),
+    }
+    card = tower_card(config, trainer, run_dir / TOWER_FILE, seconds, probes, revision, last)
+    text = json.dumps(card, indent=2) + "\n"
+    atomic_write(run_dir / CARD_FILE, lambda tmp: Path(tmp).write_text(text))
+    print(format_card(card))
+    return run_dir
+
+
+def tower_card(
+    config: TowersConfig,
+    trainer: L.Trainer,
+    path: Path,
+    seconds: float,
+    probes: dict[str, dict],
+    revision: str,
+    resumed_from: Path | None,
+) -> dict[str, Any]:
+    """What a shipped tower's card holds (``hybriddepth.models.towers.world``)."""
+    state = safetensors.torch.load_file(str(path))
+    d = config.data
+    return {
+        "tower": config.tower,
+        "command": f"hybrid-depth pretrain-towers {config.tower} --out {config.directory}",
+        "overrides": [a for a in sys.argv if "=" in a and not a.startswith("-")],
+        "seed": config.seed,
+        "stills": {
+            "seed": d.seed,
+            "scenes": d.scenes,
+            "frames_per_scene": d.frames,
+            "size": [d.height, d.width],
+        },
+        "probe_stills": {
+            "seed": config.probe.seed,
+            "scenes": config.probe.scenes,
+            "frames_per_scene": config.probe.frames,
+        },
+        "steps": trainer.global_step,
+        "epochs": trainer.current_epoch,
+        "batch_size": config.batch_size,
+        "seconds": round(seconds, 1),
+        "resumed": resumed_from is not None,
+        "machine": f"{platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}",
+        "date": datetime.date.today().isoformat(),
+        "revision": revision,
+        "file": {
+            "sha256": sha256(path),
+            "dtype": "float16",
+            "tensors": len(state),
+            "parameters": sum(v.numel() for v in state.values()),
+        },
+        "probes": probes,
+    }
+
+
+def format_card(card: dict[str, Any]) -> str:
+    """The end-of-run summary: steps, time and the probes beside the random tower's."""
+    lines = [
+        f"pretrained {card['tower']}: {card['steps']} steps in "
+        f"{datetime.timedelta(seconds=round(card['seconds']))}",
+        f"  {'probe':28}{'float16':>10}{'float32':>10}{'random':>10}",
+    ]
+    p = card["probes"]
+    for key in p["pretrained"]:
+        lines.append(
+            f"  {key:28}{p['pretrained'][key]:>10.3f}{p['pretrained_fp32'][key]:>10.3f}"
+            f"{p['random'][key]:>10.3f}"
+        )
+    return "\n".join(lines)
