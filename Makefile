@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export HF_HUB_OFFLINE ?= 1
 
-.PHONY: demo test lint docs venv browser
+.PHONY: demo test lint docs venv browser towers
 
 venv: $(STAMP)
 
@@ -29,6 +29,16 @@ browser:
 
 test: $(STAMP) browser
 	$(BIN)/python -m pytest -n 2 --dist loadgroup -q
+
+# Rebuilds the world-pretrained towers the package ships (about 40 minutes on 2 CPU cores):
+# each pretraining's run in runs/towers_<tower>, its tower and card copied into the package.
+WORLD_TOWERS := src/hybriddepth/models/towers/world
+towers: $(STAMP)
+	for tower in resnet clip dino; do \
+	  $(BIN)/hybrid-depth pretrain-towers $$tower --out runs/towers_$$tower && \
+	  cp runs/towers_$$tower/tower.safetensors $(WORLD_TOWERS)/$$tower.safetensors && \
+	  cp runs/towers_$$tower/card.json $(WORLD_TOWERS)/$$tower.json || exit 1; \
+	done
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -186,7 +186,7 @@ def test_the_fixed_sets_are_the_librarys_own() -> None:
     from hybriddepth.eval.evaluate import EVAL_MODES
     from hybriddepth.eval.protocol import PROTOCOLS
 
-    written_here = {k: v for k, v in cli.CHOICES.items() if k not in ("save", "format")}
+    written_here = {k: v for k, v in cli.CHOICES.items() if k not in ("save", "format", "tower")}
     assert written_here == {
         "world": tuple(world.PRESETS),
         "nuscenes_world": tuple(nuscenes.PRESETS),

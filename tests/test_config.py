@@ -425,6 +425,29 @@ def test_net_options_merge_into_the_base_s_while_the_net_stays():
     assert config.model.pose_args == {"pretrained": False}
 
 
+@pytest.mark.parametrize(
+    ("kind", "preset", "override", "kept"),
+    [
+        ("BEVConfig", "bevdet_r50", "trainer.max_steps=3", ("trainer", "gradient_clip_val", 5.0)),
+        ("BEVConfig", "bevdet_r50", "optim.lr=1e-3", ("optim", "warmup_steps", 200)),
+        ("VFIConfig", "vfi_ifrnet_l", "optim.epochs=2", ("optim", "scheduler", "cosine")),
+        ("CoarseConfig", "coarse", "trainer.devices=2", ("optim", "optimizer", "adamw")),
+        ("TowersConfig", "towers_dino", "optim.lr=1e-4", ("trainer", "log_every_n_steps", 10)),
+    ],
+)
+def test_a_section_given_in_part_keeps_its_stage_s_defaults_for_the_rest(
+    kind, preset, override, kept
+):
+    import hybriddepth.config as C
+
+    section, key, value = kept
+    config = load_config(preset, [override], getattr(C, kind))
+    assert getattr(getattr(config, section), key) == value
+    stage = getattr(C, kind)
+    blank = C.config_from_dict({"stage": config.stage, section: {}}, stage)
+    assert getattr(getattr(blank, section), key) == getattr(getattr(stage(), section), key)
+
+
 def test_overrides_of_nested_keys():
     config = load_config(
         "tiny",

@@ -9,7 +9,7 @@ import warnings
 from argparse import SUPPRESS
 from collections.abc import Sequence
 
-from hybriddepth.constants import IMPORT_FORMATS, SAVE_FORMATS
+from hybriddepth.constants import IMPORT_FORMATS, SAVE_FORMATS, TOWERS
 from hybriddepth.errors import ConfigError, HybridDepthError
 
 
@@ -115,6 +115,52 @@ def _cmd_bev_train(args: argparse.Namespace) -> None:
 
     run_dir = train_bev(config, resume=args.resume)
     print(f"run directory: {run_dir}; its detector: {run_dir / 'bev_net.safetensors'}")
+
+
+def _cmd_pretrain_towers(args: argparse.Namespace) -> None:
+    from hybriddepth import config
+
+    overrides = [f"run_dir={args.out}", *args.overrides]
+    merged = config.load_config(
+        args.config or f"towers_{args.tower}", overrides, config.TowersConfig
+    )
+    if merged.tower != args.tower:
+        raise config.ConfigError(
+            f"{args.config} pretrains the {merged.tower} tower, not {args.tower}: give "
+            f"pretrain-towers {merged.tower}, or a preset of the {args.tower} tower"
+        )
+    if args.print_config:
+        print(config.config_yaml(merged), end="")
+        return
+    from hybriddepth.train.towers import pretrain_tower
+
+    run_dir = pretrain_tower(merged, resume=args.resume)
+    print(f"run directory: {run_dir}; the tower: {run_dir / 'tower.safetensors'}")
+
+
+def _cmd_probe_towers(args: argparse.Namespace) -> None:
+    from hybriddepth.config import ProbeConfig
+    from hybriddepth.eval.probes import format_probes, probe_towers
+
+    weights = _tower_weights(args.weights)
+    config = ProbeConfig(seed=args.seed, scenes=args.scenes, frames=args.frames)
+    _check_json(args.json)
+    rows = probe_towers(args.towers, weights, config)
+    print(format_probes(rows))
+    _write_json(args.json, {"probe": vars(config), "towers": rows})
+
+
+def _tower_weights(pairs: list[str]) -> dict[str, str]:
+    """``TOWER=FILE`` arguments as {tower: file}."""
+    from hybriddepth.errors import ConfigError
+
+    weights = {}
+    for pair in pairs:
+        tower, _, file = pair.partition("=")
+        if tower not in TOWERS or not file:
+            raise ConfigError(f"--weights {pair!r}: give TOWER=FILE, TOWER one of {TOWERS}")
+        weights[tower] = file
+    return weights
 
 
 def _cmd_presets(args: argparse.Namespace) -> None:
@@ -304,6 +350,7 @@ CHOICES = {
     ),
     "save": SAVE_FORMATS,
     "format": IMPORT_FORMATS,
+    "tower": TOWERS,
 }
 
 
@@ -359,9 +406,11 @@ GROUPS = {
     "train-vfi": "train",
     "bev-train": "train",
     "presets": "train",
+    "pretrain-towers": "weights",
     "evaluate": "evaluate",
     "evaluate-pose": "evaluate",
     "bev-eval": "evaluate",
+    "probe-towers": "evaluate",
     "predict": "use",
     "export": "use",
     "serve": "use",
@@ -547,6 +596,51 @@ def build_parser() -> argparse.ArgumentParser:
             help="config overrides, e.g. optim.lr=2e-4 data.batch_size=8",
         )
         run.set_defaults(func=func)
+
+    towers = sub.add_parser(
+        "pretrain-towers",
+        help="pretrain a tower of the demo's nets on the procedural world (no depth signal)",
+    )
+    towers.add_argument("tower", choices=CHOICES["tower"], help="clip | dino | resnet")
+    towers.add_argument("--out", required=True, help="the run directory")
+    towers.add_argument(
+        "--config", help="a preset or .yaml file (default: the tower's, towers_<tower>)"
+    )
+    towers.add_argument(
+        "--resume", action="store_true", help="continue the run from its checkpoints/last.ckpt"
+    )
+    towers.add_argument(
+        "--print-config", action="store_true", help="print the merged config (YAML) and stop"
+    )
+    towers.add_argument(
+        "overrides", nargs="*", metavar="KEY=VALUE", help="config overrides, e.g. optim.epochs=4"
+    )
+    towers.set_defaults(func=_cmd_pretrain_towers)
+
+    probes = sub.add_parser(
+        "probe-towers",
+        help="probe towers on held-out stills: linear segmentation, CLIP caption retrieval",
+    )
+    probes.add_argument(
+        "--towers",
+        nargs="+",
+        default=list(CHOICES["tower"]),
+        choices=CHOICES["tower"],
+        help="the towers to probe",
+    )
+    probes.add_argument(
+        "--weights",
+        nargs="*",
+        default=[],
+        metavar="TOWER=FILE",
+        help="a tower's weights file (a pretrain-towers run's tower.safetensors); the others "
+        "take the shipped world-pretrained ones",
+    )
+    probes.add_argument("--seed", type=int, default=200, help="the held-out stills' stream")
+    probes.add_argument("--scenes", type=int, default=50, help="held-out scenes")
+    probes.add_argument("--frames", type=int, default=4, help="stills per held-out scene")
+    probes.add_argument("--json", help="also write the results to this JSON file")
+    probes.set_defaults(func=_cmd_probe_towers)
 
     presets = sub.add_parser("presets", help="list the packaged presets of each training command")
     presets.add_argument(

@@ -677,10 +677,21 @@ def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
         if dataclasses.is_dataclass(hint):
             if not isinstance(value, dict):
                 raise ConfigError(f"config key {prefix + name!r} must be a mapping")
-            values[name] = _build(hint, value, f"{prefix}{name}.")
+            values[name] = _build(hint, {**_defaults(fields[name]), **value}, f"{prefix}{name}.")
         else:
             values[name] = _check_type(value, hint, prefix + name)
     return cls(**values)
+
+
+def _defaults(field_: dataclasses.Field) -> dict[str, Any]:
+    """The values a nested section's field starts from: its parent's defaults for it (a stage's
+    own optimiser, say), which a preset's or override's keys then replace one by one."""
+    if field_.default_factory is dataclasses.MISSING:
+        return {}
+    return {
+        f.name: getattr(field_.default_factory(), f.name)
+        for f in dataclasses.fields(field_.default_factory())
+    }
 
 
 def load_config(preset: str | None = None, overrides: list[str] = (), kind: type = RunConfig):

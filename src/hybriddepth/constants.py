@@ -24,6 +24,9 @@ IMPORT_FORMATS = (
     "mono-vifi-vfi",
 )
 
+# The towers ``hybrid-depth pretrain-towers`` pretrains and the package ships, by the ``world`` tag.
+TOWERS = ("clip", "dino", "resnet")
+
 # What ``hybrid-depth predict --save`` writes per input (``hybriddepth.inference.outputs``).
 SAVE_FORMATS = ("npy", "png16", "color", "ply")
 

@@ -24,6 +24,7 @@ from hybriddepth.config import (
     BEVConfig,
     CoarseConfig,
     RunConfig,
+    TowersConfig,
     VFIConfig,
     describe_type,
     list_presets,
@@ -33,7 +34,7 @@ from hybriddepth.config import (
 # Each stage's command and config, in the order people meet them.
 COMMANDS: dict[str, tuple[str, type]] = {
     kind.stage: (STAGE_COMMANDS[kind.stage].removeprefix("hybrid-depth "), kind)
-    for kind in (RunConfig, CoarseConfig, VFIConfig, BEVConfig)
+    for kind in (RunConfig, CoarseConfig, VFIConfig, BEVConfig, TowersConfig)
 }
 
 
@@ -105,7 +106,7 @@ def _cell(text: str) -> str:
 
 
 def config_reference(stage: str) -> str:
-    """The Markdown tables of every key of ``stage``'s config ("fine", "coarse", "vfi", "bev")."""
+    """The Markdown tables of every key of ``stage``'s config ("fine", "coarse", "vfi", "bev", "towers")."""
     command, cls = COMMANDS[stage]
     lines = [f"Keys of `hybrid-depth {command}` ({cls.__name__}):", ""]
     top: list[str] = []

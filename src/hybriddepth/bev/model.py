@@ -33,8 +33,8 @@ from hybriddepth.checkpoint import (
 from hybriddepth.errors import ConfigError
 from hybriddepth.models import create_depth_net
 from hybriddepth.models.hybrid import HybridDepthNet, aligned_levels
-from hybriddepth.models.resnet import create_timm_features
 from hybriddepth.models.registry import _create, register_bev_net
+from hybriddepth.models.resnet import create_timm_features
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

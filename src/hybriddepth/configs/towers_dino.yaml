@@ -12,4 +12,3 @@ optim:
 trainer:
   accelerator: cpu
   devices: 1
-  log_every_n_steps: 10

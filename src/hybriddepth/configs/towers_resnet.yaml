@@ -7,8 +7,7 @@ tower: resnet
 batch_size: 32
 optim:
   lr: 2.0e-3
-  epochs: 12
+  epochs: 20
 trainer:
   accelerator: cpu
   devices: 1
-  log_every_n_steps: 10

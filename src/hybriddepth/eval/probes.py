@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from hybriddepth.config import ProbeConfig
 from hybriddepth.data.synthetic.stills import Stills, render_stills
 from hybriddepth.models.towers.clip import ClipVisualTower, _tokenizer, create_clip
+from hybriddepth.models.towers.world import WORLD
 from hybriddepth.models.towers.world.build import (
     WORLD_CLASSES,
     clip_image_embedding,
@@ -127,11 +128,17 @@ def caption_retrieval(clip, stills: Stills) -> tuple[float, float]:
     images = torch.cat([clip_image_embedding(clip, b) for b in images_of(stills).split(_BATCH)])
     texts = clip.encode_text(_tokenizer(77)(stills.captions))
     similarity = F.normalize(images, dim=-1) @ F.normalize(texts, dim=-1).T
-    ranked = similarity.argsort(dim=1, descending=True).numpy()
-    captions = np.asarray(stills.captions, dtype=object)
-    same = captions[ranked] == captions[:, None]
-    k5 = min(5, len(stills))
-    return float(same[:, 0].mean()), float(same[:, :k5].any(1).mean())
+    return retrieval_hits(similarity, stills.captions, 1), retrieval_hits(
+        similarity, stills.captions, 5
+    )
+
+
+def retrieval_hits(similarity: torch.Tensor, captions: list[str], k: int) -> float:
+    """The share of rows of ``similarity`` (image i against caption j) whose ``k`` most similar
+    captions hold one of the same text as caption i."""
+    ranked = similarity.argsort(dim=1, descending=True)[:, :k].numpy()
+    texts = np.asarray(captions, dtype=object)
+    return float((texts[ranked] == texts[:, None]).any(1).mean())
 
 
 def probe_tower(tower: str, weights: str | Path | None, config: ProbeConfig) -> dict[str, float]:
@@ -148,3 +155,33 @@ def probe_tower(tower: str, weights: str | Path | None, config: ProbeConfig) -> 
     if tower == "clip":
         result["retrieval_top1"], result["retrieval_top5"] = caption_retrieval(clip, score)
     return result
+
+
+def probe_towers(
+    towers: list[str], weights: dict[str, str], config: ProbeConfig
+) -> dict[str, dict]:
+    """Each tower's probes with its ``weights`` (default: the shipped ``world`` file) beside the
+    same tower at random initialisation."""
+    rows = {}
+    for tower in towers:
+        chosen = weights.get(tower, WORLD)
+        rows[tower] = {
+            "weights": str(chosen),
+            "pretrained": probe_tower(tower, chosen, config),
+            "random": probe_tower(tower, None, config),
+        }
+    return rows
+
+
+def format_probes(rows: dict[str, dict]) -> str:
+    """``probe_towers``'s rows as a Markdown table."""
+    lines = [
+        "| tower | weights | probe | pretrained | random |",
+        "| --- | --- | --- | ---: | ---: |",
+    ]
+    for tower, row in rows.items():
+        for key, value in row["pretrained"].items():
+            lines.append(
+                f"| {tower} | {row['weights']} | {key} | {value:.3f} | {row['random'][key]:.3f} |"
+            )
+    return "\n".join(lines)

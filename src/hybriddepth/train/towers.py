@@ -12,7 +12,8 @@ procedural world, with no depth, pose or distance signal.
   classes present in each random crop (multi-label, from the world's label maps).
 
 The run directory holds the merged config, logs and checkpoints (resumable), and at the end the
-tower's ``tower.safetensors`` (float16, the shipped form) and its ``card.json``: the command,
+tower's ``tower.safetensors`` (float16, the shipped form; ``tower_fp32.safetensors`` beside it)
+and its ``card.json``: the command,
 seeds, stills, steps, time, code revision and the probes (``hybriddepth.eval.probes``) of the
 float16 tower, the float32 one and the same tower at random initialisation.
 """
@@ -330,11 +331,15 @@ class DinoTask(TowerTask):
         momentum = (
             1 - (1 - start) * (math.cos(math.pi * min(1.0, self.global_step / total)) + 1) / 2
         )
-        student = nn.ModuleDict({"tower": self.model, "head": self.head})
-        with torch.no_grad():
-            for t, s in zip(self.teacher.parameters(), student.parameters(), strict=True):
-                t.mul_(momentum).add_(s.detach(), alpha=1 - momentum)
+        self.update_teacher(momentum)
         self.log("train/teacher_momentum", momentum, on_step=True)
+
+    @torch.no_grad()
+    def update_teacher(self, momentum: float) -> None:
+        """teacher = momentum * teacher + (1 - momentum) * student, parameter by parameter."""
+        student = nn.ModuleDict({"tower": self.model, "head": self.head})
+        for t, s in zip(self.teacher.parameters(), student.parameters(), strict=True):
+            t.mul_(momentum).add_(s.detach(), alpha=1 - momentum)
 
     def tower_state(self) -> dict[str, torch.Tensor]:
         """The teacher's tower, as DINO and DINOv2 release it."""

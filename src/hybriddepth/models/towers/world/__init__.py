@@ -20,10 +20,10 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from hybriddepth.constants import TOWERS
 from hybriddepth.errors import ConfigError
 
 WORLD = "world"  # the tag
-TOWERS = ("clip", "dino", "resnet")
 # What each file holds, as the refusal of a net of other shapes says it.
 ARCHITECTURES = {
     "clip": "hybrid_tiny's CLIP (a ModifiedResNet of one block per stage, 32-256 channels, and a "
