@@ -54,6 +54,7 @@ nav:
       - Quick start: quickstart.md
       - Datasets: datasets.md
       - The procedural world: world.md
+      - World-pretrained towers: towers.md
   - Training:
       - Training and scale: training.md
       - Configuration: configuration.md

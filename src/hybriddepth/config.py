@@ -355,7 +355,11 @@ class DinoPretrainConfig:
     head_bottleneck: int = 64  # the heads' bottleneck before the prototypes
     student_temperature: float = 0.1  # softmax temperature of the student
     teacher_temperature: float = 0.04  # of the teacher (sharpening)
-    center_momentum: float = 0.9  # EMA of the teacher's output centre (centring)
+    centring: str = "sinkhorn"  # the teacher's targets: sinkhorn (DINOv2's Sinkhorn-Knopp:
+    # every prototype an equal share of the batch) | ema (DINO's: minus a running centre)
+    center_momentum: float = 0.9  # ema centring: the running centre's momentum
+    freeze_prototypes_epochs: int = 1  # epochs the prototypes stay as drawn (DINO's
+    # freeze_last_layer)
     teacher_momentum: float = 0.99  # the teacher's EMA of the student at the first step;
     # it rises to 1 on a cosine over the run
     global_crops: list[int] = field(default_factory=lambda: [84, 252])  # (H, W) of the 2 global
@@ -364,6 +368,13 @@ class DinoPretrainConfig:
     local_crops: int = 4  # local crops per still, seen by the student only
     local_size: list[int] = field(default_factory=lambda: [42, 126])  # (H, W) of each
     local_scale: list[float] = field(default_factory=lambda: [0.08, 0.35])  # share of the still
+    colour_jitter: float = 0.1  # brightness, contrast and saturation factors in 1 +- this, no
+    # grey views: colour is most of what tells this world's classes apart, and invariance to it
+    # (DINO's strong jitter) loses it
+    mask_ratio: list[float] = field(default_factory=lambda: [0.1, 0.5])  # iBOT's masked-patch
+    # term: the share of each global view's patches the student sees masked (drawn per still)
+    patch_weight: float = 1.0  # the masked-patch term's weight beside the image-level one (0:
+    # DINO's image-level term alone)
 
 
 @dataclass

@@ -62,7 +62,23 @@ def test_hybrid_tiny_loads_both_towers_by_tag():
     )
     torch.manual_seed(0)
     random = create_depth_net("hybrid_tiny")
-    assert not torch.equal(random.encoder.clip.conv1.weight, net.encoder.clip.conv1.weight)
+    for pretrained, start in (
+        (net.encoder.clip.layer4[0].conv1.weight, random.encoder.clip.layer4[0].conv1.weight),
+        (
+            net.encoder.dino.model.blocks[3].mlp.fc2.weight,
+            random.encoder.dino.model.blocks[3].mlp.fc2.weight,
+        ),
+        (
+            net.prompts.text.transformer.resblocks[1].attn.in_proj_weight,
+            random.prompts.text.transformer.resblocks[1].attn.in_proj_weight,
+        ),
+    ):
+        assert (pretrained - start).abs().mean() > 0.1 * start.abs().mean()
+
+
+def trunk_of(net: torch.nn.Module) -> torch.nn.Module:
+    """The timm ResNet inside a net."""
+    return next(m for m in net.modules() if hasattr(m, "layer4") and hasattr(m, "conv1"))
 
 
 @pytest.mark.parametrize(
@@ -79,10 +95,14 @@ def test_every_resnet_18_trunk_loads_the_world_resnet(kind, name):
     create = {"depth": create_depth_net, "pose": create_pose_net, "bev": create_bev_net}[kind]
     net = create(name, pretrained="world")
     state = shipped("resnet")
-    trunk = next(m for m in net.modules() if hasattr(m, "layer4") and hasattr(m, "conv1"))
-    own = trunk.state_dict()
+    own = trunk_of(net).state_dict()
     for key in ("layer1.0.conv1.weight", "layer4.1.bn2.running_var", "bn1.weight"):
         torch.testing.assert_close(own[key], state[key], rtol=0, atol=0)
+    torch.manual_seed(0)
+    start = trunk_of(create(name)).state_dict()
+    floats = [k for k, v in state.items() if k in own and v.is_floating_point()]
+    moved = [k for k in floats if not torch.equal(own[k], start[k])]
+    assert len(moved) == len(floats) and len(floats) > 100  # nothing left at its random start
     first = own["conv1.weight"]
     if first.shape[1] == 3:
         torch.testing.assert_close(first, state["conv1.weight"], rtol=0, atol=0)

@@ -187,9 +187,9 @@ def flip_half(images: torch.Tensor) -> torch.Tensor:
     return torch.where(flip[:, None, None, None], images.flip(-1), images)
 
 
-def colour_jitter(images: torch.Tensor, strength: float = 0.3) -> torch.Tensor:
+def colour_jitter(images: torch.Tensor, strength: float = 0.3, grey: float = 0.2) -> torch.Tensor:
     """Random brightness, contrast and saturation per image (factors in 1 +- ``strength``), and a
-    fifth of them turned grey."""
+    share ``grey`` of them turned grey."""
     n = len(images)
 
     def factor() -> torch.Tensor:
@@ -201,7 +201,7 @@ def colour_jitter(images: torch.Tensor, strength: float = 0.3) -> torch.Tensor:
         (1, 2, 3), keepdim=True
     )
     images = grey + (images - grey) * factor()
-    to_grey = (torch.rand(n, 1, 1, 1) < 0.2).to(images)
+    to_grey = (torch.rand(n, 1, 1, 1) < grey).to(images)
     images = images * (1 - to_grey) + images.mean(1, keepdim=True) * to_grey
     return images.clamp(0, 1)
 
@@ -252,16 +252,19 @@ class ClipTask(TowerTask):
 
 
 class DinoHead(nn.Module):
-    """DINO's projection head: an MLP to a bottleneck, L2-normalised, then cosine logits
-    against ``prototypes`` unit vectors (DINO's weight-normalised last layer, its norm fixed
-    to 1)."""
+    """DINO's projection head: an MLP to a bottleneck (with batch norm, DINO's ``use_bn``: a
+    tiny tower's outputs differ little from still to still at first, and the norm spreads
+    them), L2-normalised, then cosine logits against ``prototypes`` unit vectors (DINO's
+    weight-normalised last layer, its norm fixed to 1)."""
 
     def __init__(self, channels: int, hidden: int, bottleneck: int, prototypes: int):
         super().__init__()
         self.mlp = nn.Sequential(
             nn.Linear(channels, hidden),
+            nn.BatchNorm1d(hidden),
             nn.GELU(),
             nn.Linear(hidden, hidden),
+            nn.BatchNorm1d(hidden),
             nn.GELU(),
             nn.Linear(hidden, bottleneck),
         )
@@ -271,6 +274,19 @@ class DinoHead(nn.Module):
         return F.linear(F.normalize(self.mlp(x), dim=-1), F.normalize(self.prototypes, dim=-1))
 
 
+@torch.no_grad()
+def sinkhorn(logits: torch.Tensor, temperature: float, iterations: int = 3) -> torch.Tensor:
+    """DINOv2's teacher targets: ``softmax(logits / temperature)`` (B, K) balanced by
+    Sinkhorn-Knopp so that every prototype takes an equal share of the batch; rows sum to 1."""
+    q = torch.exp((logits - logits.max()) / temperature).T  # (K, B)
+    q = q / q.sum()
+    k, b = q.shape
+    for _ in range(iterations):
+        q = q / q.sum(1, keepdim=True) / k
+        q = q / q.sum(0, keepdim=True) / b
+    return (q * b).T
+
+
 class DinoTask(TowerTask):
     """Self-distillation with no labels (DINO / DINOv2's image-level term)."""
 
@@ -278,19 +294,34 @@ class DinoTask(TowerTask):
         super().__init__(config)
         d = self.config.dino
         check_number("dino.teacher_momentum", d.teacher_momentum, lambda v: 0 <= v < 1, "in [0, 1)")
+        check_choice("dino.centring", d.centring, ("sinkhorn", "ema"))
         channels = self.model.channels[-1]
         self.head = DinoHead(channels, d.head_hidden, d.head_bottleneck, d.prototypes)
-        self.teacher = copy.deepcopy(nn.ModuleDict({"tower": self.model, "head": self.head}))
+        self.patch_head = DinoHead(channels, d.head_hidden, d.head_bottleneck, d.prototypes)
+        self.mask_token = nn.Parameter(torch.zeros(channels))
+        self.teacher = copy.deepcopy(self.student())
         self.teacher.requires_grad_(False)
         self.register_buffer("center", torch.zeros(1, d.prototypes))
+        self.register_buffer("patch_center", torch.zeros(1, d.prototypes))
 
-    def _embed(self, tower: nn.Module, head: nn.Module, images: torch.Tensor) -> torch.Tensor:
-        tokens, _ = tower.tokens(images)
-        return head(tokens[-1][:, 0])  # the last block's class token
+    def student(self) -> nn.ModuleDict:
+        """What the teacher averages: the tower and both heads."""
+        return nn.ModuleDict({"tower": self.model, "head": self.head, "patch": self.patch_head})
 
-    def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    def targets(self, logits: torch.Tensor, center: torch.Tensor) -> torch.Tensor:
+        """The teacher's centred and sharpened distributions of ``logits`` (N, K)."""
         d = self.config.dino
-        images = batch["image"]
+        if d.centring == "sinkhorn":
+            return sinkhorn(logits, d.teacher_temperature)
+        targets = F.softmax((logits - center) / d.teacher_temperature, dim=-1)
+        center.mul_(d.center_momentum).add_(
+            logits.mean(0, keepdim=True), alpha=1 - d.center_momentum
+        )
+        return targets
+
+    def _views(self, images: torch.Tensor) -> list[torch.Tensor]:
+        """Two global crops, then the local ones, each flipped and coloured at random."""
+        d = self.config.dino
         n, _, height, width = images.shape
         views = []
         for size, scale, count in (
@@ -300,29 +331,60 @@ class DinoTask(TowerTask):
             ratio = size[1] / size[0]
             for _ in range(count):
                 boxes = random_boxes(n, height, width, tuple(scale), (ratio / 1.5, ratio * 1.5))
-                views.append(colour_jitter(flip_half(crop(images, boxes, tuple(size)))))
+                view = flip_half(crop(images, boxes, tuple(size)))
+                views.append(colour_jitter(view, d.colour_jitter, grey=0.0))
+        return views
+
+    def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """DINO's image-level term on every (global view, other view) pair, plus iBOT's
+        masked-patch term on the global views: the student, with a share ``dino.mask_ratio``
+        of its patches masked, predicts the teacher's assignment of each masked patch.
+
+        The image-level token is the mean of the last block's patch tokens: DINO heads the
+        class token, but DINOv2's LayerScale starts every block at 1e-5, so at initialisation
+        the class token does not depend on the image (std 1.5e-6 across stills, against 0.11
+        for the patch tokens' mean) and the distillation has nothing to start from."""
+        d = self.config.dino
+        views = self._views(batch["image"])
+        teacher, student = self.teacher, self.student()
         with torch.no_grad():
-            self.teacher.eval()
-            teacher = [
-                self._embed(self.teacher["tower"], self.teacher["head"], v) for v in views[:2]
+            teacher["tower"].eval()  # the heads' batch norm on the batch, as the student's
+            taught = [teacher["tower"].tokens(v)[0][-1][:, 1:] for v in views[:2]]
+            image_targets = [self.targets(teacher["head"](t.mean(1)), self.center) for t in taught]
+            patch_targets = [
+                self.targets(teacher["patch"](t.flatten(0, 1)), self.patch_center) for t in taught
             ]
-            targets = [
-                F.softmax((t - self.center) / d.teacher_temperature, dim=-1) for t in teacher
+        image_terms, patch_terms = [], []
+        for j, view in enumerate(views):
+            masked = None
+            if j < 2:
+                grid = [s // self.model.patch_size for s in self.model.input_size(*view.shape[-2:])]
+                ratio = torch.empty(len(view), 1, 1).uniform_(*d.mask_ratio)
+                masked = torch.rand(len(view), *grid) < ratio
+            tokens = self.model.tokens(view, masked, self.mask_token)[0][-1][:, 1:]
+            logits = student["head"](tokens.mean(1)) / d.student_temperature
+            image_terms += [
+                -(target * F.log_softmax(logits, -1)).sum(-1).mean()
+                for i, target in enumerate(image_targets)
+                if i != j
             ]
-        student = [
-            F.log_softmax(self._embed(self.model, self.head, v) / d.student_temperature, dim=-1)
-            for v in views
-        ]
-        terms = [
-            -(target * student[j]).sum(-1).mean()
-            for i, target in enumerate(targets)
-            for j in range(len(student))
-            if j != i
-        ]
-        with torch.no_grad():
-            mean = torch.cat(teacher).mean(0, keepdim=True)
-            self.center.mul_(d.center_momentum).add_(mean, alpha=1 - d.center_momentum)
-        return torch.stack(terms).mean()
+            if masked is not None and masked.any():
+                flat = masked.flatten()
+                patch_logits = student["patch"](tokens.flatten(0, 1)[flat]) / d.student_temperature
+                patch_terms.append(
+                    -(patch_targets[j][flat] * F.log_softmax(patch_logits, -1)).sum(-1).mean()
+                )
+        image_loss = torch.stack(image_terms).mean()
+        patch_loss = torch.stack(patch_terms).mean() if patch_terms else image_loss.new_zeros(())
+        self.log("train/image_loss", image_loss, on_step=True)
+        self.log("train/patch_loss", patch_loss, on_step=True)
+        return image_loss + d.patch_weight * patch_loss
+
+    def on_before_optimizer_step(self, optimizer) -> None:
+        """The prototypes stay as drawn for the first ``dino.freeze_prototypes_epochs`` (DINO's
+        ``freeze_last_layer``): moving them early lets the student collapse onto one."""
+        if self.current_epoch < self.config.dino.freeze_prototypes_epochs:
+            self.head.prototypes.grad = self.patch_head.prototypes.grad = None
 
     def on_train_batch_end(self, outputs, batch, batch_idx: int) -> None:
         """The teacher follows the student: an EMA whose momentum rises to 1 on a cosine."""
@@ -337,8 +399,7 @@ class DinoTask(TowerTask):
     @torch.no_grad()
     def update_teacher(self, momentum: float) -> None:
         """teacher = momentum * teacher + (1 - momentum) * student, parameter by parameter."""
-        student = nn.ModuleDict({"tower": self.model, "head": self.head})
-        for t, s in zip(self.teacher.parameters(), student.parameters(), strict=True):
+        for t, s in zip(self.teacher.parameters(), self.student().parameters(), strict=True):
             t.mul_(momentum).add_(s.detach(), alpha=1 - momentum)
 
     def tower_state(self) -> dict[str, torch.Tensor]:

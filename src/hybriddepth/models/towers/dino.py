@@ -122,14 +122,23 @@ class DinoTower(InputNormalisation, nn.Module):
         tokens, (height, width) = self.tokens(images)
         return [t[:, 1:].reshape(t.shape[0], height, width, -1).permute(0, 3, 1, 2) for t in tokens]
 
-    def tokens(self, images: torch.Tensor) -> tuple[list[torch.Tensor], tuple[int, int]]:
+    def tokens(
+        self,
+        images: torch.Tensor,
+        masked: torch.Tensor | None = None,
+        mask_token: torch.Tensor | None = None,
+    ) -> tuple[list[torch.Tensor], tuple[int, int]]:
         """[0, 1] RGB (B, 3, H, W) -> each tapped block's tokens (B, 1 + h * w, C), the class
-        token first (through the final LayerNorm when ``norm``), and the token grid (h, w)."""
+        token first (through the final LayerNorm when ``norm``), and the token grid (h, w).
+        ``masked`` (B, h, w) bool: those patches' embeddings replaced by ``mask_token`` (C,)
+        (iBOT's and DINOv2's masked-patch pretraining)."""
         size = self.input_size(*images.shape[-2:])
         if size != tuple(images.shape[-2:]):
             images = F.interpolate(images, size=size, mode="bilinear", align_corners=False)
         model = self.model
         patches = model.patch_embed((images - self.mean) / self.std)  # (B, h, w, C)
+        if masked is not None:
+            patches = torch.where(masked[..., None], mask_token.to(patches), patches)
         batch, height, width, _ = patches.shape
         x = torch.cat([model.cls_token.expand(batch, -1, -1), patches.flatten(1, 2)], dim=1)
         x = x + self.position_embedding(height, width)
