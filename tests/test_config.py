@@ -13,6 +13,7 @@ from hybriddepth.config import (
     BEVConfig,
     CoarseConfig,
     RunConfig,
+    TowersConfig,
     VFIConfig,
     _StrictLoader,
     coarse_run_name,
@@ -52,10 +53,13 @@ COARSE_PRESETS = [p for p in list_presets() if preset_stage(p) == "coarse"]
 VFI_PRESETS = [p for p in list_presets() if preset_stage(p) == "vfi"]
 FINE_PRESETS = [p for p in list_presets() if preset_stage(p) == "fine"]
 BEV_PRESETS = [p for p in list_presets() if preset_stage(p) == "bev"]
+TOWER_PRESETS = [p for p in list_presets() if preset_stage(p) == "towers"]
 
 
 def test_every_preset_is_of_one_stage_and_the_coarse_ones_say_so_in_their_name():
-    assert sorted(COARSE_PRESETS + VFI_PRESETS + FINE_PRESETS + BEV_PRESETS) == list_presets()
+    stages = COARSE_PRESETS + VFI_PRESETS + FINE_PRESETS + BEV_PRESETS + TOWER_PRESETS
+    assert sorted(stages) == list_presets()
+    assert TOWER_PRESETS == ["towers_clip", "towers_dino", "towers_resnet"]
     assert COARSE_PRESETS == [p for p in list_presets() if "coarse" in p]
     assert VFI_PRESETS == ["demo_vfi", "vfi_ifrnet_l", "vfi_ifrnet_s", "vfi_tiny"]
     assert BEV_PRESETS == [p for p in list_presets() if p.startswith("bevdet_")]
@@ -831,11 +835,20 @@ STARTS = {
     "monovifi_r18": {"depth": IMAGENET, "pose": IMAGENET},
     "monovifi_tiny": {"depth": RANDOM, "pose": RANDOM},
     "tiny": {"depth": RANDOM, "pose": RANDOM},
+    "towers_clip": {"tower": RANDOM},  # pretrainings start from random weights
+    "towers_dino": {"tower": RANDOM},
+    "towers_resnet": {"tower": RANDOM},
     "vfi_ifrnet_l": {},  # Mono-ViFI's Vimeo90K start: model.init_from= an imported file
     "vfi_ifrnet_s": {},
     "vfi_tiny": {},
 }
-_STAGES = {"fine": RunConfig, "coarse": CoarseConfig, "vfi": VFIConfig, "bev": BEVConfig}
+_STAGES = {
+    "fine": RunConfig,
+    "coarse": CoarseConfig,
+    "vfi": VFIConfig,
+    "bev": BEVConfig,
+    "towers": TowersConfig,
+}
 
 
 def _weight_defaults(kind: str, name: str) -> dict:
@@ -852,7 +865,7 @@ def _weight_defaults(kind: str, name: str) -> dict:
 def _start(preset: str) -> dict:
     """The starts of ``preset``'s nets as ``STARTS`` writes them (unset files left out)."""
     config = load_config(preset, kind=_STAGES[preset_stage(preset)])
-    model = config.model
+    model = getattr(config, "model", None)
 
     def weights(kind: str, name: str, options: dict) -> dict:
         effective = _weight_defaults(kind, name) | options
@@ -862,6 +875,8 @@ def _start(preset: str) -> dict:
 
     if preset_stage(preset) == "bev":
         return {"bev": weights("bev", model.bev_net, model.bev_args)}
+    if preset_stage(preset) == "towers":  # pretraining_model builds them at random
+        return {"tower": RANDOM}
     if preset_stage(preset) == "coarse":
         return {"depth": weights("depth", model.depth_net, model.depth_args)}
     if preset_stage(preset) == "vfi":

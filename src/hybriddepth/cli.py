@@ -120,11 +120,15 @@ def _cmd_bev_train(args: argparse.Namespace) -> None:
 def _cmd_pretrain_towers(args: argparse.Namespace) -> None:
     from hybriddepth import config
 
+    if not (args.tower or args.config):
+        raise config.ConfigError(
+            f"pretrain-towers: name the tower ({', '.join(TOWERS)}) or a preset (--config)"
+        )
     overrides = [f"run_dir={args.out}", *args.overrides]
     merged = config.load_config(
         args.config or f"towers_{args.tower}", overrides, config.TowersConfig
     )
-    if merged.tower != args.tower:
+    if args.tower and merged.tower != args.tower:
         raise config.ConfigError(
             f"{args.config} pretrains the {merged.tower} tower, not {args.tower}: give "
             f"pretrain-towers {merged.tower}, or a preset of the {args.tower} tower"
@@ -463,6 +467,7 @@ class _Help(argparse.HelpFormatter):
 
 def build_parser() -> argparse.ArgumentParser:
     from hybriddepth import reference  # the configs' module: no torch
+    from hybriddepth.config import ProbeConfig
 
     parser = argparse.ArgumentParser(
         prog="hybrid-depth",
@@ -601,8 +606,12 @@ def build_parser() -> argparse.ArgumentParser:
         "pretrain-towers",
         help="pretrain a tower of the demo's nets on the procedural world (no depth signal)",
     )
-    towers.add_argument("tower", choices=CHOICES["tower"], help="clip | dino | resnet")
-    towers.add_argument("--out", required=True, help="the run directory")
+    towers.add_argument(
+        "tower", nargs="?", choices=CHOICES["tower"], help="clip | dino | resnet (or --config)"
+    )
+    towers.add_argument(
+        "--out", required=True, help="the run folder: config, logs, checkpoints, the tower"
+    )
     towers.add_argument(
         "--config", help="a preset or .yaml file (default: the tower's, towers_<tower>)"
     )
@@ -636,9 +645,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="a tower's weights file (a pretrain-towers run's tower.safetensors); the others "
         "take the shipped world-pretrained ones",
     )
-    probes.add_argument("--seed", type=int, default=200, help="the held-out stills' stream")
-    probes.add_argument("--scenes", type=int, default=50, help="held-out scenes")
-    probes.add_argument("--frames", type=int, default=4, help="stills per held-out scene")
+    held_out = ProbeConfig()
+    probes.add_argument("--seed", type=int, default=held_out.seed, help="the stills' stream")
+    probes.add_argument("--scenes", type=int, default=held_out.scenes, help="held-out scenes")
+    probes.add_argument("--frames", type=int, default=held_out.frames, help="stills per scene")
     probes.add_argument("--json", help="also write the results to this JSON file")
     probes.set_defaults(func=_cmd_probe_towers)
 

@@ -16,9 +16,9 @@ from hybriddepth.models.towers.dino import DinoTower
 
 
 def shipped(tower: str) -> dict[str, torch.Tensor]:
-    return {
-        k: v.float() for k, v in safetensors.torch.load_file(str(world.world_file(tower))).items()
-    }
+    """The shipped file's tensors, floating ones in float32 as a net holds them."""
+    state = safetensors.torch.load_file(str(world.world_file(tower)))
+    return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
 
 
 @pytest.mark.parametrize("tower", world.TOWERS)
@@ -102,7 +102,7 @@ def test_every_resnet_18_trunk_loads_the_world_resnet(kind, name):
     start = trunk_of(create(name)).state_dict()
     floats = [k for k, v in state.items() if k in own and v.is_floating_point()]
     moved = [k for k in floats if not torch.equal(own[k], start[k])]
-    assert len(moved) == len(floats) and len(floats) > 100  # nothing left at its random start
+    assert len(moved) == len(floats) >= 100  # every weight and statistic, none at its start
     first = own["conv1.weight"]
     if first.shape[1] == 3:
         torch.testing.assert_close(first, state["conv1.weight"], rtol=0, atol=0)

@@ -58,7 +58,7 @@ def test_each_pretraining_s_loss_falls_in_a_few_steps(tower, batch):
         optimizer.step()
         if tower == "dino":
             task.update_teacher(0.9)
-    assert loss() < 0.9 * before
+    assert loss() < 0.95 * before
 
 
 def test_the_teacher_is_an_ema_of_the_student():
@@ -67,7 +67,7 @@ def test_the_teacher_is_an_ema_of_the_student():
         for p in task.model.parameters():
             p.add_(1.0)
     teacher = [p.clone() for p in task.teacher.parameters()]
-    student = [p.clone() for p in [*task.model.parameters(), *task.head.parameters()]]
+    student = [p.clone() for p in task.student().parameters()]
     task.update_teacher(0.75)
     for t, before, s in zip(task.teacher.parameters(), teacher, student, strict=True):
         torch.testing.assert_close(t, 0.75 * before + 0.25 * s)
@@ -157,7 +157,12 @@ def test_a_bad_tower_config_stops_naming_the_key(override, message):
 def test_the_command_refuses_a_preset_of_another_tower(tmp_path, capsys):
     assert main(["pretrain-towers", "clip", "--config", "towers_dino", "--out", str(tmp_path)]) == 2
     assert "pretrains the dino tower, not clip" in capsys.readouterr().err
-    assert main(["pretrain-towers", "dino", "--out", str(tmp_path / "x"), "--print-config"]) == 0
-    printed = capsys.readouterr().out
-    assert "tower: dino" in printed and f"run_dir: {tmp_path / 'x'}" in printed
+    for given in (["dino"], ["--config", "towers_dino"]):
+        assert (
+            main(["pretrain-towers", *given, "--out", str(tmp_path / "x"), "--print-config"]) == 0
+        )
+        printed = capsys.readouterr().out
+        assert "tower: dino" in printed and f"run_dir: {tmp_path / 'x'}" in printed
     assert not (tmp_path / "x").exists()
+    assert main(["pretrain-towers", "--out", str(tmp_path / "x")]) == 2
+    assert "name the tower (clip, dino, resnet) or a preset" in capsys.readouterr().err

@@ -422,11 +422,14 @@ class ResnetTask(TowerTask):
 TASKS = {"clip": ClipTask, "dino": DinoTask, "resnet": ResnetTask}
 
 
-def save_tower(path: Path, state: dict[str, torch.Tensor]) -> None:
-    """The tower's weights as the package ships them: float16 safetensors (integer buffers, such
-    as BatchNorm's step count, as they are)."""
-    half = {k: (v.half() if v.is_floating_point() else v).contiguous() for k, v in state.items()}
-    atomic_write(path, lambda tmp: safetensors.torch.save_file(half, tmp))
+def save_tower(path: Path, state: dict[str, torch.Tensor], half: bool = True) -> None:
+    """The tower's weights as safetensors: in float16 as the package ships them (``half``;
+    integer buffers, such as BatchNorm's step count, as they are), else as trained."""
+    kept = {
+        k: (v.half() if half and v.is_floating_point() else v).contiguous()
+        for k, v in state.items()
+    }
+    atomic_write(path, lambda tmp: safetensors.torch.save_file(kept, tmp))
 
 
 def sha256(path: Path) -> str:
@@ -452,10 +455,7 @@ def pretrain_tower(config: TowersConfig, resume: bool = False) -> Path:
         return run_dir
     state = task.tower_state()
     full = run_dir / "tower_fp32.safetensors"
-    atomic_write(
-        full,
-        lambda tmp: safetensors.torch.save_file({k: v.contiguous() for k, v in state.items()}, tmp),
-    )
+    save_tower(full, state, half=False)
     save_tower(run_dir / TOWER_FILE, state)
     probes = {
         "pretrained": probe_tower(config.tower, run_dir / TOWER_FILE, config.probe),
