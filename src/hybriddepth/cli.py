@@ -145,9 +145,11 @@ def _cmd_pretrain_towers(args: argparse.Namespace) -> None:
 def _cmd_probe_towers(args: argparse.Namespace) -> None:
     from hybriddepth.config import ProbeConfig
     from hybriddepth.eval.probes import format_probes, probe_towers
+    from hybriddepth.train.towers import check_probe_config
 
     weights = _tower_weights(args.weights)
     config = ProbeConfig(seed=args.seed, scenes=args.scenes, frames=args.frames)
+    check_probe_config(config)
     _check_json(args.json)
     rows = probe_towers(args.towers, weights, config)
     print(format_probes(rows))

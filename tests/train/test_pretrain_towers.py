@@ -83,6 +83,21 @@ def test_a_crop_s_labels_are_the_classes_covering_a_hundredth_of_it():
     assert towers.present_in_boxes(labels, corner, 7).tolist() == [[1, 0, 0, 0, 0, 1, 0]]
 
 
+def test_colour_jitter_of_strength_0_keeps_the_images_and_a_grey_share_of_1_greys_them_all():
+    images = torch.rand(4, 3, 8, 16)
+    torch.testing.assert_close(towers.colour_jitter(images, 0.0, grey_share=0.0), images)
+    grey = towers.colour_jitter(images, 0.0, grey_share=1.0)
+    torch.testing.assert_close(grey, images.mean(1, keepdim=True).expand_as(images))
+    jittered = towers.colour_jitter(images, 0.3, grey_share=0.0)
+    ratio = jittered.mean((1, 2, 3)) / images.mean((1, 2, 3))
+    assert ((ratio > 0.6) & (ratio < 1.4)).all() and not torch.allclose(ratio, torch.ones(4))
+    flipped = towers.flip_half(images)
+    assert all(
+        torch.equal(f, i) or torch.equal(f, i.flip(-1))
+        for f, i in zip(flipped, images, strict=True)
+    )
+
+
 def test_a_crop_reads_its_box():
     image = torch.arange(2 * 3 * 8 * 16, dtype=torch.float).reshape(2, 3, 8, 16)
     boxes = torch.tensor([[0.0, 0.0, 16.0, 8.0], [4.0, 2.0, 8.0, 6.0]])
@@ -142,6 +157,10 @@ def test_the_clip_and_resnet_pretrainings_run_end_to_end(tower, tmp_path, capsys
         ("data.width=100", "multiples of 32"),
         ("batch_size=0", "batch_size=0"),
         ("batch_size=9", "fewer than batch_size=9"),
+        ("dino.mask_ratio=[0.5]", "give \\[low, high\\]"),
+        ("dino.global_crops=[28]", "give \\[height, width\\]"),
+        ("dino.teacher_temperature=0", "a positive temperature"),
+        ("probe.frames=0", "probe.frames=0"),
     ],
 )
 def test_a_bad_tower_config_stops_naming_the_key(override, message):
@@ -166,3 +185,16 @@ def test_the_command_refuses_a_preset_of_another_tower(tmp_path, capsys):
     assert not (tmp_path / "x").exists()
     assert main(["pretrain-towers", "--out", str(tmp_path / "x")]) == 2
     assert "name the tower (clip, dino, resnet) or a preset" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--scenes", "1"], "probe.scenes must be 2 or more"),
+        (["--frames", "0"], "probe.frames=0"),
+        (["--weights", "vit=x.safetensors"], "TOWER one of"),
+    ],
+)
+def test_probe_towers_refuses_held_out_stills_it_cannot_probe(argv, message, capsys):
+    assert main(["probe-towers", *argv]) == 2
+    assert message in capsys.readouterr().err

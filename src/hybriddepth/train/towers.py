@@ -41,6 +41,7 @@ from torch.utils.data import DataLoader, Dataset
 from torchvision.ops import roi_align
 
 from hybriddepth.config import (
+    ProbeConfig,
     TowersConfig,
     code_revision,
     config_from_dict,
@@ -66,6 +67,16 @@ RESNET_CROP = (96, 192)  # (H, W) of the ResNet's training crops
 RESNET_SCALE, RESNET_RATIO = (0.25, 1.0), (1.5, 4.5)  # crop area share, width / height
 
 
+def check_probe_config(probe: ProbeConfig) -> None:
+    """Stops on held-out stills the probes cannot run on, naming the key."""
+    for key in ("scenes", "frames"):
+        check_number(
+            f"probe.{key}", getattr(probe, key), lambda v: v >= 1 and v == int(v), "1 or more"
+        )
+    if probe.scenes < 2:
+        raise ConfigError("probe.scenes must be 2 or more: half fit the probe, half score it")
+
+
 def check_towers_config(config: TowersConfig) -> None:
     """Stops on a value no pretraining can run with, naming the key."""
     check_choice("tower", config.tower, TOWERS)
@@ -75,12 +86,22 @@ def check_towers_config(config: TowersConfig) -> None:
         ("data.scenes", config.data.scenes),
         ("data.frames", config.data.frames),
         ("data.workers", config.data.workers),
-        ("probe.scenes", config.probe.scenes),
-        ("probe.frames", config.probe.frames),
     ):
         check_number(key, value, lambda v: v >= 1 and v == int(v), "a whole number, 1 or more")
-    if config.probe.scenes < 2:
-        raise ConfigError("probe.scenes must be 2 or more: half fit the probe, half score it")
+    check_probe_config(config.probe)
+    d = config.dino
+    for key in ("global_crops", "local_size"):
+        size = getattr(d, key)
+        if len(size) != 2 or not all(v >= 1 for v in size):
+            raise ConfigError(f"dino.{key}={size}: give [height, width] in pixels")
+    for key in ("global_scale", "local_scale", "mask_ratio"):
+        low_high = getattr(d, key)
+        if len(low_high) != 2 or not 0 <= low_high[0] <= low_high[1] <= 1:
+            raise ConfigError(f"dino.{key}={low_high}: give [low, high] with 0 <= low <= high <= 1")
+    for key in ("teacher_temperature", "student_temperature"):
+        check_number(f"dino.{key}", getattr(d, key), lambda v: v > 0, "a positive temperature")
+    if config.tower == "dino" and config.batch_size < 2:
+        raise ConfigError("batch_size=1: the DINO heads' batch norm needs 2 stills or more")
     if config.data.seed == config.probe.seed:
         raise ConfigError(
             f"data.seed and probe.seed are both {config.data.seed}: the probes must score "
@@ -171,7 +192,7 @@ def crop(images: torch.Tensor, boxes: torch.Tensor, size: tuple[int, int]) -> to
 def present_in_boxes(labels: torch.Tensor, boxes: torch.Tensor, classes: int) -> torch.Tensor:
     """(B, classes) multi-hot: the classes covering ``PRESENT_SHARE`` of each box of the label
     maps (B, H, W)."""
-    present = torch.zeros(len(labels), classes)
+    present = torch.zeros(len(labels), classes, device=labels.device)
     for i, (x0, y0, x1, y1) in enumerate(boxes.tolist()):
         region = labels[
             i, int(y0) : max(int(y0) + 1, round(y1)), int(x0) : max(int(x0) + 1, round(x1))
@@ -183,25 +204,27 @@ def present_in_boxes(labels: torch.Tensor, boxes: torch.Tensor, classes: int) ->
 
 def flip_half(images: torch.Tensor) -> torch.Tensor:
     """Half the images (at random) mirrored left to right."""
-    flip = torch.rand(len(images)) < 0.5
+    flip = (torch.rand(len(images)) < 0.5).to(images.device)
     return torch.where(flip[:, None, None, None], images.flip(-1), images)
 
 
-def colour_jitter(images: torch.Tensor, strength: float = 0.3, grey: float = 0.2) -> torch.Tensor:
-    """Random brightness, contrast and saturation per image (factors in 1 +- ``strength``), and a
-    share ``grey`` of them turned grey."""
+def colour_jitter(
+    images: torch.Tensor, strength: float = 0.3, grey_share: float = 0.2
+) -> torch.Tensor:
+    """Random brightness, contrast and saturation per image (factors in 1 +- ``strength``, in
+    that order), and a share ``grey_share`` of the images turned grey. The draws are made on
+    the CPU, so that a run draws the same on every device."""
     n = len(images)
 
     def factor() -> torch.Tensor:
         return (1 + strength * (2 * torch.rand(n, 1, 1, 1) - 1)).to(images)
 
-    grey = images.mean(1, keepdim=True)
     images = images * factor()
-    images = (images - images.mean((1, 2, 3), keepdim=True)) * factor() + images.mean(
-        (1, 2, 3), keepdim=True
-    )
+    mean = images.mean((1, 2, 3), keepdim=True)
+    images = (images - mean) * factor() + mean
+    grey = images.mean(1, keepdim=True)
     images = grey + (images - grey) * factor()
-    to_grey = (torch.rand(n, 1, 1, 1) < grey).to(images)
+    to_grey = (torch.rand(n, 1, 1, 1) < grey_share).to(images)
     images = images * (1 - to_grey) + images.mean(1, keepdim=True) * to_grey
     return images.clamp(0, 1)
 
@@ -243,7 +266,9 @@ class ClipTask(TowerTask):
         self.criterion = ClipLoss()
 
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        images = colour_jitter(batch["image"], strength=0.1)
+        images = colour_jitter(
+            batch["image"], strength=0.1, grey_share=0.0
+        )  # captions name colours
         image = F.normalize(clip_image_embedding(self.model, images), dim=-1)
         text = F.normalize(self.model.encode_text(batch["tokens"]), dim=-1)
         scale = self.model.logit_scale.exp().clamp(max=100)
@@ -332,7 +357,7 @@ class DinoTask(TowerTask):
             for _ in range(count):
                 boxes = random_boxes(n, height, width, tuple(scale), (ratio / 1.5, ratio * 1.5))
                 view = flip_half(crop(images, boxes, tuple(size)))
-                views.append(colour_jitter(view, d.colour_jitter, grey=0.0))
+                views.append(colour_jitter(view, d.colour_jitter, grey_share=0.0))
         return views
 
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -360,7 +385,7 @@ class DinoTask(TowerTask):
             if j < 2:
                 grid = [s // self.model.patch_size for s in self.model.input_size(*view.shape[-2:])]
                 ratio = torch.empty(len(view), 1, 1).uniform_(*d.mask_ratio)
-                masked = torch.rand(len(view), *grid) < ratio
+                masked = (torch.rand(len(view), *grid) < ratio).to(view.device)
             tokens = self.model.tokens(view, masked, self.mask_token)[0][-1][:, 1:]
             logits = student["head"](tokens.mean(1)) / d.student_temperature
             image_terms += [
