@@ -7,7 +7,7 @@ tower: resnet
 batch_size: 32
 optim:
   lr: 2.0e-3
-  epochs: 20
+  epochs: 12
 trainer:
   accelerator: cpu
   devices: 1
