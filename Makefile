@@ -30,7 +30,7 @@ browser:
 test: $(STAMP) browser
 	$(BIN)/python -m pytest -n 2 --dist loadgroup -q
 
-# Rebuilds the world-pretrained towers the package ships (about 40 minutes on 2 CPU cores):
+# Rebuilds the world-pretrained towers the package ships (about 25 minutes on 2 CPU cores):
 # each pretraining's run in runs/towers_<tower>, its tower and card copied into the package.
 WORLD_TOWERS := src/hybriddepth/models/towers/world
 towers: $(STAMP)

@@ -38,6 +38,17 @@ def test_each_shipped_file_equals_its_card(tower):
         assert value > card["probes"]["random"][probe], probe
 
 
+def test_the_shipped_clip_finds_captions_its_random_start_does_not():
+    from hybriddepth.data.synthetic.stills import render_stills
+    from hybriddepth.eval.probes import caption_retrieval
+
+    stills = render_stills(world.world_card("clip")["probe_stills"]["seed"], 10, 2)  # held out
+    top1, top5 = caption_retrieval(create_clip("RN50", "world", tiny=True), stills)
+    torch.manual_seed(0)
+    random_top1, random_top5 = caption_retrieval(create_clip("RN50", tiny=True), stills)
+    assert top1 >= random_top1 + 0.3 and top5 >= random_top5 + 0.3
+
+
 def test_the_shipped_towers_fit_in_40_mb():
     assert sum(world.world_file(t).stat().st_size for t in world.TOWERS) <= 40e6
 

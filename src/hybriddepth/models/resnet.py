@@ -70,8 +70,8 @@ def create_timm_features(
             f"could not fetch the ImageNet weights of {name} ({type(err).__name__}: {err}). "
             "Offline? Download them where you have a connection (timm.create_model"
             f"('{name}', pretrained=True) caches them) or pass pretrained=<local .safetensors file>; "
-            "pretrained=false trains from scratch; pretrained=world takes the world-pretrained "
-            "ResNet-18 shipped with the package."
+            "pretrained=false trains from scratch; for a ResNet-18, pretrained=world takes the "
+            "world-pretrained one shipped with the package."
         ) from err
 
 

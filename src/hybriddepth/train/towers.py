@@ -5,9 +5,10 @@ procedural world, with no depth, pose or distance signal.
   contrastive loss on stills and their captions (``hybriddepth.data.synthetic.stills``),
   tokenised by open_clip's tokenizer.
 - **dino**: ``hybrid_tiny``'s ViT by DINOv2-style self-distillation: a student and its EMA
-  teacher, each with a projection head onto prototypes; the teacher's outputs centred (an EMA of
-  their mean) and sharpened (a lower temperature); two global crops for the teacher, those and
-  local crops for the student.
+  teacher, each with projection heads onto prototypes; the teacher's outputs centred
+  (Sinkhorn-Knopp, as DINOv2's; or DINO's running mean) and sharpened (a lower temperature);
+  two global crops for the teacher, those and local crops for the student; DINO's image-level
+  term and iBOT's masked-patch term.
 - **resnet**: Monodepth2's ResNet-18 trained as ImageNet trains it, on image-level labels: the
   classes present in each random crop (multi-label, from the world's label maps).
 
@@ -313,7 +314,8 @@ def sinkhorn(logits: torch.Tensor, temperature: float, iterations: int = 3) -> t
 
 
 class DinoTask(TowerTask):
-    """Self-distillation with no labels (DINO / DINOv2's image-level term)."""
+    """Self-distillation with no labels: DINO's image-level term and iBOT's masked-patch term
+    (``loss``)."""
 
     def __init__(self, config: dict[str, Any]):
         super().__init__(config)

@@ -52,7 +52,7 @@ def create_clip(
             is loaded into whichever architecture is built, ``tiny`` included.
         tiny: build a tiny CLIP of the same kind for tests: a ModifiedResNet with one block per
             stage (32/64/128/256 channels), 64-pixel images, a 2-layer 32-wide text transformer
-            with CLIP's 49408-token vocabulary and 77-token context, 32-d embeddings.
+            with CLIP's 49408-token vocabulary and 77-token context, 64-d embeddings.
         quick_gelu: force QuickGELU in the text transformer, as every published RN50 CLIP
             (OpenAI's included) was trained with it; False keeps the architecture's own
             activation (GELU for "RN50"). The key layout is the same either way.
