@@ -699,10 +699,8 @@ def _defaults(field_: dataclasses.Field) -> dict[str, Any]:
     own optimiser, say), which a preset's or override's keys then replace one by one."""
     if field_.default_factory is dataclasses.MISSING:
         return {}
-    return {
-        f.name: getattr(field_.default_factory(), f.name)
-        for f in dataclasses.fields(field_.default_factory())
-    }
+    default = field_.default_factory()
+    return {f.name: getattr(default, f.name) for f in dataclasses.fields(default)}
 
 
 def load_config(preset: str | None = None, overrides: list[str] = (), kind: type = RunConfig):
